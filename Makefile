@@ -1,0 +1,39 @@
+# The two commands of the README: `make demo` (main job) and `make test` (test suite).
+# Each sets up everything it needs on a fresh machine (system packages, .venv, installs) and
+# is idempotent: the venv is rebuilt only when pyproject.toml changes.
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+WORKDIR ?= workdirs/demo
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: demo test setup system-deps clean
+
+demo: $(STAMP)
+	$(PY) launch.py --config=configs/label_demo.py --workdir=$(WORKDIR)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+setup: $(STAMP)
+
+# Offscreen MuJoCo rendering needs EGL with Mesa's software driver.
+system-deps:
+	@if ! ldconfig -p | grep -q 'libEGL.so.1' || ! ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1; then \
+	  echo "installing EGL/Mesa for offscreen rendering"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libegl1 libgl1-mesa-dri libgles2 >/dev/null; \
+	fi
+
+$(STAMP): pyproject.toml | system-deps
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), f"Python >= 3.11 needed, {sys.version.split()[0]} found"'
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+clean:
+	rm -rf $(VENV) workdirs

@@ -1,0 +1,58 @@
+"""Runs a config: `python launch.py --config=configs/<x>.py[:variant] --workdir=<dir>`.
+
+Any field can be overridden with `--config.a.b=value`; unknown fields are rejected.  The job
+named by `config.job` does the work (see `sarm_jax.launcher`); a config that declares a sweep
+runs each variant into `workdir/<variant>/` and writes `summary.{csv,md}`.
+"""
+
+import re
+import sys
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from sarm_jax import configlib, launcher
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file, optionally path.py:variant.", lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for outputs, checkpoints and metrics.")
+_ONLY = flags.DEFINE_list("only", [], "Run only these sweep variants.")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def _precheck(argv: list[str]) -> None:
+    """Clear errors for a missing config file or an unknown override, before absl's own parse."""
+    spec, keys = None, []
+    for i, arg in enumerate(argv[1:], 1):
+        if arg.startswith("--config="):
+            spec = arg.split("=", 1)[1]
+        elif arg == "--config" and i + 1 < len(argv):
+            spec = argv[i + 1]
+        elif m := re.match(r"--config\.([^=]+)", arg):
+            keys.append(m.group(1))
+    if spec is None:
+        return
+    try:
+        configlib.check_override_keys(configlib.load_config(spec), keys)
+    except configlib.ConfigError as e:
+        sys.exit(f"error: {e}")
+
+
+def main(argv):
+    del argv
+    name = config_flags.get_config_filename(flags.FLAGS["config"])
+    try:
+        result = launcher.run(_CONFIG.value, _WORKDIR.value, _ONLY.value, config_name=name)
+    except configlib.MissingDataError as e:
+        logging.error("%s", e)
+        sys.exit(f"error: {e}")
+    except configlib.ConfigError as e:
+        sys.exit(f"error: {e}")
+    if isinstance(result, list):  # a sweep: fail loudly if any variant failed
+        failed = [row["variant"] for row in result if row["status"] != "ok"]
+        if failed:
+            sys.exit(f"error: sweep variants failed: {failed} (see {_WORKDIR.value}/summary.md)")
+
+
+if __name__ == "__main__":
+    _precheck(sys.argv)
+    app.run(main)

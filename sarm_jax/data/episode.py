@@ -1,0 +1,113 @@
+"""The in-memory episode: the one schema every data source produces and every writer consumes.
+
+Simulated generators, the LeRobot importer and the RLDS/TFDS writer all exchange `Episode`
+objects, so a dataset looks the same wherever it came from.  Frame indices in annotations are
+inclusive and 0-based (see `sarm_jax.data.annotations`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping
+
+import numpy as np
+
+from sarm_jax.data.annotations import Subtask, as_subtasks
+
+CAMERAS = ("top", "left_wrist", "right_wrist")
+REQUIRED_CAMERA = "top"
+PROTOCOLS = ("sparse", "dense")
+
+
+class EpisodeError(ValueError):
+    """An episode does not follow the schema; the message names the episode and the field."""
+
+
+@dataclasses.dataclass
+class Episode:
+    """One demonstration or rollout.
+
+    Per-step arrays share the leading length T.  `images` maps a camera name from `CAMERAS`
+    to uint8 [T, H, W, 3]; the top camera is required.  `annotations` maps a protocol name
+    ("sparse" or "dense") to that protocol's subtasks as `(name, start, end)`; an episode
+    usually carries one protocol.  `mistakes` are inclusive `(start, end)` frame ranges of
+    serious mistakes.  `tags` holds free strings such as source, operator_profile, outcome.
+    """
+
+    episode_id: str
+    task: str
+    fps: float
+    images: dict[str, np.ndarray]
+    joint_state: np.ndarray  # float32 [T, S]
+    action: np.ndarray  # float32 [T, A]
+    timestamp: np.ndarray | None = None  # float32 [T]; defaults to t / fps
+    annotations: dict[str, list[Subtask]] = dataclasses.field(default_factory=dict)
+    mistakes: list[tuple[int, int]] = dataclasses.field(default_factory=list)
+    tags: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self.joint_state = np.asarray(self.joint_state, np.float32)
+        self.action = np.asarray(self.action, np.float32)
+        if self.timestamp is None:
+            self.timestamp = np.arange(len(self.joint_state), dtype=np.float32) / np.float32(self.fps)
+        self.timestamp = np.asarray(self.timestamp, np.float32)
+        self.annotations = {
+            p: as_subtasks(s, trajectory=self.episode_id) for p, s in dict(self.annotations).items()
+        }
+        self.mistakes = [(int(a), int(b)) for a, b in self.mistakes]
+        self.tags = {str(k): str(v) for k, v in dict(self.tags).items()}
+        self.validate()
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joint_state.shape[0])
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(c for c in CAMERAS if c in self.images)
+
+    def validate(self) -> None:
+        def fail(field, msg):
+            raise EpisodeError(f"episode {self.episode_id!r}, field {field!r}: {msg}")
+
+        if not self.task:
+            fail("task", "task text is empty")
+        if not (self.fps > 0):
+            fail("fps", f"expected a positive frame rate, got {self.fps}")
+        if self.joint_state.ndim != 2:
+            fail("joint_state", f"expected [T, S], got shape {self.joint_state.shape}")
+        t = self.num_frames
+        if t < 1:
+            fail("joint_state", "episode has no frames")
+        if self.action.ndim != 2 or self.action.shape[0] != t:
+            fail("action", f"expected [{t}, A], got shape {self.action.shape}")
+        if self.timestamp.shape != (t,):
+            fail("timestamp", f"expected [{t}], got shape {self.timestamp.shape}")
+        if REQUIRED_CAMERA not in self.images:
+            fail("images", f"the {REQUIRED_CAMERA!r} camera is required, got {sorted(self.images)}")
+        for cam, frames in self.images.items():
+            if cam not in CAMERAS:
+                fail("images", f"unknown camera {cam!r}; expected one of {CAMERAS}")
+            if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                fail(f"images/{cam}", f"expected uint8 [T, H, W, 3], got {frames.dtype} {frames.shape}")
+            if frames.shape[0] != t:
+                fail(f"images/{cam}", f"has {frames.shape[0]} frames but joint_state has {t}")
+        for proto in self.annotations:
+            if proto not in PROTOCOLS:
+                fail("annotations", f"unknown protocol {proto!r}; expected one of {PROTOCOLS}")
+        for a, b in self.mistakes:
+            if not (0 <= a <= b < t):
+                fail("mistakes", f"segment ({a}, {b}) is not inside [0, {t - 1}]")
+
+    def metadata(self) -> Mapping[str, object]:
+        """Everything but the per-step arrays (what a dataset index stores)."""
+        return {
+            "episode_id": self.episode_id,
+            "task": self.task,
+            "fps": float(self.fps),
+            "num_frames": self.num_frames,
+            "cameras": list(self.cameras),
+            "annotations": {p: [tuple(s) for s in subs] for p, subs in self.annotations.items()},
+            "mistakes": [list(m) for m in self.mistakes],
+            "tags": dict(self.tags),
+        }

@@ -1,0 +1,85 @@
+"""Synthetic annotated episodes (metadata only, no pixels) for demos and tests of the label path.
+
+Durations vary the way teleoperated demonstrations do: episode length is log-normal, each
+subtask's share is a noisy version of a reference portion, and idle gaps occur before the first
+subtask, between subtasks and after the last one.  A chosen fraction of episodes gets one
+annotation defect (recorded in `tags["defect"]`) so validation has something to catch.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from sarm_jax.data import annotations as ann
+
+DEFECTS = (ann.MISSING, ann.REPEATED, ann.OUT_OF_ORDER, ann.OVERLAPPING, ann.OUT_OF_RANGE, ann.UNKNOWN, ann.MISTAKE)
+
+
+def _tile(rng, total: int, portions: np.ndarray) -> list[int]:
+    shares = rng.dirichlet(portions * 40.0)
+    lengths = np.maximum(1, np.round(shares * total)).astype(int)
+    lengths[-1] = max(1, total - lengths[:-1].sum())
+    return lengths.tolist()
+
+
+def synthetic_records(
+    num_episodes: int,
+    protocol: Sequence[str],
+    portions: Sequence[float],
+    *,
+    protocol_name: str = "sparse",
+    task: str = "fold the T-shirt",
+    fps: float = 30.0,
+    mean_seconds: float = 60.0,
+    defect_rate: float = 0.1,
+    seed: int = 0,
+    id_prefix: str = "",
+) -> list[dict]:
+    protocol = ann.check_protocol(protocol)
+    portions = ann.check_proportions(portions, len(protocol))
+    rng = np.random.default_rng(seed)
+    records = []
+    for i in range(num_episodes):
+        num_frames = int(max(4 * len(protocol), round(mean_seconds * fps * rng.lognormal(0.0, 0.3))))
+        lead = int(rng.integers(0, max(1, num_frames // 50)))
+        tail = int(rng.integers(0, max(1, num_frames // 50)))
+        lengths = _tile(rng, num_frames - lead - tail, portions)
+        subtasks, t = [], lead
+        for name, length in zip(protocol, lengths):
+            subtasks.append([name, t, t + length - 1])
+            t += length
+        # An idle gap between two subtasks, as when an operator pauses.
+        if len(subtasks) > 1 and rng.random() < 0.3:
+            k = int(rng.integers(0, len(subtasks) - 1))
+            if subtasks[k][2] - subtasks[k][1] >= 4:
+                subtasks[k][2] -= 2
+        defect = str(rng.choice(DEFECTS)) if rng.random() < defect_rate else ""
+        mistakes = []
+        if defect == ann.MISSING:
+            del subtasks[int(rng.integers(len(subtasks)))]
+        elif defect == ann.REPEATED:
+            subtasks.append(list(subtasks[0]))
+        elif defect == ann.OUT_OF_ORDER and len(subtasks) > 1:
+            subtasks[0][0], subtasks[1][0] = subtasks[1][0], subtasks[0][0]
+        elif defect == ann.OVERLAPPING and len(subtasks) > 1:
+            subtasks[1][1] = max(subtasks[0][1], subtasks[0][2] - 1)
+        elif defect == ann.OUT_OF_RANGE:
+            subtasks[-1][2] = num_frames + 5
+        elif defect == ann.UNKNOWN:
+            subtasks[-1][0] = "wave at the camera"
+        elif defect == ann.MISTAKE:
+            a = int(rng.integers(0, num_frames - 2))
+            mistakes.append((a, min(num_frames - 1, a + int(fps))))
+        elif defect:  # a defect that needs two subtasks, on a one-subtask protocol
+            defect = ""
+        records.append({
+            "episode_id": f"{id_prefix}{protocol_name}_{i:04d}",
+            "task": task,
+            "num_frames": num_frames,
+            "annotations": {protocol_name: [tuple(s) for s in subtasks]},
+            "mistakes": mistakes,
+            "tags": {"source": "synthetic", "defect": defect},
+        })
+    return records

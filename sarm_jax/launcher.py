@@ -1,0 +1,136 @@
+"""What `launch.py` does, importable: run a config's job, or every variant of its sweep.
+
+A config may declare `sweep`: a list of `{"name": str, "overrides": {"dotted.key": value}}`.
+Each variant runs into `workdir/<name>/` with the overrides applied; a variant whose
+`metrics.json` exists is not run again, so an interrupted sweep resumes.  The final metrics of
+every variant are tabulated in `workdir/summary.csv` and `workdir/summary.md`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import re
+import traceback
+from pathlib import Path
+from typing import Any, Sequence
+
+import ml_collections
+
+from sarm_jax import configlib
+from sarm_jax.fileio import atomic_write_json, atomic_write_text
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.json"
+_VARIANT_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def write_config(config: ml_collections.ConfigDict, workdir: Path) -> None:
+    atomic_write_text(workdir / CONFIG_FILE, config.to_json_best_effort(indent=2, sort_keys=True) + "\n")
+
+
+def run_job(config: ml_collections.ConfigDict, workdir: str | Path, config_name: str = "this config") -> dict:
+    """Runs `config.job` into `workdir`; returns its final metrics (also in metrics.json)."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    configlib.check_data_paths(config, config_name)
+    job = configlib.resolve_job(config.job)
+    write_config(config, workdir)
+    metrics = job(config, str(workdir)) or {}
+    metrics = {k: (v.item() if hasattr(v, "item") else v) for k, v in dict(metrics).items()}
+    atomic_write_json(workdir / METRICS_FILE, metrics)
+    return metrics
+
+
+def sweep_variants(config: ml_collections.ConfigDict) -> list[tuple[str, ml_collections.ConfigDict]]:
+    """The configs of a sweep, each with its overrides applied and its own `sweep` emptied."""
+    variants = list(config.get("sweep", None) or [])
+    base = ml_collections.ConfigDict(config.to_dict())
+    base.sweep = []
+    out, seen = [], set()
+    for i, variant in enumerate(variants):
+        if not isinstance(variant, dict) or set(variant) - {"name", "overrides"} or "name" not in variant:
+            raise configlib.ConfigError(
+                f"sweep entry {i} must be a dict with 'name' and 'overrides', got {variant!r}"
+            )
+        name = variant["name"]
+        if not isinstance(name, str) or not _VARIANT_NAME.match(name):
+            raise configlib.ConfigError(f"sweep entry {i}: name {name!r} must be letters, digits, '_', '-', '.'")
+        if name in seen:
+            raise configlib.ConfigError(f"sweep names variant {name!r} twice")
+        seen.add(name)
+        try:
+            cfg = configlib.apply_overrides(base, dict(variant.get("overrides") or {}))
+        except configlib.ConfigError as e:
+            raise configlib.ConfigError(f"sweep variant {name!r}: {e}") from None
+        out.append((name, cfg))
+    return out
+
+
+def run_sweep(
+    config: ml_collections.ConfigDict, workdir: str | Path, only: Sequence[str] | None = None,
+    config_name: str = "this config",
+) -> list[dict[str, Any]]:
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    write_config(config, workdir)
+    variants = sweep_variants(config)
+    names = [n for n, _ in variants]
+    unknown = sorted(set(only or ()) - set(names))
+    if unknown:
+        raise configlib.ConfigError(f"--only names variants {unknown} that the sweep lacks; it has {names}")
+    rows = []
+    for name, cfg in variants:
+        if only and name not in only:
+            continue
+        vdir = workdir / name
+        done = vdir / METRICS_FILE
+        if done.exists():
+            logging.info("sweep variant %s: already done, reading %s", name, done)
+            rows.append({"variant": name, "status": "ok", **json.loads(done.read_text())})
+            continue
+        logging.info("sweep variant %s -> %s", name, vdir)
+        try:
+            metrics = run_job(cfg, vdir, f"{config_name} (variant {name})")
+            rows.append({"variant": name, "status": "ok", **metrics})
+        except configlib.MissingDataError:
+            raise
+        except Exception as e:  # one failed variant must not lose the others' results
+            logging.error("sweep variant %s failed:\n%s", name, traceback.format_exc())
+            rows.append({"variant": name, "status": f"failed: {type(e).__name__}: {e}"})
+    write_summary(rows, workdir)
+    return rows
+
+
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return "" if value is None else str(value)
+
+
+def write_summary(rows: list[dict[str, Any]], workdir: Path) -> None:
+    columns = ["variant", "status"]
+    for row in rows:
+        columns += [k for k in row if k not in columns]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({c: _cell(row.get(c)) for c in columns})
+    atomic_write_text(workdir / "summary.csv", buf.getvalue())
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        lines.append("| " + " | ".join(_cell(row.get(c)).replace("|", "\\|") for c in columns) + " |")
+    atomic_write_text(workdir / "summary.md", "\n".join(lines) + "\n")
+
+
+def run(config: ml_collections.ConfigDict, workdir: str | Path, only: Sequence[str] | None = None,
+        config_name: str = "this config"):
+    """Entry point: a sweep if the config declares one, else a single job."""
+    if config.get("sweep", None):
+        return run_sweep(config, workdir, only, config_name)
+    if only:
+        raise configlib.ConfigError("--only selects sweep variants, but this config declares no sweep")
+    return run_job(config, workdir, config_name)

@@ -1,0 +1,61 @@
+"""PNG figures people look at: progress curves and observation windows (matplotlib, no display)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sarm_jax.fileio import atomic_write_bytes  # noqa: E402
+
+
+def _save(fig, path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_progress(path, curves: Mapping[str, np.ndarray], title: str, fps: float = 30.0,
+                  boundaries: Sequence[tuple[str, int, int]] = ()) -> Path:
+    """Progress over time, one line per named curve (e.g. "ground truth", "SARM"), subtasks shaded."""
+    fig, ax = plt.subplots(figsize=(8, 3))
+    colors = plt.cm.tab10.colors
+    for i, (name, start, end) in enumerate(boundaries):
+        ax.axvspan(start / fps, (end + 1) / fps, color=colors[i % 10], alpha=0.12, lw=0)
+        ax.text((start + end) / 2 / fps, 1.04, str(i + 1), ha="center", fontsize=7)
+    for name, y in curves.items():
+        ax.plot(np.arange(len(y)) / fps, y, label=name, lw=1.5)
+    ax.set_ylim(-0.05, 1.1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("progress")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)
+
+
+def plot_window(path, progress: np.ndarray, indices: np.ndarray, mask: np.ndarray,
+                targets: np.ndarray, observation_steps: int, title: str) -> Path:
+    """One sampled window over its episode's progress: which frames it shows and their targets."""
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(np.arange(len(progress)), progress, color="0.6", lw=1, label="episode progress")
+    kinds = np.where(np.arange(len(indices)) == 0, "start",
+                     np.where(np.arange(len(indices)) <= observation_steps, "observation", "rewind"))
+    for kind, marker, color in (("start", "s", "k"), ("observation", "o", "C0"), ("rewind", "v", "C3")):
+        sel = (kinds == kind) & mask
+        ax.scatter(indices[sel], targets[sel], marker=marker, color=color, label=kind, zorder=3)
+    rew = np.where((kinds == "rewind") & mask)[0]
+    for order, slot in enumerate(rew, 1):
+        ax.annotate(f"r{order}", (indices[slot], targets[slot]), textcoords="offset points",
+                    xytext=(3, -10), fontsize=7, color="C3")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("target progress")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    return _save(fig, path)

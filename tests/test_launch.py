@@ -1,0 +1,182 @@
+"""launch.py end to end (subprocess, as a user runs it) and the sweep mechanism."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from sarm_jax import configlib, launcher
+
+REPO = Path(__file__).resolve().parents[1]
+TESTS = Path(__file__).resolve().parent
+
+
+def launch(*args, cwd=REPO):
+    env = dict(os.environ, PYTHONPATH=f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    return subprocess.run([sys.executable, str(REPO / "launch.py"), *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+TOY = textwrap.dedent('''
+    """Toy config for tests."""
+    import ml_collections
+    from sarm_jax.configlib import parse_arg
+
+    def get_config(arg=None):
+        arg = parse_arg(arg, sweep=False, bad=False)
+        c = ml_collections.ConfigDict()
+        c.job = "toy_jobs:quadratic"
+        c.x = 1.0
+        c.opt = ml_collections.ConfigDict({"tag": "base"})
+        c.sweep = []
+        if arg.sweep:
+            c.sweep = [
+                {"name": "x1", "overrides": {"x": 1.0}},
+                {"name": "x3", "overrides": {"x": 3.0, "opt.tag": "best"}},
+                {"name": "x5", "overrides": {"x": 5.0}},
+            ]
+            if arg.bad:
+                c.sweep.append({"name": "neg", "overrides": {"x": -1.0}})
+        return c
+''')
+
+
+@pytest.fixture()
+def toy_config(tmp_path):
+    path = tmp_path / "toy.py"
+    path.write_text(TOY)
+    return path
+
+
+def test_tshirt_recipe_without_data_exits_with_clear_message(tmp_path):
+    r = launch("--config=configs/tshirt_sarm.py", f"--workdir={tmp_path / 'wd'}",
+               f"--config.data.datasets.sparse.path={tmp_path / 'no_sparse'}",
+               f"--config.data.datasets.dense.path={tmp_path / 'no_dense'}")
+    assert r.returncode != 0
+    assert "needs data that is not on this machine" in r.stderr
+    assert str(tmp_path / "no_sparse") in r.stderr and str(tmp_path / "no_dense") in r.stderr
+    assert "configs/label_demo.py" in r.stderr  # which config runs without the data
+    assert "Traceback" not in r.stderr
+
+
+def test_tshirt_recipe_numbers_from_the_paper():
+    c = configlib.load_config(str(REPO / "configs/tshirt_sarm.py"))
+    assert len(c.protocols.sparse) == 5 and len(c.protocols.dense) == 8
+    assert sum(c.reference_proportions.sparse) == pytest.approx(1.0)
+    assert sum(c.reference_proportions.dense) == pytest.approx(1.0)
+    assert (c.window.observation_steps, c.window.frame_gap, c.window.max_rewind) == (8, 30, 4)
+    assert (c.window.rewind_prob, c.window.perturb_prob) == (0.8, 0.2)
+    assert (c.model.num_layers, c.model.num_heads, c.model.d_model) == (8, 12, 768)
+    assert (c.model.head_layers, c.model.head_dim) == (2, 512)
+    assert (c.train.learning_rate, c.train.weight_decay, c.train.batch_size, c.train.epochs) == (5e-5, 1e-3, 64, 2)
+    assert c.data.holdout_fraction == 0.1 and c.encoder.name == "clip-vit-base-patch32"
+    smoke = configlib.load_config(str(REPO / "configs/tshirt_sarm.py") + ":smoke")
+    assert smoke.model.num_layers == 1 and set(smoke.keys()) == set(c.keys())
+
+
+def test_unknown_override_field_is_rejected_naming_valid_fields(tmp_path, toy_config):
+    r = launch(f"--config={toy_config}", f"--workdir={tmp_path}", "--config.opt.tga=x")
+    assert r.returncode != 0
+    assert "unknown config field 'opt.tga': 'opt' has no field 'tga' (its fields: tag)" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_unknown_variant_and_missing_config_file(tmp_path, toy_config):
+    r = launch(f"--config={toy_config}:smok", f"--workdir={tmp_path}")
+    assert r.returncode != 0 and "unknown config argument 'smok'" in r.stderr
+    r = launch(f"--config={tmp_path / 'nope.py'}", f"--workdir={tmp_path}")
+    assert r.returncode != 0 and "does not exist" in r.stderr
+
+
+def test_single_job_writes_resolved_config_and_metrics(tmp_path, toy_config):
+    r = launch(f"--config={toy_config}", f"--workdir={tmp_path / 'wd'}", "--config.x=5", "--config.opt.tag=cli")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "wd/config.json").read_text())["x"] == 5.0
+    assert json.loads((tmp_path / "wd/metrics.json").read_text()) == {"loss": 4.0, "x": 5.0, "tag": "cli"}
+
+
+def test_sweep_runs_every_variant_and_tabulates(tmp_path, toy_config):
+    wd = tmp_path / "sweep"
+    r = launch(f"--config={toy_config}:sweep", f"--workdir={wd}")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((wd / "summary.csv").open()))
+    assert [row["variant"] for row in rows] == ["x1", "x3", "x5"]
+    assert [float(row["loss"]) for row in rows] == [4.0, 0.0, 4.0]
+    assert [row["tag"] for row in rows] == ["base", "best", "base"]
+    assert json.loads((wd / "x3/config.json").read_text())["opt"]["tag"] == "best"
+    md = (wd / "summary.md").read_text().splitlines()
+    assert md[0] == "| variant | status | loss | x | tag |" and md[3].startswith("| x3 | ok | 0 | 3 | best |")
+    # Resume: finished variants are not run again.
+    r = launch(f"--config={toy_config}:sweep", f"--workdir={wd}")
+    assert r.returncode == 0
+    assert (wd / "x1/calls.txt").read_text() == "called\n"
+
+
+def test_sweep_only_and_failed_variant(tmp_path, toy_config):
+    wd = tmp_path / "sweep"
+    r = launch(f"--config={toy_config}:sweep,bad", f"--workdir={wd}", "--only=x5,neg")
+    assert r.returncode != 0 and "sweep variants failed: ['neg']" in r.stderr
+    rows = list(csv.DictReader((wd / "summary.csv").open()))
+    assert [row["variant"] for row in rows] == ["x5", "neg"]
+    assert rows[1]["status"] == "failed: ValueError: x must be >= 0"
+    assert not (wd / "x1").exists()
+    r = launch(f"--config={toy_config}:sweep", f"--workdir={wd}", "--only=x9")
+    assert r.returncode != 0 and "--only names variants ['x9']" in r.stderr
+
+
+def test_sweep_variant_with_unknown_field_is_rejected():
+    c = configlib.load_config(str(REPO / "experiments/sweeps/layers.py"))
+    c.sweep = [{"name": "v", "overrides": {"model.num_layer": 2}}]
+    with pytest.raises(configlib.ConfigError, match="sweep variant 'v'.*no field 'num_layer'"):
+        launcher.sweep_variants(c)
+
+
+@pytest.mark.parametrize("name,key,values", [
+    ("frame_gap", "window.frame_gap", [15, 30, 60]),
+    ("layers", "model.num_layers", [4, 8, 12]),
+    ("joint_state", "data.use_joint_state", [True, False]),
+    ("wrist_cameras", "data.cameras", [("top",), ("top", "left_wrist", "right_wrist")]),
+    ("observation_steps", "window.observation_steps", [4, 8, 12]),
+])
+def test_paper_ablation_sweeps_resolve_against_the_recipe(name, key, values):
+    c = configlib.load_config(str(REPO / f"experiments/sweeps/{name}.py"))
+    variants = launcher.sweep_variants(c)
+    section, field = key.split(".")
+    assert [v[section][field] for _, v in variants] == values
+    if name == "observation_steps":  # fixed ~8 s horizon at 30 fps
+        assert [v.window.observation_steps * v.window.frame_gap for _, v in variants] == [240] * 3
+
+
+def test_label_demo_smoke_end_to_end(tmp_path):
+    wd = tmp_path / "demo"
+    r = launch("--config=configs/label_demo.py:smoke", f"--workdir={wd}")
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((wd / "metrics.json").read_text())
+    assert metrics["sparse_kept"] + metrics["sparse_not_kept"] == 12
+    assert metrics["dense_kept"] + metrics["dense_not_kept"] == 6
+    summary = json.loads((wd / "label_summary.json").read_text())
+    assert abs(sum(summary["proportions"]["sparse"]) - 1) < 1e-6 and len(summary["proportions"]["dense"]) == 8
+    for name in ("labels.npz", "window_example.png", "sample_batch.npz", "annotations.jsonl"):
+        assert (wd / name).stat().st_size > 0
+    assert len(list(wd.glob("progress_*.png"))) == 1
+    # The same annotations labelled from the file give the same labels.
+    r = launch("--config=configs/label_demo.py:smoke", f"--workdir={tmp_path / 'again'}",
+               "--config.synthetic.enabled=False", f"--config.annotations={wd / 'annotations.jsonl'}")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "again/labels.npz").read_bytes() == (wd / "labels.npz").read_bytes()
+
+
+def test_parse_arg_types_and_errors():
+    a = configlib.parse_arg("smoke,n=3,name=x,flag=false", smoke=False, n=1, name="", flag=True)
+    assert (a.smoke, a.n, a.name, a.flag) == (True, 3, "x", False)
+    with pytest.raises(configlib.ConfigError, match="expected int"):
+        configlib.parse_arg("n=x", n=1)
+    with pytest.raises(configlib.ConfigError, match="needs a value"):
+        configlib.parse_arg("n", n=1)
+    with pytest.raises(configlib.ConfigError, match="'package.module:function'"):
+        configlib.resolve_job("sarm_jax.train")
