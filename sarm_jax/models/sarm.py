@@ -1,0 +1,198 @@
+"""SARM: a stage model and a stage-conditioned subtask model over observation windows (paper Method).
+
+Both models share one backbone design (`Backbone`): per window slot, each modality (one visual
+token per camera, one joint-state token) is projected to d_model; the task text is one more
+token; only slot 0 (the episode start) gets a learned positional embedding, so the model cannot
+read absolute time off the slot order.  A pre-LN transformer encoder processes the sequence
+with invalid (masked) slots removed from attention as keys; the outputs of each slot's tokens
+are concatenated into a per-slot fused representation that feeds twin MLP heads, one per
+annotation protocol.  Every sample is routed to its own protocol's head.
+
+Tokens are laid out slot-major (`[text, s0c0, s0c1, ..., s0state, s1c0, ...]`) and reshaped
+back with the same layout, so timesteps and modalities never mix (the opensarm fault).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from sarm_jax.data.annotations import progress_from_stage_tau
+
+NEG_INF = -1e9
+
+
+class EncoderBlock(nn.Module):
+    d_model: int
+    num_heads: int
+    mlp_dim: int
+    dropout: float = 0.0
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, key_mask, deterministic: bool):
+        head_dim = self.d_model // self.num_heads
+        h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
+        qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        attn = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :])
+        attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
+        x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
+        h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
+        h = nn.Dense(self.mlp_dim, dtype=self.dtype, name="mlp_in")(h)
+        h = nn.Dense(self.d_model, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
+        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+
+
+class ConvFrameEncoder(nn.Module):
+    """A small image encoder trained jointly, for data without a pretrained frozen encoder."""
+
+    features: Sequence[int] = (32, 64, 128, 256)
+    embed_dim: int = 512
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, images):  # uint8 [..., H, W, 3] -> [..., embed_dim]
+        lead = images.shape[:-3]
+        x = images.reshape((-1,) + images.shape[-3:]).astype(self.dtype) / 127.5 - 1.0
+        for i, f in enumerate(self.features):
+            x = nn.Conv(f, (3, 3), strides=(2, 2), dtype=self.dtype, name=f"conv{i}")(x)
+            x = nn.gelu(nn.GroupNorm(num_groups=8, dtype=self.dtype, name=f"norm{i}")(x))
+        x = x.mean(axis=(1, 2))
+        return nn.Dense(self.embed_dim, dtype=self.dtype, name="proj")(x).reshape(lead + (self.embed_dim,))
+
+
+class MLPHead(nn.Module):
+    hidden: int
+    layers: int
+    out: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        for i in range(self.layers - 1):
+            x = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype, name=f"hidden{i}")(x))
+        return nn.Dense(self.out, dtype=jnp.float32, name="out")(x)
+
+
+class Backbone(nn.Module):
+    """Window -> per-slot fused representation [B, W, fused]."""
+
+    d_model: int = 768
+    num_layers: int = 8
+    num_heads: int = 12
+    mlp_dim: int = 3072
+    dropout: float = 0.1
+    encoder: str = "clip"  # clip: inputs are frozen embeddings; conv: pixels; state: no images
+    use_joint_state: bool = True
+    text_vocab: int = 0  # > 0: the task text is an id into a learned table (no frozen text encoder)
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, inputs: dict, slot_condition=None, deterministic: bool = True):
+        mask = inputs["mask"]
+        b, w = mask.shape
+        per_slot = []
+        if self.encoder in ("clip", "conv"):
+            frames = inputs["frames"] if self.encoder == "clip" else ConvFrameEncoder(dtype=self.dtype)(inputs["frames"])
+            cams = frames.shape[2]  # [B, W, C, E]
+            vis = nn.Dense(self.d_model, dtype=self.dtype, name="visual_proj")(frames.astype(self.dtype))
+            cam_embed = self.param("camera_embed", nn.initializers.normal(0.02), (cams, self.d_model))
+            per_slot.append(vis + cam_embed.astype(self.dtype))
+        elif self.encoder != "state":
+            raise ValueError(f"unknown encoder kind {self.encoder!r}; expected 'clip', 'conv' or 'state'")
+        if self.use_joint_state or self.encoder == "state":
+            st = nn.Dense(self.d_model, dtype=self.dtype, name="state_proj")(inputs["state"].astype(self.dtype))
+            st_embed = self.param("state_embed", nn.initializers.normal(0.02), (self.d_model,))
+            per_slot.append((st + st_embed.astype(self.dtype))[:, :, None])
+        tokens = jnp.concatenate(per_slot, axis=2)  # [B, W, M, d]
+        m = tokens.shape[2]
+        # Only the episode-start slot carries a positional embedding (no absolute-time leakage).
+        start_embed = self.param("start_pos_embed", nn.initializers.normal(0.02), (self.d_model,))
+        tokens = tokens.at[:, 0].add(start_embed.astype(self.dtype))
+        if slot_condition is not None:
+            tokens = tokens + slot_condition[:, :, None].astype(self.dtype)
+        if self.text_vocab:
+            text = nn.Embed(self.text_vocab, self.d_model, dtype=self.dtype, name="text_embed")(inputs["text_id"])
+        else:
+            text = nn.Dense(self.d_model, dtype=self.dtype, name="text_proj")(inputs["text"].astype(self.dtype))
+        seq = jnp.concatenate([text[:, None], tokens.reshape(b, w * m, self.d_model)], axis=1)
+        key_mask = jnp.concatenate([jnp.ones((b, 1), bool), jnp.repeat(mask, m, axis=1)], axis=1)
+        x = seq
+        for i in range(self.num_layers):
+            x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype, name=f"block{i}")(
+                x, key_mask, deterministic
+            )
+        x = nn.LayerNorm(dtype=self.dtype, name="ln_final")(x)
+        return x[:, 1:].reshape(b, w, m * self.d_model)
+
+
+class TwinHeads(nn.Module):
+    """One MLP head per protocol; returns the routed head's output for every sample."""
+
+    num_outputs: Sequence[int]  # per protocol; outputs are padded to the max
+    hidden: int = 512
+    layers: int = 2
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, fused, protocol):
+        k_max = max(self.num_outputs)
+        outs = []
+        for p, k in enumerate(self.num_outputs):
+            y = MLPHead(self.hidden, self.layers, k, self.dtype, name=f"head{p}")(fused)
+            outs.append(jnp.pad(y, [(0, 0)] * (y.ndim - 1) + [(0, k_max - k)], constant_values=NEG_INF))
+        outs = jnp.stack(outs, axis=0)  # [P, B, W, k_max]
+        return jnp.take_along_axis(outs, protocol[None, :, None, None], axis=0)[0]
+
+
+class StageModel(nn.Module):
+    num_stages: Sequence[int]  # K per protocol
+    backbone: dict
+    head_dim: int = 512
+    head_layers: int = 2
+
+    @nn.compact
+    def __call__(self, inputs, deterministic: bool = True):
+        fused = Backbone(**self.backbone, name="backbone")(inputs, None, deterministic)
+        return TwinHeads(self.num_stages, self.head_dim, self.head_layers, name="heads")(fused, inputs["protocol"])
+
+
+class SubtaskModel(nn.Module):
+    """Within-stage progress tau in [0, 1] per slot, conditioned on a stage per slot."""
+
+    num_stages: Sequence[int]
+    backbone: dict
+    head_dim: int = 512
+    head_layers: int = 2
+
+    @nn.compact
+    def __call__(self, inputs, stage, deterministic: bool = True):
+        k_max = max(self.num_stages)
+        d = self.backbone.get("d_model", 768)
+        table = nn.Embed(len(self.num_stages) * k_max, d, name="stage_embed")
+        cond = table(inputs["protocol"][:, None] * k_max + stage)
+        fused = Backbone(**self.backbone, name="backbone")(inputs, cond, deterministic)
+        raw = TwinHeads([1] * len(self.num_stages), self.head_dim, self.head_layers, name="heads")(
+            fused, inputs["protocol"]
+        )
+        return jax.nn.sigmoid(raw[..., 0])
+
+
+def stage_valid(num_stages: Sequence[int], protocol):
+    """[B, k_max] mask of the stages that exist in each sample's protocol."""
+    k = jnp.asarray(num_stages)[protocol]
+    return jnp.arange(max(num_stages))[None, :] < k[:, None]
+
+
+def predict_progress(stage_logits, tau, priors, protocol):
+    """Inference-side progress: argmax stage, then y = P_{k-1} + alpha_bar_k * tau.
+
+    `priors` is [P, k_max] (each protocol's alpha_bar, zero-padded); returns (stage, y).
+    """
+    stage = jnp.argmax(stage_logits, axis=-1)
+    per_sample = jnp.asarray(priors)[protocol][:, None, :]  # [B, 1, k_max]
+    return stage, progress_from_stage_tau(stage, tau, per_sample)

@@ -1,0 +1,131 @@
+"""Training state and the jitted update of SARM (jaxrl_m style: `create`, then `update`).
+
+Loss (paper Appendix): cross-entropy of the stage model plus MSE of the subtask model's tau,
+both averaged over valid slots only, so padding and absent rewind slots change nothing.  The
+subtask model is conditioned on the ground-truth stage with probability `gt_stage_prob` per
+sample, otherwise on the stage model's (stop-gradient) prediction, as at inference.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress, stage_valid
+
+INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
+TARGET_KEYS = ("stage", "tau", "progress")
+
+
+def make_optimizer(learning_rate: float, weight_decay: float, total_steps: int,
+                   warmup_steps: int, grad_clip_norm: float) -> optax.GradientTransformation:
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, learning_rate, max(1, warmup_steps), max(warmup_steps + 1, total_steps), end_value=learning_rate * 0.01
+    )
+    return optax.chain(optax.clip_by_global_norm(grad_clip_norm), optax.adamw(schedule, weight_decay=weight_decay))
+
+
+def masked_mean(x, mask):
+    mask = mask.astype(jnp.float32)
+    return (x * mask).sum() / jnp.maximum(mask.sum(), 1.0)
+
+
+class SARMLearner(struct.PyTreeNode):
+    step: jax.Array
+    params: Any  # {"stage": ..., "subtask": ...}
+    opt_state: Any
+    rng: jax.Array
+    priors: jax.Array  # [P, k_max] alpha_bar per protocol, zero-padded
+    stage_model: StageModel = struct.field(pytree_node=False)
+    subtask_model: SubtaskModel = struct.field(pytree_node=False)
+    tx: optax.GradientTransformation = struct.field(pytree_node=False)
+    gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
+
+    @classmethod
+    def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
+               tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
+               gt_stage_prob: float = 0.75) -> "SARMLearner":
+        num_stages = tuple(int(k) for k in num_stages)
+        stage_model = StageModel(num_stages, dict(backbone), head_dim, head_layers)
+        subtask_model = SubtaskModel(num_stages, dict(backbone), head_dim, head_layers)
+        r_stage, r_sub, rng = jax.random.split(rng, 3)
+        inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}
+        stage0 = jnp.zeros(inputs["mask"].shape, jnp.int32)
+        params = {
+            "stage": stage_model.init(r_stage, inputs)["params"],
+            "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
+        }
+        return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
+                   stage_model, subtask_model, tx, gt_stage_prob)
+
+    def _forward(self, params, inputs, targets, rng, deterministic: bool):
+        r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
+        logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
+                                        rngs={"dropout": r_drop1})
+        predicted = jax.lax.stop_gradient(jnp.argmax(logits, -1))
+        b = logits.shape[0]
+        use_gt = jax.random.bernoulli(r_cond, self.gt_stage_prob, (b, 1))
+        cond = jnp.where(use_gt, targets["stage"], predicted) if targets is not None else predicted
+        tau = self.subtask_model.apply({"params": params["subtask"]}, inputs, cond, deterministic,
+                                       rngs={"dropout": r_drop2})
+        return logits, tau
+
+    def loss(self, params, batch, rng, deterministic: bool = False):
+        inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
+        logits, tau = self._forward(params, inputs, batch, rng, deterministic)
+        mask = batch["mask"]
+        ce = optax.softmax_cross_entropy_with_integer_labels(logits, batch["stage"])
+        se = (tau - batch["tau"]) ** 2
+        stage_loss, tau_loss = masked_mean(ce, mask), masked_mean(se, mask)
+        stage, progress = predict_progress(logits, tau, self.priors, batch["protocol"])
+        info = {
+            "loss": stage_loss + tau_loss,
+            "stage_loss": stage_loss,
+            "tau_loss": tau_loss,
+            "stage_accuracy": masked_mean(stage == batch["stage"], mask),
+            "progress_mse": masked_mean((progress - batch["progress"]) ** 2, mask),
+        }
+        return stage_loss + tau_loss, info
+
+    def update(self, batch) -> tuple["SARMLearner", dict]:
+        rng = jax.random.fold_in(self.rng, self.step)
+        grads, info = jax.grad(self.loss, has_aux=True)(self.params, batch, rng)
+        updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
+        params = optax.apply_updates(self.params, updates)
+        info["grad_norm"] = optax.tree_utils.tree_norm(grads)
+        return self.replace(step=self.step + 1, params=params, opt_state=opt_state), info
+
+    def predict(self, inputs) -> dict:
+        """Stage, tau and progress per slot, conditioned on the predicted stage (inference)."""
+        inputs = {k: inputs[k] for k in INPUT_KEYS if k in inputs}
+        logits, tau = self._forward(self.params, inputs, None, jax.random.PRNGKey(0), True)
+        stage, progress = predict_progress(logits, tau, self.priors, inputs["protocol"])
+        probs = jax.nn.softmax(logits, -1)
+        return {"stage": stage, "stage_probs": probs, "tau": tau, "progress": progress}
+
+    def evaluate(self, batch) -> dict:
+        _, info = self.loss(self.params, batch, jax.random.PRNGKey(0), deterministic=True)
+        pred = self.predict(batch)
+        info["progress_mse_inference"] = masked_mean((pred["progress"] - batch["progress"]) ** 2, batch["mask"])
+        return info
+
+
+def pad_priors(proportions: Sequence[np.ndarray]) -> np.ndarray:
+    k_max = max(len(p) for p in proportions)
+    out = np.zeros((len(proportions), k_max), np.float32)
+    for i, p in enumerate(proportions):
+        out[i, : len(p)] = p
+    return out
+
+
+def count_params(tree) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
+
+
+__all__ = ["SARMLearner", "make_optimizer", "masked_mean", "pad_priors", "count_params", "stage_valid", "flax"]

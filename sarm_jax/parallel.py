@@ -1,0 +1,55 @@
+"""Data parallelism over all devices with `jax.sharding.Mesh` (single- or multi-host).
+
+Parameters and optimizer state are replicated; batches are split along their leading axis
+over the mesh's `data` axis.  Under `jax.jit` this subsumes pmap, and with
+`jax.distributed.initialize()` the same code spans hosts.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+DATA = "data"
+
+
+def maybe_initialize_distributed() -> None:
+    """Joins a multi-host run when launched as one (coordinator address in the environment)."""
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") and jax.process_count() == 1:
+        jax.distributed.initialize()
+
+
+def make_mesh(devices=None) -> Mesh:
+    devices = np.asarray(jax.devices() if devices is None else devices)
+    return Mesh(devices.reshape(-1), (DATA,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def data_sharded(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(DATA))
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Places a host-local batch (leading axis divisible by the local device count) on the mesh."""
+    n = mesh.devices.size
+    sharding = data_sharded(mesh)
+    out = {}
+    for k, v in batch.items():
+        v = np.asarray(v)
+        if v.shape[0] % n:
+            raise ValueError(f"batch field {k!r} has leading size {v.shape[0]}, not divisible by {n} devices")
+        if jax.process_count() == 1:
+            out[k] = jax.device_put(v, sharding)
+        else:
+            out[k] = jax.make_array_from_process_local_data(sharding, v)
+    return out
+
+
+def replicate(tree, mesh: Mesh):
+    return jax.device_put(tree, replicated(mesh))

@@ -1,0 +1,144 @@
+"""SARM model invariants: masking, positional embedding only at slot 0, routing, conditioning."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sarm_jax.models.sarm import StageModel, SubtaskModel
+from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
+
+B, W, C, E, S = 4, 7, 1, 16, 5
+BACKBONE = dict(d_model=32, num_layers=2, num_heads=4, mlp_dim=64, dropout=0.0)
+NUM_STAGES = (3, 5)
+
+
+def make_batch(seed=0, b=B):
+    rng = np.random.default_rng(seed)
+    mask = np.ones((b, W), bool)
+    mask[:, 1:3] = False  # padding slots
+    mask[0, -2:] = False  # absent rewind slots
+    return {
+        "frames": rng.normal(size=(b, W, C, E)).astype(np.float32),
+        "text": rng.normal(size=(b, E)).astype(np.float32),
+        "state": rng.normal(size=(b, W, S)).astype(np.float32),
+        "mask": mask,
+        "protocol": np.array([0, 1, 0, 1][:b], np.int32),
+        "stage": rng.integers(0, 3, (b, W)).astype(np.int32),
+        "tau": rng.random((b, W)).astype(np.float32),
+        "progress": rng.random((b, W)).astype(np.float32),
+    }
+
+
+@pytest.fixture(scope="module")
+def learner():
+    return SARMLearner.create(jax.random.PRNGKey(0), make_batch(), NUM_STAGES,
+                              pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]), BACKBONE,
+                              make_optimizer(1e-3, 1e-3, 100, 5, 1.0), head_dim=16)
+
+
+def loss_of(learner, batch):
+    loss, info = learner.loss(learner.params, batch, jax.random.PRNGKey(1), deterministic=True)
+    return float(loss), info
+
+
+def test_masked_slots_change_neither_loss_nor_valid_outputs(learner):
+    batch = make_batch()
+    other = {k: v.copy() for k, v in batch.items()}
+    m = ~batch["mask"]
+    other["frames"][m] = 100.0
+    other["state"][m] = -50.0
+    other["tau"][m] = 0.123
+    other["stage"][m] = 2
+    assert loss_of(learner, batch)[0] == pytest.approx(loss_of(learner, other)[0], rel=1e-6)
+    p1, p2 = learner.predict(batch)["progress"], learner.predict(other)["progress"]
+    np.testing.assert_allclose(np.asarray(p1)[batch["mask"]], np.asarray(p2)[batch["mask"]], atol=1e-5)
+
+
+def test_only_slot_zero_is_positional(learner):
+    batch = make_batch()
+    batch["mask"][:] = True
+    perm = np.array([0, 3, 1, 6, 2, 5, 4])  # shuffle every slot but the first
+    shuffled = {k: (v[:, perm] if v.ndim >= 2 and v.shape[1] == W else v) for k, v in batch.items()}
+    out, out_s = learner.predict(batch), learner.predict(shuffled)
+    for key in ("tau", "progress", "stage_probs"):
+        np.testing.assert_allclose(np.asarray(out[key])[:, perm], np.asarray(out_s[key]), atol=1e-5)
+    # Moving the episode-start frame away from slot 0 does change the outputs.
+    swap = np.array([1, 0, 2, 3, 4, 5, 6])
+    swapped = {k: (v[:, swap] if v.ndim >= 2 and v.shape[1] == W else v) for k, v in batch.items()}
+    assert not np.allclose(np.asarray(out["tau"])[:, swap], np.asarray(learner.predict(swapped)["tau"]), atol=1e-4)
+
+
+def test_each_sample_routes_to_its_own_protocol_head(learner):
+    batch = make_batch()
+    logits = np.asarray(learner.stage_model.apply({"params": learner.params["stage"]}, batch))
+    assert logits.shape == (B, W, 5)
+    assert (logits[batch["protocol"] == 0][..., 3:] < -1e8).all()  # sparse: 3 stages only
+    assert (logits[batch["protocol"] == 1] > -1e8).all()
+    # A sample's output does not depend on the other samples' protocols.
+    flipped = dict(batch, protocol=np.array([0, 0, 1, 1], np.int32))
+    logits2 = np.asarray(learner.stage_model.apply({"params": learner.params["stage"]}, flipped))
+    np.testing.assert_allclose(logits2[0], logits[0], atol=1e-5)
+    np.testing.assert_allclose(logits2[3], logits[3], atol=1e-5)
+    assert not np.allclose(logits2[1][..., :3], logits[1][..., :3], atol=1e-3)  # now the sparse head
+    # The prior used for progress is the sample's own protocol's.
+    pred = learner.predict(batch)
+    per_sample = np.asarray(learner.priors)[batch["protocol"]]
+    stage, tau = np.asarray(pred["stage"]), np.asarray(pred["tau"])
+    expect = np.take_along_axis(np.cumsum(per_sample, -1) - per_sample, stage, 1) + \
+        np.take_along_axis(per_sample, stage, 1) * tau
+    np.testing.assert_allclose(np.asarray(pred["progress"]), expect, atol=1e-5)
+
+
+def test_subtask_model_is_conditioned_on_the_stage(learner):
+    batch = make_batch()
+    apply = lambda stage: np.asarray(learner.subtask_model.apply(  # noqa: E731
+        {"params": learner.params["subtask"]}, batch, stage))
+    assert not np.allclose(apply(np.zeros((B, W), np.int32)), apply(np.ones((B, W), np.int32)), atol=1e-4)
+    out = apply(np.zeros((B, W), np.int32))
+    assert (out >= 0).all() and (out <= 1).all()
+
+
+@pytest.mark.parametrize("gt_prob", [1.0, 0.0])
+def test_training_conditions_on_truth_or_prediction(learner, gt_prob):
+    batch = make_batch()
+    lrn = learner.replace(gt_stage_prob=gt_prob)
+    _, tau = lrn._forward(lrn.params, batch, batch, jax.random.PRNGKey(3), True)
+    logits = lrn.stage_model.apply({"params": lrn.params["stage"]}, batch)
+    cond = batch["stage"] if gt_prob == 1.0 else np.asarray(jnp.argmax(logits, -1))
+    expect = lrn.subtask_model.apply({"params": lrn.params["subtask"]}, batch, cond)
+    np.testing.assert_allclose(np.asarray(tau), np.asarray(expect), atol=1e-6)
+
+
+def test_update_is_deterministic_and_reduces_loss_on_a_fixed_batch(learner):
+    batch = make_batch()
+    step = jax.jit(lambda l, b: l.update(b))
+    a, b = learner, learner
+    first = loss_of(learner, batch)[0]
+    for _ in range(30):
+        a, _ = step(a, batch)
+        b, _ = step(b, batch)
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a.params, b.params)
+    assert loss_of(a, batch)[0] < 0.5 * first
+    assert int(a.step) == 30
+
+
+def test_state_only_and_learned_text_variants():
+    batch = make_batch()
+    batch["text_id"] = np.array([0, 1, 2, 0], np.int32)
+    for extra in (dict(encoder="state"), dict(text_vocab=3, use_joint_state=False)):
+        lrn = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
+                                 dict(BACKBONE, **extra), make_optimizer(1e-3, 0.0, 10, 1, 1.0), head_dim=16)
+        assert np.isfinite(loss_of(lrn, batch)[0])
+    with pytest.raises(ValueError, match="unknown encoder kind 'vit'"):
+        StageModel(NUM_STAGES, dict(BACKBONE, encoder="vit")).init(jax.random.PRNGKey(0), batch)
+
+
+def test_conv_encoder_on_pixels():
+    batch = make_batch()
+    batch["frames"] = np.random.default_rng(0).integers(0, 255, (B, W, C, 16, 16, 3), dtype=np.uint8)
+    model = SubtaskModel(NUM_STAGES, dict(BACKBONE, encoder="conv"), head_dim=16)
+    params = model.init(jax.random.PRNGKey(0), batch, np.zeros((B, W), np.int32))
+    assert "ConvFrameEncoder_0" in params["params"]["backbone"]
+    out = model.apply(params, batch, np.zeros((B, W), np.int32))
+    assert out.shape == (B, W)
