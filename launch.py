@@ -39,6 +39,8 @@ def _precheck(argv: list[str]) -> None:
 
 def main(argv):
     del argv
+    if not flags.FLAGS["verbosity"].present:  # library INFO logs (orbax, absl) drown the job's output
+        logging.set_verbosity(logging.WARNING)
     name = config_flags.get_config_filename(flags.FLAGS["config"])
     try:
         result = launcher.run(_CONFIG.value, _WORKDIR.value, _ONLY.value, config_name=name)

@@ -112,6 +112,8 @@ def check_data_paths(config: ml_collections.ConfigDict, config_name: str = "this
         entries = [(f"dataset {i}", e) for i, e in enumerate(datasets or [])]
     missing = []
     for name, entry in entries:
+        if entry.get("generator", ""):  # made by the job itself when missing
+            continue
         path = os.path.expanduser(str(entry.get("path", "") or ""))
         if not path or not os.path.exists(path):
             missing.append(f"  {entry.get('name', name)}: {path or '(no path set)'}")

@@ -88,10 +88,10 @@ def run_sweep(
         vdir = workdir / name
         done = vdir / METRICS_FILE
         if done.exists():
-            logging.info("sweep variant %s: already done, reading %s", name, done)
+            print(f"sweep variant {name}: already done, reading {done}")
             rows.append({"variant": name, "status": "ok", **json.loads(done.read_text())})
             continue
-        logging.info("sweep variant %s -> %s", name, vdir)
+        print(f"sweep variant {name} -> {vdir}", flush=True)
         try:
             metrics = run_job(cfg, vdir, f"{config_name} (variant {name})")
             rows.append({"variant": name, "status": "ok", **metrics})

@@ -83,3 +83,55 @@ def synthetic_records(
             "tags": {"source": "synthetic", "defect": defect},
         })
     return records
+
+
+_STAGE_COLORS = np.array([[230, 60, 60], [60, 200, 60], [60, 90, 230], [230, 200, 40], [200, 60, 220],
+                          [40, 210, 210], [240, 140, 40], [150, 150, 150]], np.uint8)
+
+
+def render_progress_frames(stage: np.ndarray, tau: np.ndarray, size: int, rng) -> np.ndarray:
+    """Frames whose content shows the task state: a square coloured by stage, moving with tau."""
+    t = stage.shape[0]
+    frames = np.full((t, size, size, 3), 30, np.uint8)
+    side = max(2, size // 4)
+    xs = np.round(tau * (size - side)).astype(int)
+    ys = (size - side) // 2 + rng.integers(-1, 2, t)
+    for i in range(t):
+        y = int(np.clip(ys[i], 0, size - side))
+        frames[i, y : y + side, xs[i] : xs[i] + side] = _STAGE_COLORS[stage[i] % len(_STAGE_COLORS)]
+    noise = rng.integers(0, 12, frames.shape, dtype=np.uint8)
+    return frames + noise
+
+
+def synthetic_episodes(records: Sequence[dict], *, image_size: int = 16, fps: float = 30.0, seed: int = 0):
+    """Episodes with pixels and joint state for `synthetic_records` metadata.
+
+    The picture and the joint state show the true task state (stage colour, position within the
+    stage), while durations vary between episodes, so progress is visible but not a function of
+    the frame index.  Episodes whose annotation is defective still render their nominal state.
+    """
+    from sarm_jax.data.episode import Episode
+
+    rng = np.random.default_rng(seed)
+    for rec in records:
+        (protocol_name, subtasks), = rec["annotations"].items()
+        t = rec["num_frames"]
+        stage = np.zeros(t, np.int64)
+        tau = np.zeros(t)
+        for k, (_, s, e) in enumerate(sorted(subtasks, key=lambda x: x[1])):
+            s, e = max(0, s), min(t - 1, e)
+            if e < s:
+                continue
+            stage[s:] = k
+            span = np.arange(s, t)
+            tau[s:] = np.clip((span - s) / max(1, e - s), 0, 1)
+        frames = render_progress_frames(stage, tau, image_size, rng)
+        joint = np.stack([stage.astype(np.float32), tau.astype(np.float32),
+                          rng.normal(0, 0.01, t).astype(np.float32)], -1)
+        annotations = {protocol_name: subtasks} if rec["tags"].get("defect") != ann.OUT_OF_RANGE else {}
+        yield Episode(
+            episode_id=rec["episode_id"], task=rec["task"], fps=fps, images={"top": frames},
+            joint_state=joint, action=np.diff(joint, axis=0, prepend=joint[:1]),
+            annotations=annotations, mistakes=rec.get("mistakes", []),
+            tags={k: v for k, v in rec["tags"].items() if v},
+        )

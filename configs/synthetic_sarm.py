@@ -1,0 +1,76 @@
+r"""SARM on generated visual data (no data or pretrained weights needed): the full training path.
+
+Command:
+  python launch.py --config=configs/synthetic_sarm.py --workdir=workdirs/synthetic_sarm
+  python launch.py --config=configs/synthetic_sarm.py:smoke --workdir=/tmp/sarm_smoke
+
+Generates (once, into <workdir>/data/) a sparse-annotated dataset (3 subtasks) and a
+dense-annotated one (5 subtasks) of synthetic episodes whose frames show the task state while
+durations vary, then trains the stage and subtask models with twin heads on their union
+(small conv image encoder trained jointly, joint state, learned task-text table), checkpoints
+and resumes, and evaluates the hold-out demo MSE in sparse mode.  Outputs: checkpoints/,
+tensorboard/, train_log.csv, loss_curves.png, holdout_progress/*.png, holdout_eval.json,
+metrics.json.
+
+Variants (after ':'):
+  smoke    a few episodes, a tiny model, a few steps (CI)
+  state    joint-state-only encoder (no images)
+  rewind   the ReWiND baseline (frame-index labels, one head) on the same data
+"""
+
+import ml_collections
+
+from sarm_jax.configlib import parse_arg
+
+SPARSE = ("approach", "grasp", "deliver")
+DENSE = ("approach", "align", "grasp", "lift", "deliver")
+
+
+def _dataset(protocol, subtasks, portions, num_episodes):
+    return {
+        "path": "", "protocol": protocol, "generator": "synthetic",
+        "generate": {"num_episodes": num_episodes, "subtasks": subtasks, "portions": portions,
+                     "task": "move the block to the goal", "fps": 30.0, "mean_seconds": 12.0,
+                     "defect_rate": 0.05, "image_size": 32},
+    }
+
+
+def get_config(arg=None):
+    arg = parse_arg(arg, smoke=False, state=False, rewind=False)
+    c = ml_collections.ConfigDict()
+    c.job = "sarm_jax.reward_pipeline:run"
+    c.seed = 0
+    c.data = ml_collections.ConfigDict()
+    c.data.datasets = ml_collections.ConfigDict({
+        "sparse": _dataset("sparse", SPARSE, (0.3, 0.3, 0.4), 200),
+        "dense": _dataset("dense", DENSE, (0.2, 0.15, 0.15, 0.2, 0.3), 80),
+    })
+    c.data.cameras = ("top",)
+    c.data.use_joint_state = True
+    c.data.cache_dir = ""
+    c.protocols = ml_collections.ConfigDict({"sparse": SPARSE, "dense": DENSE})
+    c.window = ml_collections.ConfigDict(dict(observation_steps=8, frame_gap=30, max_rewind=4,
+                                              rewind_prob=0.8, perturb_prob=0.2))
+    c.encoder = ml_collections.ConfigDict({"kind": "state" if arg.state else "conv", "image_size": 32})
+    c.model = ml_collections.ConfigDict(dict(
+        kind="rewind" if arg.rewind else "sarm", d_model=128, num_layers=2, num_heads=4, mlp_dim=256,
+        head_layers=2, head_dim=128, dropout=0.0, stage_conditioning_gt_prob=0.75, dtype="auto"))
+    c.train = ml_collections.ConfigDict(dict(
+        learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
+        grad_clip_norm=1.0, log_every_steps=25, eval_every_steps=200, checkpoint_every_steps=500,
+        halt_after_steps=-1, progress=True))
+    c.eval = ml_collections.ConfigDict(dict(mode="sparse", batch_size=256, num_plots=4))
+    if arg.smoke:
+        c.data.datasets.sparse.generate.num_episodes = 12
+        c.data.datasets.dense.generate.num_episodes = 8
+        for name in ("sparse", "dense"):
+            c.data.datasets[name].generate.mean_seconds = 4.0
+            c.data.datasets[name].generate.image_size = 16
+        c.encoder.image_size = 16
+        c.model.d_model, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 32, 2, 64, 32
+        c.model.num_layers = 1
+        c.train.batch_size, c.train.max_steps = 8, 6
+        c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 1, 3, 3
+        c.train.progress = False
+        c.eval.batch_size, c.eval.num_plots = 64, 1
+    return c

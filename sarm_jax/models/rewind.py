@@ -1,0 +1,70 @@
+"""ReWiND baseline: frame-index progress labels (t / T) and one regression head.
+
+The backbone matches SARM's (same `Backbone`, same size), trained on the same windows with
+rewind augmentation and language perturbation, so the comparison isolates the labels and the
+stage decomposition.  Progress is regressed directly, through a sigmoid, with a masked MSE.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from sarm_jax.models.sarm import Backbone, MLPHead
+from sarm_jax.models.sarm_learner import INPUT_KEYS, masked_mean
+
+
+class ReWiNDModel(nn.Module):
+    backbone: dict
+    head_dim: int = 512
+    head_layers: int = 2
+
+    @nn.compact
+    def __call__(self, inputs, deterministic: bool = True):
+        fused = Backbone(**self.backbone, name="backbone")(inputs, None, deterministic)
+        return jax.nn.sigmoid(MLPHead(self.head_dim, self.head_layers, 1, name="head")(fused)[..., 0])
+
+
+class ReWiNDLearner(struct.PyTreeNode):
+    step: jax.Array
+    params: Any
+    opt_state: Any
+    rng: jax.Array
+    model: ReWiNDModel = struct.field(pytree_node=False)
+    tx: optax.GradientTransformation = struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, rng, example_inputs, backbone: dict, tx, head_dim: int = 512, head_layers: int = 2):
+        model = ReWiNDModel(dict(backbone), head_dim, head_layers)
+        r_init, rng = jax.random.split(rng)
+        inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}
+        params = model.init(r_init, inputs)["params"]
+        return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx)
+
+    def loss(self, params, batch, rng, deterministic: bool = False):
+        inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
+        y = self.model.apply({"params": params}, inputs, deterministic, rngs={"dropout": rng})
+        mse = masked_mean((y - batch["progress"]) ** 2, batch["mask"])
+        return mse, {"loss": mse, "progress_mse": mse}
+
+    def update(self, batch):
+        rng = jax.random.fold_in(self.rng, self.step)
+        grads, info = jax.grad(self.loss, has_aux=True)(self.params, batch, rng)
+        updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
+        info["grad_norm"] = optax.tree_utils.tree_norm(grads)
+        return self.replace(step=self.step + 1, params=optax.apply_updates(self.params, updates),
+                            opt_state=opt_state), info
+
+    def predict(self, inputs) -> dict:
+        inputs = {k: inputs[k] for k in INPUT_KEYS if k in inputs}
+        return {"progress": self.model.apply({"params": self.params}, inputs, True)}
+
+    def evaluate(self, batch) -> dict:
+        _, info = self.loss(self.params, batch, jax.random.PRNGKey(0), deterministic=True)
+        info["progress_mse_inference"] = info["progress_mse"]
+        return info

@@ -1,0 +1,183 @@
+"""Reward-model data: datasets -> labelled train/hold-out episodes -> model inputs per window.
+
+One run trains on the union of several datasets, each annotated under its own protocol (the
+paper: a sparse dataset and a dense one).  Priors are estimated on the training splits; the
+hold-out episodes are labelled with the same priors.  Per-frame arrays come from a `FrameStore`
+per dataset, so building a batch is a gather of rows, never a decode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from sarm_jax.configlib import ConfigError
+from sarm_jax.data import annotations as ann
+from sarm_jax.data.frame_store import FrameStore
+from sarm_jax.data.labels import EpisodeLabels, build_labels
+from sarm_jax.data.rlds import EpisodeDataset, format_summary
+from sarm_jax.data.sampling import full_window
+
+# Protocols in a fixed order: the model's head index of a protocol is its position here.
+PROTOCOL_ORDER = ("sparse", "dense")
+
+
+@dataclasses.dataclass
+class RewardData:
+    protocols: dict[str, tuple[str, ...]]  # in PROTOCOL_ORDER, only those used
+    proportions: dict[str, np.ndarray]
+    train: list[EpisodeLabels]  # episode ids are "<dataset>/<episode>"
+    holdout: list[EpisodeLabels]
+    stores: dict[str, FrameStore]  # per dataset name
+    cameras: tuple[str, ...]
+    summaries: dict[str, str]
+
+    @property
+    def protocol_names(self) -> tuple[str, ...]:
+        return tuple(self.protocols)
+
+    def store_of(self, episode_id: str) -> tuple[FrameStore, str]:
+        dataset, _, local = episode_id.partition("/")
+        return self.stores[dataset], local
+
+
+def time_labels(ep: EpisodeLabels) -> EpisodeLabels:
+    """ReWiND's frame-index labels: progress t / (T - 1), one stage."""
+    t = ep.num_frames
+    y = (np.arange(t) / max(1, t - 1)).astype(np.float32)
+    return dataclasses.replace(ep, stage=np.zeros(t, np.int32), tau=y, progress=y)
+
+
+def load_reward_data(config) -> RewardData:
+    entries = config.data.datasets
+    cameras = tuple(config.data.cameras) if config.encoder.kind != "state" else ()
+    train_records, holdout_records, stores, summaries = [], [], {}, {}
+    declared = {k: tuple(v) for k, v in (config.get("protocols") or {}).items()}
+    for name in entries.keys():
+        entry = entries[name]
+        if "/" in name:
+            raise ConfigError(f"dataset name {name!r} must not contain '/'")
+        ds = EpisodeDataset.open(Path(entry.path).expanduser(), quiet=True)
+        summaries[name] = format_summary(ds.summary)
+        wanted = entry.get("protocol", "") or ""
+        for p, names in ds.protocols.items():
+            if wanted and p != wanted:
+                continue
+            if p in declared and tuple(declared[p]) != tuple(names):
+                raise ConfigError(
+                    f"dataset {name!r} ({entry.path}) annotates protocol {p!r} as {list(names)}, "
+                    f"but the config declares {list(declared[p])}"
+                )
+            declared.setdefault(p, tuple(names))
+        if wanted and wanted not in ds.protocols:
+            raise ConfigError(f"dataset {name!r} ({entry.path}) has no {wanted!r} annotations; it has {sorted(ds.protocols)}")
+        for split, out in (("train", train_records), ("holdout", holdout_records)):
+            for i in ds.split(split):
+                meta = dict(ds.metadata(int(i)))
+                meta["episode_id"] = f"{name}/{meta['episode_id']}"
+                meta["annotations"] = {p: s for p, s in meta["annotations"].items() if not wanted or p == wanted}
+                out.append(meta)
+        stores[name] = FrameStore.build(
+            ds, Path(config.data.get("cache_dir", "") or Path(entry.path).expanduser()) / f"frame_store_{name}",
+            cameras=cameras if config.encoder.kind == "conv" else (),
+            image_size=config.encoder.get("image_size", None) if config.encoder.kind == "conv" else None,
+        )
+        if config.encoder.kind == "conv":
+            missing = [c for c in cameras if c not in ds.schema.cameras]
+            if missing:
+                raise ConfigError(f"dataset {name!r} lacks cameras {missing}; it has {list(ds.schema.cameras)}")
+    unknown = [p for p in declared if p not in PROTOCOL_ORDER]
+    if unknown:
+        raise ConfigError(f"protocols {unknown} are not supported; expected names from {PROTOCOL_ORDER}")
+    used = {p for r in train_records for p in r["annotations"]}
+    protocols = {p: declared[p] for p in PROTOCOL_ORDER if p in declared and p in used}
+    if not protocols:
+        raise ConfigError("no training episode carries an annotation under the configured protocols")
+    label_set = build_labels(train_records, protocols)
+    holdout = []
+    for rec in holdout_records:
+        for p, subs in rec["annotations"].items():
+            if p not in label_set.proportions:
+                continue
+            v = ann.check_trajectory(subs, protocols[p], rec["num_frames"], rec.get("mistakes") or (),
+                                     trajectory=rec["episode_id"])
+            if v.kept:
+                holdout.append(EpisodeLabels.from_annotation(
+                    rec["episode_id"], rec["task"], p, subs, rec["num_frames"], protocols[p], label_set.proportions[p]))
+    train = label_set.episodes
+    if config.model.get("kind", "sarm") == "rewind":
+        train = [time_labels(e) for e in train]  # evaluation keeps the annotation-based truth
+    summaries["labels"] = label_set.report()
+    return RewardData(protocols, label_set.proportions, train, holdout, stores, cameras, summaries)
+
+
+class WindowInputs:
+    """Turns sampler output (episode indices into `episodes`, slot frame indices) into model inputs."""
+
+    def __init__(self, data: RewardData, episodes: Sequence[EpisodeLabels], texts: Sequence[str],
+                 encoder: str, use_joint_state: bool, batch_texts: Sequence[str] | None = None):
+        """`texts` is the model's text table; `batch_texts` the table the batches' text ids index
+        (a sampler's `texts`; defaults to the model's)."""
+        self.data = data
+        self.episodes = list(episodes)
+        self.encoder = encoder
+        self.use_joint_state = use_joint_state
+        self.texts = tuple(texts)
+        batch_texts = self.texts if batch_texts is None else tuple(batch_texts)
+        unseen = [t for t in batch_texts if t not in self.texts]
+        if unseen:
+            raise ConfigError(
+                f"tasks {unseen[:3]} do not occur in the training data; a model with a learned text table "
+                "cannot embed them (use a frozen text encoder)"
+            )
+        self._text_map = np.array([self.texts.index(t) for t in batch_texts], np.int32)
+        names = list(data.stores)
+        self._store_idx = np.zeros(len(episodes), np.int64)
+        self._offset = np.zeros(len(episodes), np.int64)
+        for i, ep in enumerate(episodes):
+            store, local = data.store_of(ep.episode_id)
+            self._store_idx[i] = names.index(ep.episode_id.partition("/")[0])
+            self._offset[i] = store.flat_index([local], np.zeros((1, 1), np.int64))[0, 0]
+        self._stores = [data.stores[n] for n in names]
+
+    def __call__(self, batch: Mapping[str, np.ndarray], protocol: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        ep = batch["episode"]
+        rows = self._offset[ep][:, None] + batch["indices"]
+        b, w = rows.shape
+        state = None
+        frames = None
+        for s, store in enumerate(self._stores):
+            sel = self._store_idx[ep] == s
+            if not sel.any():
+                continue
+            got = store.gather(rows[sel], self.data.cameras if self.encoder == "conv" else ())
+            if state is None:
+                state = np.zeros((b, w) + got["state"].shape[2:], np.float32)
+            state[sel] = got["state"]
+            if "frames" in got:
+                if frames is None:
+                    frames = np.zeros((b, w) + got["frames"].shape[2:], np.uint8)
+                frames[sel] = got["frames"]
+        out = {
+            "state": state,
+            "mask": batch["mask"],
+            "text_id": self._text_map[batch["text_id"]],
+            "protocol": batch["protocol"] if protocol is None else protocol,
+        }
+        if frames is not None:
+            out["frames"] = frames
+        for key in ("stage", "tau", "progress"):
+            if key in batch:
+                out[key] = batch[key]
+        return out
+
+
+def frame_windows(num_frames: int, frames: np.ndarray, spec) -> tuple[np.ndarray, np.ndarray]:
+    """Un-augmented windows ending at each of `frames` (labelling and evaluation)."""
+    frames = np.asarray(frames, np.int64)
+    if frames.size and (frames.min() < 0 or frames.max() >= num_frames):
+        raise ValueError(f"frames outside an episode of {num_frames} frames")
+    return full_window(frames, np.zeros_like(frames), spec)

@@ -1,0 +1,91 @@
+"""The reward-model training job end to end on tiny generated datasets."""
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from sarm_jax import configlib
+from sarm_jax.checkpoints import Checkpointer
+from sarm_jax.reward_pipeline import prepare_datasets
+from sarm_jax.train import TrainingError, train_and_evaluate
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def tiny_config(data_dir: Path, **train):
+    c = configlib.load_config(str(REPO / "configs/synthetic_sarm.py") + ":smoke,state")
+    for name in ("sparse", "dense"):
+        c.data.datasets[name].path = str(data_dir / name)
+    c.train.progress = False
+    for k, v in train.items():
+        c.train[k] = v
+    return c
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    prepare_datasets(tiny_config(d), d)
+    return d
+
+
+def params_of(workdir):
+    ckpt = Checkpointer(Path(workdir) / "checkpoints")
+    step = ckpt.latest_step()
+    restored = ckpt._manager.restore(step)
+    ckpt.close()
+    return step, restored
+
+
+def test_resume_gives_the_uninterrupted_result(data_dir, tmp_path):
+    full = train_and_evaluate(tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3), str(tmp_path / "full"))
+    assert full["steps"] == 6
+    cut = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3, halt_after_steps=3)
+    train_and_evaluate(cut, str(tmp_path / "cut"))
+    assert params_of(tmp_path / "cut")[0] == 3
+    resumed = train_and_evaluate(tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3), str(tmp_path / "cut"))
+    assert resumed["steps"] == 6
+    (s1, a), (s2, b) = params_of(tmp_path / "full"), params_of(tmp_path / "cut")
+    assert s1 == s2 == 6
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert resumed["demo_mse"] == pytest.approx(full["demo_mse"], rel=1e-6)
+    meta = json.loads((tmp_path / "full/checkpoints/model_metadata.json").read_text())
+    assert set(meta["protocols"]) == {"sparse", "dense"} and len(meta["proportions"]["dense"]) == 5
+    assert (tmp_path / "full/loss_curves.png").stat().st_size > 0
+
+
+def test_fits_the_data_far_below_the_constant_predictor(data_dir, tmp_path):
+    c = tiny_config(data_dir, max_steps=300, learning_rate=3e-3, log_every_steps=50,
+                    checkpoint_every_steps=1000, eval_every_steps=1000)
+    c.model.d_model, c.model.mlp_dim, c.model.head_dim = 64, 128, 64
+    c.eval.mode = "own"  # each episode through its own protocol's head and priors
+    metrics = train_and_evaluate(c, str(tmp_path))
+    ev = json.loads((tmp_path / "holdout_eval.json").read_text())
+    # Constant predictor baseline: predict the mean hold-out progress everywhere.
+    from sarm_jax.reward_data import load_reward_data
+    truth = np.concatenate([e.progress for e in load_reward_data(c).holdout])
+    constant = float(((truth - truth.mean()) ** 2).mean())
+    assert metrics["demo_mse"] < 0.2 * constant, (metrics["demo_mse"], constant)
+    assert ev["mode"] == "own" and len(ev["per_episode_mse"]) == metrics["holdout_episodes"]
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path):
+    c = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=2, log_every_steps=1)
+    train_and_evaluate(tiny_config(data_dir, max_steps=6, checkpoint_every_steps=2, halt_after_steps=2),
+                       str(tmp_path))
+    c.train.learning_rate = math.inf
+    with pytest.raises(TrainingError, match=r"non-finite training loss at step [34] .*last good checkpoint \(step 2\)"):
+        train_and_evaluate(c, str(tmp_path))
+    assert params_of(tmp_path)[0] == 2
+
+
+def test_missing_protocol_in_dataset_is_a_clear_error(data_dir, tmp_path):
+    c = tiny_config(data_dir)
+    c.data.datasets.sparse.protocol = "dense"
+    with pytest.raises(configlib.ConfigError, match="dataset 'sparse' .* has no 'dense' annotations"):
+        train_and_evaluate(c, str(tmp_path))
