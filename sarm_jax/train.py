@@ -25,6 +25,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from sarm_jax import parallel, plotting
@@ -58,16 +59,20 @@ def backbone_config(config, text_vocab: int) -> dict:
 
 
 class RewardModel:
-    """Everything needed to run a trained model on new windows (also used by labelling)."""
+    """A reward model's definition: config, protocols, priors and text table (no data needed).
 
-    def __init__(self, config, data: RewardData, sampler: WindowSampler):
+    Enough to rebuild the learner from a checkpoint (`from_checkpoint`) for labelling/evaluation.
+    """
+
+    def __init__(self, config, protocols: dict, proportions: dict, texts, spec: WindowSpec):
         self.config = config
-        self.data = data
-        self.spec = sampler.spec
-        self.texts = sampler.texts
-        self.protocols = data.protocol_names
-        self.num_stages = [len(data.protocols[p]) for p in self.protocols]
-        self.priors = pad_priors([data.proportions[p] for p in self.protocols])
+        self.spec = spec
+        self.texts = tuple(texts)
+        self.protocols = tuple(p for p in PROTOCOL_ORDER if p in protocols)
+        self.protocol_names = {p: tuple(protocols[p]) for p in self.protocols}
+        self.proportions = {p: np.asarray(proportions[p], np.float32) for p in self.protocols}
+        self.num_stages = [len(self.protocol_names[p]) for p in self.protocols]
+        self.priors = pad_priors([self.proportions[p] for p in self.protocols])
         self.kind = config.model.get("kind", "sarm")
 
     def create_learner(self, example: dict, total_steps: int):
@@ -84,12 +89,30 @@ class RewardModel:
                                   self.config.model.head_dim, self.config.model.head_layers,
                                   self.config.model.stage_conditioning_gt_prob)
 
-    def metadata(self) -> dict:
+    def metadata(self, example: dict, total_steps: int) -> dict:
         return {
-            "kind": self.kind, "protocols": {p: list(self.data.protocols[p]) for p in self.protocols},
-            "proportions": {p: self.data.proportions[p].tolist() for p in self.protocols},
-            "texts": list(self.texts), "window": dict(self.config.window), "encoder": self.config.encoder.kind,
+            "kind": self.kind, "protocols": {p: list(v) for p, v in self.protocol_names.items()},
+            "proportions": {p: v.tolist() for p, v in self.proportions.items()},
+            "texts": list(self.texts), "total_steps": int(total_steps),
+            "example_shapes": {k: [list(np.shape(v)[1:]), str(np.asarray(v).dtype)] for k, v in example.items()
+                               if k not in ("stage", "tau", "progress")},
+            "config": self.config.to_dict(),
         }
+
+    @classmethod
+    def from_checkpoint(cls, directory, step: int | None = None):
+        """(model, learner) restored from a training workdir's `checkpoints/` (or that directory)."""
+        directory = Path(directory)
+        if (directory / "checkpoints").is_dir():
+            directory = directory / "checkpoints"
+        ckpt = Checkpointer(directory)
+        meta = ckpt.load_metadata()
+        config = ml_collections.ConfigDict(meta["config"])
+        model = cls(config, meta["protocols"], meta["proportions"], meta["texts"], WindowSpec.from_config(config.window))
+        example = {k: np.zeros([1] + shape, dtype) for k, (shape, dtype) in meta["example_shapes"].items()}
+        learner = ckpt.restore(model.create_learner(example, meta["total_steps"]), step)
+        ckpt.close()
+        return model, learner
 
 
 def _curve_plot(workdir: Path, history: list[dict]) -> None:
@@ -147,7 +170,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
         print(text)
     spec = WindowSpec.from_config(config.window)
     sampler = WindowSampler(data.train, spec, seed=config.seed, protocols=data.protocol_names)
-    model = RewardModel(config, data, sampler)
+    model = RewardModel(config, data.protocols, data.proportions, sampler.texts, spec)
     inputs_fn = WindowInputs(data, data.train, sampler.texts, config.encoder.kind, config.data.use_joint_state)
 
     t = config.train
@@ -164,7 +187,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
           f"{len(data.train)} train / {len(data.holdout)} hold-out episodes, {sampler.num_frames} train frames, "
           f"{total_steps} steps of batch {batch_size} on {mesh.devices.size} device(s)")
     ckpt = Checkpointer(workdir / "checkpoints")
-    ckpt.save_metadata(model.metadata())
+    ckpt.save_metadata(model.metadata(example, total_steps))
     start = 0
     if ckpt.latest_step() is not None:
         learner = ckpt.restore(learner)

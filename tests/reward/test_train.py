@@ -89,3 +89,42 @@ def test_missing_protocol_in_dataset_is_a_clear_error(data_dir, tmp_path):
     c.data.datasets.sparse.protocol = "dense"
     with pytest.raises(configlib.ConfigError, match="dataset 'sparse' .* has no 'dense' annotations"):
         train_and_evaluate(c, str(tmp_path))
+
+
+def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
+    from sarm_jax.label_progress import label_dataset, smooth_progress
+    from sarm_jax.reward_data import WindowInputs, load_reward_data
+    from sarm_jax.train import RewardModel, predict_episode
+
+    c = tiny_config(data_dir, max_steps=4, checkpoint_every_steps=4)
+    train_and_evaluate(c, str(tmp_path / "wd"))
+    model, learner = RewardModel.from_checkpoint(tmp_path / "wd")
+    assert model.protocols == ("sparse", "dense") and int(learner.step) == 4
+    path = label_dataset(model, learner, data_dir / "dense", output=tmp_path / "labels", batch_size=32,
+                         smoothing_window=5)
+    z = np.load(path)
+    n = int(z["offsets"][-1])
+    assert z["progress_sparse"].shape == z["progress_dense"].shape == (n,)
+    assert ((z["progress_dense"] >= 0) & (z["progress_dense"] <= 1)).all()
+    # The same frames through the hold-out evaluation path give the same progress.
+    data = load_reward_data(c)
+    ep = next(e for e in data.holdout if e.episode_id.startswith("dense/"))
+    local = ep.episode_id.split("/", 1)[1]
+    i = list(z["episode_ids"]).index(local)
+    inputs_fn = WindowInputs(data, data.holdout, model.texts, "state", True)
+    y = predict_episode(model, learner, inputs_fn, data.holdout.index(ep), ep.num_frames, 1,
+                        jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
+    np.testing.assert_allclose(z["progress_dense"][z["offsets"][i]:z["offsets"][i + 1]], y, atol=1e-5)
+    np.testing.assert_allclose(z["progress_dense_smoothed"], smooth_progress(z["progress_dense"], z["offsets"], 5),
+                               atol=1e-6)
+    assert json.loads((tmp_path / "labels/sarm.json").read_text())["frames"] == n
+
+
+def test_smoothing_stays_inside_episodes():
+    from sarm_jax.label_progress import smooth_progress
+
+    y = np.array([0, 0, 0, 1, 1, 1], np.float32)
+    out = smooth_progress(y, np.array([0, 3, 6]), 3)
+    np.testing.assert_allclose(out, [0, 0, 0, 1, 1, 1])
+    out = smooth_progress(np.arange(4, dtype=np.float32), np.array([0, 4]), 3)
+    np.testing.assert_allclose(out, [0.5, 1, 2, 2.5])

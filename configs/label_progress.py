@@ -1,0 +1,26 @@
+r"""Label every frame of a dataset with a trained reward model's progress (for RA-BC).
+
+Command:
+  python launch.py --config=configs/label_progress.py --workdir=workdirs/label \
+      --config.checkpoint=workdirs/synthetic_sarm --config.dataset=workdirs/synthetic_sarm/data/sparse
+
+Writes <dataset>/progress/<name>.npz (per-frame progress under each protocol head, with
+episode offsets) and <name>.json (settings and frames/s); see sarm_jax/label_progress.py.
+"""
+
+import ml_collections
+
+from sarm_jax.configlib import parse_arg
+
+
+def get_config(arg=None):
+    arg = parse_arg(arg, smoke=False)
+    c = ml_collections.ConfigDict()
+    c.job = "sarm_jax.label_progress:run"
+    c.checkpoint = ""  # a training workdir (or its checkpoints/ directory)
+    c.dataset = ""  # an RLDS dataset directory of this project
+    c.output = ""  # default: <dataset>/progress/
+    c.name = "sarm"
+    c.batch_size = 64 if arg.smoke else 1024
+    c.smoothing_window = 0  # frames; 0 = no smoothing
+    return c

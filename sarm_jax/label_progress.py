@@ -1,0 +1,116 @@
+"""Job: label every frame of every episode of a dataset with a trained reward model's progress.
+
+For each protocol head of the model (SARM: sparse and dense; ReWiND: its one head) and every
+frame t of every episode, the window ending at t (episode start + N frames at gap G, no rewind,
+the episode's own task text) is evaluated and the progress at the current-frame slot kept.
+Frames of all episodes are packed into large fixed-size batches of one jitted function, and
+per-frame inputs are gathered from a frame store (built once), so nothing is decoded or encoded
+twice.  Output, beside the dataset unless `output` is given:
+
+    <dataset>/progress/<name>.npz   episode_ids, offsets [E+1], progress_<protocol> [N] float32
+                                    (and progress_<protocol>_smoothed when smoothing is on)
+    <dataset>/progress/<name>.json  the model, protocols, settings and throughput
+
+Smoothing (`smooth_progress`) is a separate, optional step: a centred moving average within
+each episode, off by default because RA-BC uses the raw progress deltas of the paper.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+import types
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from sarm_jax.configlib import ConfigError
+from sarm_jax.data.frame_store import FrameStore
+from sarm_jax.data.rlds import EpisodeDataset
+from sarm_jax.data.sampling import full_window
+from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
+from sarm_jax.reward_data import RewardData, WindowInputs
+from sarm_jax.train import RewardModel
+
+
+def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving average of width `window` frames inside each episode (edges use fewer frames)."""
+    if window <= 1:
+        return progress.copy()
+    out = np.empty_like(progress)
+    kernel = np.ones(window)
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        y = progress[a:b].astype(np.float64)
+        num = np.convolve(y, kernel, mode="same")
+        den = np.convolve(np.ones_like(y), kernel, mode="same")
+        out[a:b] = num / den
+    return out
+
+
+def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
+                  batch_size: int = 1024, smoothing_window: int = 0) -> Path:
+    cfg = model.config
+    ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
+    conv = cfg.encoder.kind == "conv"
+    cameras = tuple(cfg.data.cameras) if conv else ()
+    store = FrameStore.build(ds, Path(ds.path) / "frame_store_label", cameras=cameras,
+                             image_size=cfg.encoder.get("image_size", None) if conv else None)
+    metas = [ds.metadata(i) for i in range(len(ds))]
+    unknown = sorted({m["task"] for m in metas} - set(model.texts))
+    if unknown and cfg.encoder.kind != "clip":
+        raise ConfigError(f"{ds.path}: tasks {unknown[:3]} were not in the reward model's training data, "
+                          "and its learned text table cannot embed them")
+    episodes = [types.SimpleNamespace(episode_id=f"label/{m['episode_id']}", task=m["task"]) for m in metas]
+    data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
+    inputs_fn = WindowInputs(data, episodes, model.texts, cfg.encoder.kind, cfg.data.use_joint_state)
+    lengths = np.array([m["num_frames"] for m in metas], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    episode_of = np.repeat(np.arange(len(metas)), lengths)
+    frame_of = np.arange(offsets[-1]) - offsets[episode_of]
+    text_of = np.array([model.texts.index(m["task"]) for m in metas], np.int32)
+    predict = jax.jit(lambda l, x: l.predict(x)["progress"])
+    heads = model.protocols if model.kind == "sarm" else ("progress",)
+    arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
+    n, slot = int(offsets[-1]), model.spec.observation_steps
+    t0 = time.perf_counter()
+    for h, head in enumerate(heads):
+        out = np.zeros(n, np.float32)
+        for a in range(0, n, batch_size):
+            sel = np.arange(a, min(n, a + batch_size))
+            sel = np.pad(sel, (0, batch_size - sel.size), mode="edge")  # one shape, one compile
+            ep, t = episode_of[sel], frame_of[sel]
+            idx, mask = full_window(t, np.zeros_like(t), model.spec)
+            batch = {"episode": ep, "indices": idx, "mask": mask, "text_id": text_of[ep],
+                     "protocol": np.full(batch_size, h, np.int32)}
+            y = np.asarray(predict(learner, inputs_fn(batch)))[:, slot]
+            k = min(batch_size, n - a)
+            out[a : a + k] = y[:k]
+        key = f"progress_{head}" if model.kind == "sarm" else "progress"
+        arrays[key] = out
+        if smoothing_window > 1:
+            arrays[f"{key}_smoothed"] = smooth_progress(out, offsets, smoothing_window).astype(np.float32)
+    seconds = time.perf_counter() - t0
+    out_dir = Path(output) if output else Path(ds.path) / "progress"
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    path = atomic_write_bytes(out_dir / f"{name}.npz", buf.getvalue())
+    atomic_write_json(out_dir / f"{name}.json", {
+        "model": model.kind, "protocols": {p: list(v) for p, v in model.protocol_names.items()},
+        "heads": list(heads), "frames": n, "episodes": len(metas), "batch_size": batch_size,
+        "smoothing_window": smoothing_window, "seconds": seconds,
+        "frames_per_second_per_head": n * len(heads) / max(seconds, 1e-9) / len(heads),
+    })
+    print(f"labelled {n} frames of {len(metas)} episodes x {len(heads)} head(s) in {seconds:.1f}s -> {path}")
+    return path
+
+
+def run(config, workdir: str) -> dict[str, float]:
+    if not config.checkpoint or not config.dataset:
+        raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>")
+    model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
+    path = label_dataset(model, learner, config.dataset, name=config.name, output=config.output or None,
+                         batch_size=config.batch_size, smoothing_window=config.smoothing_window)
+    with np.load(path) as z:
+        keys = [k for k in z.files if k.startswith("progress")]
+        return {f"mean_{k}": float(z[k].mean()) for k in keys} | {"frames": float(z["offsets"][-1])}
