@@ -1,0 +1,227 @@
+"""Frozen-embedding cache: built once, reused, resumed after an interruption, served to the sampler.
+
+The encoder is a tiny random CLIP (32x32 images) so every cached value can be checked against a
+direct encode.  Most tests use an in-memory dataset with EpisodeDataset's reading API; one runs
+on a real RLDS dataset written by `sarm_jax.data.rlds`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import transformers
+
+from sarm_jax.data import embeddings as E
+from sarm_jax.data.episode import Episode
+from sarm_jax.data.labels import EpisodeLabels
+from sarm_jax.data.sampling import WindowSampler, WindowSpec
+from sarm_jax.models import clip as C
+
+S = 32  # image side (the tiny tower's input size: no resize)
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    cfg = transformers.CLIPConfig(
+        text_config=dict(vocab_size=99, hidden_size=16, intermediate_size=24, num_hidden_layers=1,
+                         num_attention_heads=2, max_position_embeddings=12, eos_token_id=1),
+        vision_config=dict(hidden_size=16, intermediate_size=24, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=S, patch_size=16),
+        projection_dim=8,
+    )
+    enc = C.CLIPEncoder.random(cfg, seed=0)
+    enc.tokenizer = _CharTokenizer()
+    return enc
+
+
+class _CharTokenizer:
+    """Enough of a transformers tokenizer for the cache tests: ids = bos, chars, eos, pad."""
+
+    def __call__(self, texts, padding, truncation, max_length, return_tensors):
+        ids = np.ones((len(texts), max_length), np.int64)
+        for r, t in enumerate(texts):
+            row = [0] + [2 + (ord(ch) % 90) for ch in t][: max_length - 2] + [1]
+            ids[r, : len(row)] = row
+        return {"input_ids": ids}
+
+
+def _episode(eid: str, t: int, seed: int, task="lift the cube", wrist=True) -> Episode:
+    rng = np.random.default_rng(seed)
+    images = {"top": rng.integers(0, 256, (t, S, S, 3), dtype=np.uint8)}
+    if wrist:
+        images["left_wrist"] = rng.integers(0, 256, (t, S, S, 3), dtype=np.uint8)
+    return Episode(episode_id=eid, task=task, fps=10.0, images=images,
+                   joint_state=rng.normal(size=(t, 3)).astype(np.float32), action=np.zeros((t, 2), np.float32),
+                   annotations={"sparse": [("lift", 0, t - 1)]})
+
+
+class _Dataset:
+    """In-memory stand-in with EpisodeDataset's reading API; counts decodes."""
+
+    def __init__(self, path: Path, episodes: list[Episode]):
+        self.path, self.episodes, self.decoded = path, episodes, []
+
+    def __len__(self):
+        return len(self.episodes)
+
+    def metadata(self, i):
+        return {"index": i, **self.episodes[i].metadata(), "split": "train"}
+
+    def episode(self, i):
+        self.decoded.append(self.episodes[i].episode_id)
+        return self.episodes[i]
+
+
+def _eps():
+    return [_episode("a", 5, 1), _episode("b", 7, 2, wrist=False), _episode("c", 3, 3, task="open the drawer")]
+
+
+def _check_values(cache, ds, encoder):
+    for ep in ds.episodes:
+        for cam in cache.cameras:
+            got = np.asarray(cache.episode_frames(ep.episode_id, cam), np.float32)
+            if cam in ep.images:
+                want = np.asarray(encoder.encode_images(ep.images[cam]), np.float32)
+                np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-3)  # float16 storage
+                assert cache.has_camera(ep.episode_id, cam)
+            else:
+                assert (got == 0).all() and not cache.has_camera(ep.episode_id, cam)
+        np.testing.assert_array_equal(cache.episode_joint_state(ep.episode_id), ep.joint_state)
+
+
+def test_build_values_texts_and_noop_rebuild(tmp_path, encoder):
+    ds = _Dataset(tmp_path / "ds", _eps())
+    cache = E.build_cache(ds, encoder, batch_size=4, progress=False)  # batches span episodes
+    assert cache.directory == tmp_path / "ds.embeddings" / encoder.fingerprint()
+    assert cache.cameras == ("top", "left_wrist") and cache.dim == 8
+    assert cache.frames["top"].dtype == np.float16 and cache.frames["top"].shape == (15, 8)
+    assert isinstance(cache.frames["top"], np.memmap)
+    _check_values(cache, ds, encoder)
+    assert cache.texts[:2] == ("lift the cube", "open the drawer")
+    assert len(cache.texts) == 2 + len(E.DEFAULT_WRONG_INSTRUCTIONS)
+    want = np.asarray(encoder.encode_texts(["open the drawer", "turn on the faucet"]), np.float32)
+    got = cache.text_embeddings(["open the drawer", "turn on the faucet"]).astype(np.float32)
+    np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-3)
+    assert cache.build_stats["encoded_frames"] == 15 and cache.build_stats["frames_per_s"] > 0
+    assert not list((tmp_path / "ds.embeddings").glob(".*"))  # no staging left behind
+
+    ds.decoded.clear()
+    again = E.build_cache(ds, encoder, batch_size=4, progress=False)
+    assert ds.decoded == [] and again.directory == cache.directory
+    more = E.build_cache(ds, encoder, batch_size=4, progress=False, texts=["fold the shirt"])
+    assert ds.decoded == [] and more.texts[-1] == "fold the shirt"
+    np.testing.assert_array_equal(more.text_embeddings(["open the drawer"]), cache.text_embeddings(["open the drawer"]))
+    with pytest.raises(E.EmbeddingCacheError, match="1 text\\(s\\) are not cached, e.g. 'wave'"):
+        more.text_embeddings(["wave"])
+
+
+def test_rebuild_encodes_only_missing_or_stale(tmp_path, encoder):
+    eps = _eps()
+    ds = _Dataset(tmp_path / "ds", eps)
+    first = E.build_cache(ds, encoder, batch_size=4, progress=False)
+    before_a = np.array(first.episode_frames("a", "top"))
+    eps[1] = dataclasses.replace(eps[1], task="lift the red cube")  # metadata change: stale
+    eps.append(_episode("d", 4, 4))  # new episode: missing
+    ds.decoded.clear()
+    with pytest.raises(E.EmbeddingCacheError, match=r"2 episode\(s\) .* are missing or stale \(e\.g\. 'b'\)"):
+        E.EmbeddingCache.open_for(ds, encoder)
+    cache = E.build_cache(ds, encoder, batch_size=4, progress=False)
+    assert sorted(ds.decoded) == ["b", "d"]
+    assert cache.build_stats["reused_episodes"] == 2 and cache.build_stats["encoded_frames"] == 11
+    _check_values(cache, ds, encoder)
+    np.testing.assert_array_equal(cache.episode_frames("a", "top"), before_a)
+    assert "lift the red cube" in cache.texts
+    assert E.EmbeddingCache.open_for(ds, encoder).directory == cache.directory
+
+    # Same metadata, different pixels: only check_pixels notices, against the digests that an
+    # earlier check_pixels build stored (without digests every episode counts as stale).
+    ds.decoded.clear()
+    digests = E.build_cache(ds, encoder, batch_size=4, progress=False, check_pixels=True)
+    assert sorted(ds.decoded) == ["a", "b", "c", "d"] and digests.build_stats["encoded_episodes"] == 4
+    rng = np.random.default_rng(9)
+    eps[0].images["top"][:] = rng.integers(0, 256, eps[0].images["top"].shape, dtype=np.uint8)
+    ds.decoded.clear()
+    assert E.build_cache(ds, encoder, batch_size=4, progress=False).build_stats == digests.build_stats
+    assert ds.decoded == []
+    checked = E.build_cache(ds, encoder, batch_size=4, progress=False, check_pixels=True)
+    assert sorted(ds.decoded) == ["a", "b", "c", "d"] and checked.build_stats["encoded_episodes"] == 1
+    assert checked.build_stats["reused_episodes"] == 3
+    _check_values(checked, ds, encoder)
+
+
+class _Failing:
+    """Wraps an encoder; raises on the n-th image batch (an interrupted build)."""
+
+    def __init__(self, inner, fail_at):
+        self.inner, self.fail_at, self.calls = inner, fail_at, 0
+        self.embedding_dim = inner.embedding_dim
+
+    def fingerprint(self):
+        return self.inner.fingerprint()
+
+    def encode_images(self, images, normalize=False):
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise KeyboardInterrupt("interrupted")
+        return self.inner.encode_images(images, normalize=normalize)
+
+    def encode_texts(self, texts, normalize=False):
+        return self.inner.encode_texts(texts, normalize=normalize)
+
+
+def test_interrupted_build_resumes(tmp_path, encoder):
+    eps = [_episode(f"e{i}", 4, 10 + i) for i in range(6)]
+    ds = _Dataset(tmp_path / "ds", eps)
+    with pytest.raises(KeyboardInterrupt):
+        E.build_cache(ds, _Failing(encoder, fail_at=7), batch_size=4, commit_every=2, progress=False)
+    root = tmp_path / "ds.embeddings"
+    assert not (root / encoder.fingerprint()).exists()  # nothing half-built where readers look
+    with pytest.raises(E.EmbeddingCacheError, match="no finished embedding cache here"):
+        E.EmbeddingCache.open(root / encoder.fingerprint())
+    ds.decoded.clear()
+    cache = E.build_cache(ds, encoder, batch_size=4, progress=False)
+    # 6 batches (3 episodes, 2 cameras) were committed before the 7th failed: those are skipped.
+    assert ds.decoded == ["e2", "e3", "e4", "e5"] and cache.build_stats["resumed_frames"] == 8
+    _check_values(cache, ds, encoder)
+
+
+def test_cached_batches_serve_sampler_windows(tmp_path, encoder):
+    ds = _Dataset(tmp_path / "ds", _eps())
+    cache = E.build_cache(ds, encoder, batch_size=8, progress=False)
+    labels = []
+    for ep in ds.episodes:
+        t = ep.num_frames
+        prog = np.linspace(0, 1, t).astype(np.float32)
+        labels.append(EpisodeLabels(ep.episode_id, ep.task, "sparse", np.zeros(t, np.int32), prog, prog))
+    spec = WindowSpec(observation_steps=3, frame_gap=2, max_rewind=2)
+    batches = E.CachedWindowBatches(cache, WindowSampler(labels, spec, seed=0, protocols=("sparse",)))
+    b = batches.sample(step=3, batch_size=16)
+    w = spec.length
+    assert b["frame_embeddings"].shape == (16, w, 2, 8) and b["frame_embeddings"].dtype == np.float16
+    assert b["joint_state"].shape == (16, w, 3) and b["text_embedding"].shape == (16, 8)
+    assert b["camera_mask"].shape == (16, 2)
+    for r in range(16):
+        ep = ds.episodes[b["episode"][r]]
+        np.testing.assert_array_equal(b["frame_embeddings"][r, :, 0], cache.episode_frames(ep.episode_id, "top")[b["indices"][r]])
+        np.testing.assert_array_equal(b["joint_state"][r], ep.joint_state[b["indices"][r]])
+        np.testing.assert_array_equal(b["text_embedding"][r], cache.text_embeddings([batches.sampler.texts[b["text_id"][r]]])[0])
+        assert b["camera_mask"][r, 1] == ("left_wrist" in ep.images)
+    ev = batches.episode_windows(1)
+    assert ev["frame_embeddings"].shape == (7, w, 2, 8)
+
+
+def test_real_rlds_dataset(tmp_path, encoder):
+    rlds = pytest.importorskip("sarm_jax.data.rlds")
+    eps = [_episode("x0", 6, 20), _episode("x1", 5, 21, task="open the drawer")]
+    path = rlds.write_dataset(eps, tmp_path / "sim", name="sim")
+    ds = rlds.EpisodeDataset.open(path, quiet=True)
+    cache = E.build_cache(ds, encoder, batch_size=4, progress=False)
+    assert cache.directory.parent == Path(str(path) + ".embeddings")
+    for ep in eps:
+        want = np.asarray(encoder.encode_images(ep.images["left_wrist"]), np.float32)
+        got = np.asarray(cache.episode_frames(ep.episode_id, "left_wrist"), np.float32)
+        np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-3)
+    assert E.EmbeddingCache.open_for(ds, encoder).fingerprint == encoder.fingerprint()
