@@ -17,6 +17,7 @@ each episode, off by default because RA-BC uses the raw progress deltas of the p
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import time
 import types
@@ -73,6 +74,8 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     heads = model.protocols if model.kind == "sarm" else ("progress",)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
     n, slot = int(offsets[-1]), model.spec.observation_steps
+    # Rewind slots are empty when labelling; masked slots change nothing, so leave them out.
+    spec = dataclasses.replace(model.spec, max_rewind=0)
     t0 = time.perf_counter()
     for h, head in enumerate(heads):
         out = np.zeros(n, np.float32)
@@ -80,7 +83,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
             sel = np.arange(a, min(n, a + batch_size))
             sel = np.pad(sel, (0, batch_size - sel.size), mode="edge")  # one shape, one compile
             ep, t = episode_of[sel], frame_of[sel]
-            idx, mask = full_window(t, np.zeros_like(t), model.spec)
+            idx, mask = full_window(t, np.zeros_like(t), spec)
             batch = {"episode": ep, "indices": idx, "mask": mask, "text_id": text_of[ep],
                      "protocol": np.full(batch_size, h, np.int32)}
             y = np.asarray(predict(learner, inputs_fn(batch)))[:, slot]

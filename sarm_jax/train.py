@@ -17,6 +17,7 @@ non-finite.  On CPU the run is deterministic for a seed, also across a kill and 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -142,7 +143,7 @@ def _curve_plot(workdir: Path, history: list[dict]) -> None:
 def predict_episode(model: RewardModel, learner, inputs_fn: WindowInputs, episode: int, num_frames: int,
                     protocol: int, predict_fn, batch_size: int) -> np.ndarray:
     """Progress of every frame of one episode (the prediction at each window's current slot)."""
-    spec = model.spec
+    spec = dataclasses.replace(model.spec, max_rewind=0)  # no rewind when evaluating: drop those slots
     out = np.zeros(num_frames, np.float32)
     text_id = inputs_fn.texts.index(inputs_fn.episodes[episode].task)
     for a in range(0, num_frames, batch_size):

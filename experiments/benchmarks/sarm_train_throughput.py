@@ -40,17 +40,18 @@ def main():
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
+    ap.add_argument("--flat_optimizer", type=int, default=1)
     args = ap.parse_args()
     dtype = jnp.dtype(args.dtype)
     mesh = parallel.make_mesh()
-    print(f"devices: {jax.devices()}  dtype={dtype.name} layers={args.layers}")
+    print(f"devices: {jax.devices()}  dtype={dtype.name} layers={args.layers} flat_optimizer={args.flat_optimizer}")
     backbone = dict(d_model=768, num_layers=args.layers, num_heads=12, mlp_dim=3072, dropout=0.1, dtype=dtype)
     rng = np.random.default_rng(0)
     for b in [int(x) for x in args.batch.split(",")]:
         batch = random_batch(rng, b)
         learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
                                      pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
-                                     make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0))
+                                     make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=bool(args.flat_optimizer)))
         learner = parallel.replicate(learner, mesh)
         k = args.steps_per_call
         if k > 1:  # several optimizer steps per dispatch, over k different batches

@@ -24,11 +24,17 @@ TARGET_KEYS = ("stage", "tau", "progress")
 
 
 def make_optimizer(learning_rate: float, weight_decay: float, total_steps: int,
-                   warmup_steps: int, grad_clip_norm: float) -> optax.GradientTransformation:
+                   warmup_steps: int, grad_clip_norm: float, flat: bool = False) -> optax.GradientTransformation:
+    """AdamW with linear warmup, cosine decay and global-norm clipping.
+
+    `flat` runs the update on one concatenated vector: a few large kernels instead of a few per
+    parameter tensor, which matters when the step is latency-bound (small batches on a GPU).
+    """
     schedule = optax.warmup_cosine_decay_schedule(
         0.0, learning_rate, max(1, warmup_steps), max(warmup_steps + 1, total_steps), end_value=learning_rate * 0.01
     )
-    return optax.chain(optax.clip_by_global_norm(grad_clip_norm), optax.adamw(schedule, weight_decay=weight_decay))
+    tx = optax.chain(optax.clip_by_global_norm(grad_clip_norm), optax.adamw(schedule, weight_decay=weight_decay))
+    return optax.flatten(tx) if flat else tx
 
 
 def masked_mean(x, mask):
