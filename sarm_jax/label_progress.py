@@ -27,11 +27,10 @@ import jax
 import numpy as np
 
 from sarm_jax.configlib import ConfigError
-from sarm_jax.data.frame_store import FrameStore
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.data.sampling import full_window
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
-from sarm_jax.reward_data import RewardData, WindowInputs
+from sarm_jax.reward_data import RewardData, WindowInputs, load_frozen_encoder, open_store
 from sarm_jax.train import RewardModel
 
 
@@ -53,23 +52,24 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
                   batch_size: int = 1024, smoothing_window: int = 0) -> Path:
     cfg = model.config
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
-    conv = cfg.encoder.kind == "conv"
-    cameras = tuple(cfg.data.cameras) if conv else ()
-    store = FrameStore.build(ds, Path(ds.path) / "frame_store_label", cameras=cameras,
-                             image_size=cfg.encoder.get("image_size", None) if conv else None)
+    cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
     metas = [ds.metadata(i) for i in range(len(ds))]
+    encoder = load_frozen_encoder(cfg) if cfg.encoder.kind == "clip" else None
+    store = open_store(cfg, ds, "label", encoder, sorted({m["task"] for m in metas} | set(model.texts)))
     unknown = sorted({m["task"] for m in metas} - set(model.texts))
     if unknown and cfg.encoder.kind != "clip":
         raise ConfigError(f"{ds.path}: tasks {unknown[:3]} were not in the reward model's training data, "
                           "and its learned text table cannot embed them")
     episodes = [types.SimpleNamespace(episode_id=f"label/{m['episode_id']}", task=m["task"]) for m in metas]
     data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
-    inputs_fn = WindowInputs(data, episodes, model.texts, cfg.encoder.kind, cfg.data.use_joint_state)
+    texts_all = model.texts + tuple(sorted({m["task"] for m in metas} - set(model.texts)))
+    inputs_fn = WindowInputs(data, episodes, texts_all, cfg.encoder.kind, cfg.data.use_joint_state)
     lengths = np.array([m["num_frames"] for m in metas], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     episode_of = np.repeat(np.arange(len(metas)), lengths)
     frame_of = np.arange(offsets[-1]) - offsets[episode_of]
-    text_of = np.array([model.texts.index(m["task"]) for m in metas], np.int32)
+    texts = model.texts + tuple(sorted({m["task"] for m in metas} - set(model.texts)))  # frozen encoder: any text
+    text_of = np.array([texts.index(m["task"]) for m in metas], np.int32)
     predict = jax.jit(lambda l, x: l.predict(x)["progress"])
     heads = model.protocols if model.kind == "sarm" else ("progress",)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}

@@ -25,6 +25,62 @@ from sarm_jax.data.sampling import full_window
 PROTOCOL_ORDER = ("sparse", "dense")
 
 
+class EmbeddingStore:
+    """A frozen-embedding cache seen through the `FrameStore` interface (rows, gather)."""
+
+    def __init__(self, cache):
+        self.cache = cache
+        self.root = cache.directory
+
+    def flat_index(self, episode_ids, frames):
+        frames = np.asarray(frames, np.int64)
+        rows = np.array([self.cache.offsets[self.cache.row_of(e)] for e in episode_ids], np.int64)
+        return rows.reshape((-1,) + (1,) * (frames.ndim - 1)) + frames
+
+    def gather(self, rows, cameras=()):
+        flat = rows.reshape(-1)
+        out = {"state": np.asarray(self.cache.joint_state[flat], np.float32).reshape(rows.shape + (-1,))}
+        if cameras:
+            out["frames"] = self.cache.gather(rows, cameras)
+        return out
+
+    def text_table(self, texts):
+        return np.asarray(self.cache.text_embeddings(texts), np.float32)
+
+
+def load_frozen_encoder(config):
+    from sarm_jax.models import clip
+
+    path = Path(config.encoder.checkpoint).expanduser()
+    dtype = "bfloat16" if config.model.get("dtype", "auto") in ("auto", "bfloat16") else "float32"
+    import jax
+
+    if dtype == "bfloat16" and jax.default_backend() != "gpu":
+        dtype = "float32"
+    return clip.load_encoder(path, name=config.encoder.get("name", None) or None, dtype=dtype,
+                             require_tokenizer=True)
+
+
+def open_store(config, ds, name: str, encoder=None, extra_texts=()):
+    """The per-frame store of dataset `ds` for the configured encoder (built or updated once)."""
+    kind = config.encoder.kind
+    cameras = tuple(config.data.cameras)
+    missing = [c for c in cameras if c not in ds.schema.cameras] if kind != "state" else []
+    if missing:
+        raise ConfigError(f"dataset {name!r} ({ds.path}) lacks cameras {missing}; it has {list(ds.schema.cameras)}")
+    cache_dir = config.data.get("cache_dir", "") or ""
+    if kind == "clip":
+        from sarm_jax.data.embeddings import build_cache
+
+        root = Path(cache_dir).expanduser() / f"embeddings_{name}" if cache_dir else None
+        return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts),
+                                          progress=bool(config.get("train", {}).get("progress", True))))
+    base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
+    conv = kind == "conv"
+    return FrameStore.build(ds, base / f"frame_store_{name}", cameras=cameras if conv else (),
+                            image_size=config.encoder.get("image_size", None) if conv else None)
+
+
 @dataclasses.dataclass
 class RewardData:
     protocols: dict[str, tuple[str, ...]]  # in PROTOCOL_ORDER, only those used
@@ -54,7 +110,7 @@ def time_labels(ep: EpisodeLabels) -> EpisodeLabels:
 def load_reward_data(config) -> RewardData:
     entries = config.data.datasets
     cameras = tuple(config.data.cameras) if config.encoder.kind != "state" else ()
-    train_records, holdout_records, stores, summaries = [], [], {}, {}
+    train_records, holdout_records, stores, summaries, datasets = [], [], {}, {}, {}
     declared = {k: tuple(v) for k, v in (config.get("protocols") or {}).items()}
     for name in entries.keys():
         entry = entries[name]
@@ -80,15 +136,11 @@ def load_reward_data(config) -> RewardData:
                 meta["episode_id"] = f"{name}/{meta['episode_id']}"
                 meta["annotations"] = {p: s for p, s in meta["annotations"].items() if not wanted or p == wanted}
                 out.append(meta)
-        stores[name] = FrameStore.build(
-            ds, Path(config.data.get("cache_dir", "") or Path(entry.path).expanduser()) / f"frame_store_{name}",
-            cameras=cameras if config.encoder.kind == "conv" else (),
-            image_size=config.encoder.get("image_size", None) if config.encoder.kind == "conv" else None,
-        )
-        if config.encoder.kind == "conv":
-            missing = [c for c in cameras if c not in ds.schema.cameras]
-            if missing:
-                raise ConfigError(f"dataset {name!r} lacks cameras {missing}; it has {list(ds.schema.cameras)}")
+        datasets[name] = ds
+    encoder = load_frozen_encoder(config) if config.encoder.kind == "clip" else None
+    all_tasks = sorted({r["task"] for r in train_records + holdout_records})
+    for name, ds in datasets.items():
+        stores[name] = open_store(config, ds, name, encoder, all_tasks)
     unknown = [p for p in declared if p not in PROTOCOL_ORDER]
     if unknown:
         raise ConfigError(f"protocols {unknown} are not supported; expected names from {PROTOCOL_ORDER}")
@@ -128,12 +180,16 @@ class WindowInputs:
         self.texts = tuple(texts)
         batch_texts = self.texts if batch_texts is None else tuple(batch_texts)
         unseen = [t for t in batch_texts if t not in self.texts]
-        if unseen:
+        if unseen and encoder != "clip":
             raise ConfigError(
                 f"tasks {unseen[:3]} do not occur in the training data; a model with a learned text table "
                 "cannot embed them (use a frozen text encoder)"
             )
         self._text_map = np.array([self.texts.index(t) for t in batch_texts], np.int32)
+        # A frozen text encoder: every store holds the embeddings of every text of the model.
+        self._text_table = None
+        if encoder == "clip":
+            self._text_table = next(iter(data.stores.values())).text_table(self.texts)
         names = list(data.stores)
         self._store_idx = np.zeros(len(episodes), np.int64)
         self._offset = np.zeros(len(episodes), np.int64)
@@ -153,13 +209,13 @@ class WindowInputs:
             sel = self._store_idx[ep] == s
             if not sel.any():
                 continue
-            got = store.gather(rows[sel], self.data.cameras if self.encoder == "conv" else ())
+            got = store.gather(rows[sel], self.data.cameras if self.encoder in ("conv", "clip") else ())
             if state is None:
                 state = np.zeros((b, w) + got["state"].shape[2:], np.float32)
             state[sel] = got["state"]
             if "frames" in got:
                 if frames is None:
-                    frames = np.zeros((b, w) + got["frames"].shape[2:], np.uint8)
+                    frames = np.zeros((b, w) + got["frames"].shape[2:], got["frames"].dtype)
                 frames[sel] = got["frames"]
         out = {
             "state": state,
@@ -169,6 +225,8 @@ class WindowInputs:
         }
         if frames is not None:
             out["frames"] = frames
+        if self._text_table is not None:
+            out["text"] = self._text_table[out["text_id"]]
         for key in ("stage", "tau", "progress"):
             if key in batch:
                 out[key] = batch[key]

@@ -160,11 +160,6 @@ def predict_episode(model: RewardModel, learner, inputs_fn: WindowInputs, episod
 
 def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     workdir = Path(workdir)
-    if config.encoder.kind == "clip":
-        raise ConfigError(
-            "encoder.kind='clip' reads the frozen-embedding cache, which this version cannot build yet; "
-            "use encoder.kind='conv' (images) or 'state'"
-        )
     parallel.maybe_initialize_distributed()
     data = load_reward_data(config)
     for text in data.summaries.values():
