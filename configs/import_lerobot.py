@@ -1,8 +1,14 @@
-r"""Imports a LeRobot v3.0 dataset directory into our RLDS/TFDS episode format.
+r"""Imports a LeRobot v3.0 dataset into our RLDS/TFDS format, caches embeddings, serves windows.
 
 Command:
   python launch.py --config=configs/import_lerobot.py --workdir=workdirs/import \
-      --config.source=/path/to/lerobot_dataset [--config.output=/path/to/rlds_out]
+      --config.source=/path/to/lerobot_dataset [--config.output=/path/to/rlds_out] \
+      [--config.encoder_checkpoint=/path/to/clip-vit-base-patch32]
+
+With `encoder_checkpoint` (a local Hugging Face CLIP directory: config.json, model.safetensors,
+vocab.json, merges.txt) every frame and task text is also encoded once into the frozen-embedding
+cache beside the dataset, and a batch of training windows is served from it into
+<workdir>/sample_batch.npz (see sarm_jax/dataset_jobs.py).
 
 Reads meta/info.json, meta/tasks.parquet, meta/episodes/*.parquet, data/*.parquet and
 videos/<key>/*.mp4 (AV1 or H.264, decoded with PyAV), maps video keys to our cameras, reads
@@ -31,7 +37,7 @@ from sarm_jax.configlib import parse_arg
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False)
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.data.lerobot:import_lerobot_job"
+    c.job = "sarm_jax.dataset_jobs:import_and_cache_job"
     c.source = ""
     c.output = ""
     c.name = ""
@@ -48,6 +54,12 @@ def get_config(arg=None):
     c.resume = True
     c.overwrite = False
     c.progress = True
+    c.encoder_checkpoint = ""  # local CLIP directory; empty: import only
+    c.encode_batch_size = 512
+    c.seed = 0
+    c.sample_batch_size = 8
+    c.window = ml_collections.ConfigDict(dict(observation_steps=8, frame_gap=30, max_rewind=4,
+                                              rewind_prob=0.8, perturb_prob=0.2))
     if arg.smoke:
         c.max_episodes = 2
         c.progress = False

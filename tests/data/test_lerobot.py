@@ -250,7 +250,7 @@ def test_import_job_smoke_config(fresh, tmp_path):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     config = module.get_config("smoke")
-    assert config.job == "sarm_jax.data.lerobot:import_lerobot_job"
+    assert config.job == "sarm_jax.dataset_jobs:import_and_cache_job"
     config.source = str(fresh)
     config.resize = "16x16"
     metrics = lerobot.import_lerobot_job(config, str(tmp_path / "wd"))
