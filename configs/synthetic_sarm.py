@@ -8,9 +8,11 @@ Generates (once, into <workdir>/data/) a sparse-annotated dataset (3 subtasks) a
 dense-annotated one (5 subtasks) of synthetic episodes whose frames show the task state while
 durations vary, then trains the stage and subtask models with twin heads on their union
 (small conv image encoder trained jointly, joint state, learned task-text table), checkpoints
-and resumes, and evaluates the hold-out demo MSE in sparse mode.  Outputs: checkpoints/,
-tensorboard/, train_log.csv, loss_curves.png, holdout_progress/*.png, holdout_eval.json,
-metrics.json.
+and resumes, evaluates the hold-out demo MSE in sparse mode, and classifies 12 SE / 12 PSE / 12 FE
+generated rollouts by the paper's rule (rho and per-class counts).  Outputs: checkpoints/,
+tensorboard/, train_log.csv, loss_curves.png, holdout_progress/*.png, rollout_progress/*.png,
+holdout_eval.json, rollout_eval.json, metrics.json.  The paper's Table-1 comparison on this
+data: experiments/sweeps/table1.py.
 
 Variants (after ':'):
   smoke    a few episodes, a tiny model, a few steps (CI)
@@ -45,6 +47,7 @@ def get_config(arg=None):
         "sparse": _dataset("sparse", SPARSE, (0.3, 0.3, 0.4), 200),
         "dense": _dataset("dense", DENSE, (0.2, 0.15, 0.15, 0.2, 0.3), 80),
     })
+    c.data.train_on = ()  # dataset names trained on; empty: all
     c.data.cameras = ("top",)
     c.data.use_joint_state = True
     c.data.cache_dir = ""
@@ -59,7 +62,13 @@ def get_config(arg=None):
         learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
         grad_clip_norm=1.0, log_every_steps=25, eval_every_steps=200, checkpoint_every_steps=500,
         halt_after_steps=-1, progress=True))
-    c.eval = ml_collections.ConfigDict(dict(mode="sparse", batch_size=256, num_plots=4))
+    c.eval = ml_collections.ConfigDict(dict(
+        mode="sparse", batch_size=256, num_plots=4, holdout_from=(), brightness=0.0, checkpoint=""))
+    c.eval.rollouts = ml_collections.ConfigDict({
+        "path": "", "generator": "synthetic_rollouts",
+        "generate": {"per_class": 12, "num_stages": len(SPARSE), "task": "move the block to the goal",
+                     "image_size": 32, "fps": 30.0, "mean_seconds": 12.0},
+    })
     if arg.smoke:
         c.data.datasets.sparse.generate.num_episodes = 12
         c.data.datasets.dense.generate.num_episodes = 8
@@ -73,4 +82,7 @@ def get_config(arg=None):
         c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 1, 3, 3
         c.train.progress = False
         c.eval.batch_size, c.eval.num_plots = 64, 1
+        c.eval.rollouts.generate.per_class = 2
+        c.eval.rollouts.generate.image_size = 16
+        c.eval.rollouts.generate.mean_seconds = 3.0
     return c

@@ -1,6 +1,7 @@
 """What `launch.py` does, importable: run a config's job, or every variant of its sweep.
 
-A config may declare `sweep`: a list of `{"name": str, "overrides": {"dotted.key": value}}`.
+A config may declare `sweep`: a list of `{"name": str, "overrides": {"dotted.key": value}}`,
+and `summary_columns`: the metrics that lead the summary table.
 Each variant runs into `workdir/<name>/` with the overrides applied; a variant whose
 `metrics.json` exists is not run again, so an interrupted sweep resumes.  The final metrics of
 every variant are tabulated in `workdir/summary.csv` and `workdir/summary.md`.
@@ -49,6 +50,8 @@ def sweep_variants(config: ml_collections.ConfigDict) -> list[tuple[str, ml_coll
     variants = list(config.get("sweep", None) or [])
     base = ml_collections.ConfigDict(config.to_dict())
     base.sweep = []
+    if "summary_columns" in base:
+        del base["summary_columns"]
     out, seen = [], set()
     for i, variant in enumerate(variants):
         if not isinstance(variant, dict) or set(variant) - {"name", "overrides"} or "name" not in variant:
@@ -100,7 +103,7 @@ def run_sweep(
         except Exception as e:  # one failed variant must not lose the others' results
             logging.error("sweep variant %s failed:\n%s", name, traceback.format_exc())
             rows.append({"variant": name, "status": f"failed: {type(e).__name__}: {e}"})
-    write_summary(rows, workdir)
+    write_summary(rows, workdir, tuple(config.get("summary_columns", ()) or ()))
     return rows
 
 
@@ -110,8 +113,9 @@ def _cell(value) -> str:
     return "" if value is None else str(value)
 
 
-def write_summary(rows: list[dict[str, Any]], workdir: Path) -> None:
-    columns = ["variant", "status"]
+def write_summary(rows: list[dict[str, Any]], workdir: Path, first: Sequence[str] = ()) -> None:
+    """summary.csv and summary.md: one row per variant; `first` columns lead, the rest follow."""
+    columns = ["variant", "status"] + [c for c in first if any(c in r for r in rows)]
     for row in rows:
         columns += [k for k in row if k not in columns]
     buf = io.StringIO()

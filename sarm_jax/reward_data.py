@@ -83,13 +83,16 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=()):
 
 @dataclasses.dataclass
 class RewardData:
-    protocols: dict[str, tuple[str, ...]]  # in PROTOCOL_ORDER, only those used
+    protocols: dict[str, tuple[str, ...]]  # the model's heads, in PROTOCOL_ORDER
     proportions: dict[str, np.ndarray]
     train: list[EpisodeLabels]  # episode ids are "<dataset>/<episode>"
     holdout: list[EpisodeLabels]
     stores: dict[str, FrameStore]  # per dataset name
     cameras: tuple[str, ...]
     summaries: dict[str, str]
+    label_protocols: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)  # ground truth
+    label_proportions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    encoder: object = None
 
     @property
     def protocol_names(self) -> tuple[str, ...]:
@@ -107,63 +110,105 @@ def time_labels(ep: EpisodeLabels) -> EpisodeLabels:
     return dataclasses.replace(ep, stage=np.zeros(t, np.int32), tau=y, progress=y)
 
 
+def _label_holdout(records, protocols, proportions) -> list[EpisodeLabels]:
+    out = []
+    for rec in records:
+        for p, subs in rec["annotations"].items():
+            if p not in proportions:
+                continue
+            v = ann.check_trajectory(subs, protocols[p], rec["num_frames"], rec.get("mistakes") or (),
+                                     trajectory=rec["episode_id"])
+            if v.kept:
+                out.append(EpisodeLabels.from_annotation(
+                    rec["episode_id"], rec["task"], p, subs, rec["num_frames"], protocols[p], proportions[p]))
+    return out
+
+
 def load_reward_data(config) -> RewardData:
+    """Labels, priors and stores for `config.data.datasets`.
+
+    `data.train_on` names the datasets trained on (default: all); `eval.holdout_from` the ones
+    whose hold-out split is evaluated (default: the trained ones), e.g. a dense-only model
+    cross-validated on the sparse hold-out.  Priors of every protocol come from the training
+    splits of all datasets annotated with it, so ground truth is the same for every model.
+    """
     entries = config.data.datasets
+    names = list(entries.keys())
+    train_on = list(config.data.get("train_on", ()) or names)
+    holdout_from = list((config.get("eval") or {}).get("holdout_from", ()) or train_on)
+    for field, chosen in (("data.train_on", train_on), ("eval.holdout_from", holdout_from)):
+        unknown = [n for n in chosen if n not in names]
+        if unknown:
+            raise ConfigError(f"{field} names datasets {unknown} that data.datasets lacks; it has {names}")
     cameras = tuple(config.data.cameras) if config.encoder.kind != "state" else ()
-    train_records, holdout_records, stores, summaries, datasets = [], [], {}, {}, {}
+    train_records, holdout_records, stores, summaries, datasets = {}, [], {}, {}, {}
     declared = {k: tuple(v) for k, v in (config.get("protocols") or {}).items()}
-    for name in entries.keys():
+    for name in names:
         entry = entries[name]
         if "/" in name:
             raise ConfigError(f"dataset name {name!r} must not contain '/'")
         ds = EpisodeDataset.open(Path(entry.path).expanduser(), quiet=True)
         summaries[name] = format_summary(ds.summary)
         wanted = entry.get("protocol", "") or ""
-        for p, names in ds.protocols.items():
+        for p, pnames in ds.protocols.items():
             if wanted and p != wanted:
                 continue
-            if p in declared and tuple(declared[p]) != tuple(names):
+            if p in declared and tuple(declared[p]) != tuple(pnames):
                 raise ConfigError(
-                    f"dataset {name!r} ({entry.path}) annotates protocol {p!r} as {list(names)}, "
+                    f"dataset {name!r} ({entry.path}) annotates protocol {p!r} as {list(pnames)}, "
                     f"but the config declares {list(declared[p])}"
                 )
-            declared.setdefault(p, tuple(names))
+            declared.setdefault(p, tuple(pnames))
         if wanted and wanted not in ds.protocols:
             raise ConfigError(f"dataset {name!r} ({entry.path}) has no {wanted!r} annotations; it has {sorted(ds.protocols)}")
-        for split, out in (("train", train_records), ("holdout", holdout_records)):
+        for split in ("train", "holdout"):
             for i in ds.split(split):
                 meta = dict(ds.metadata(int(i)))
                 meta["episode_id"] = f"{name}/{meta['episode_id']}"
                 meta["annotations"] = {p: s for p, s in meta["annotations"].items() if not wanted or p == wanted}
-                out.append(meta)
+                if split == "train":
+                    train_records.setdefault(name, []).append(meta)
+                elif name in holdout_from:
+                    holdout_records.append(meta)
         datasets[name] = ds
-    encoder = load_frozen_encoder(config) if config.encoder.kind == "clip" else None
-    all_tasks = sorted({r["task"] for r in train_records + holdout_records})
-    for name, ds in datasets.items():
-        stores[name] = open_store(config, ds, name, encoder, all_tasks)
     unknown = [p for p in declared if p not in PROTOCOL_ORDER]
     if unknown:
         raise ConfigError(f"protocols {unknown} are not supported; expected names from {PROTOCOL_ORDER}")
-    used = {p for r in train_records for p in r["annotations"]}
-    protocols = {p: declared[p] for p in PROTOCOL_ORDER if p in declared and p in used}
-    if not protocols:
+    all_train = [r for n in names for r in train_records.get(n, [])]
+    all_protocols = {p: declared[p] for p in PROTOCOL_ORDER if p in declared and any(p in r["annotations"] for r in all_train)}
+    if not all_protocols:
         raise ConfigError("no training episode carries an annotation under the configured protocols")
-    label_set = build_labels(train_records, protocols)
-    holdout = []
-    for rec in holdout_records:
-        for p, subs in rec["annotations"].items():
-            if p not in label_set.proportions:
-                continue
-            v = ann.check_trajectory(subs, protocols[p], rec["num_frames"], rec.get("mistakes") or (),
-                                     trajectory=rec["episode_id"])
-            if v.kept:
-                holdout.append(EpisodeLabels.from_annotation(
-                    rec["episode_id"], rec["task"], p, subs, rec["num_frames"], protocols[p], label_set.proportions[p]))
-    train = label_set.episodes
+    priors_set = build_labels(all_train, all_protocols)
+    used = {p for n in train_on for r in train_records.get(n, []) for p in r["annotations"]}
+    protocols = {p: v for p, v in all_protocols.items() if p in used and p in priors_set.proportions}
+    if not protocols:
+        raise ConfigError(f"the datasets trained on ({train_on}) have no usable annotation")
+    train = [e for e in priors_set.episodes if e.episode_id.partition("/")[0] in train_on and e.protocol in protocols]
+    holdout = _label_holdout(holdout_records, all_protocols, priors_set.proportions)
     if config.model.get("kind", "sarm") == "rewind":
         train = [time_labels(e) for e in train]  # evaluation keeps the annotation-based truth
-    summaries["labels"] = label_set.report()
-    return RewardData(protocols, label_set.proportions, train, holdout, stores, cameras, summaries)
+    summaries["labels"] = priors_set.report()
+    encoder = load_frozen_encoder(config) if config.encoder.kind == "clip" else None
+    all_tasks = sorted({r["task"] for r in all_train + holdout_records})
+    for name, ds in datasets.items():
+        if name in train_on or name in holdout_from:
+            stores[name] = open_store(config, ds, name, encoder, all_tasks)
+    return RewardData(protocols, {p: priors_set.proportions[p] for p in protocols}, train, holdout, stores,
+                      cameras, summaries, all_protocols, dict(priors_set.proportions), encoder)
+
+
+def add_eval_dataset(config, data: RewardData, name: str, path) -> list[dict]:
+    """Opens a dataset evaluated in full (rollouts, perturbed copies), adds its store to `data`,
+    and returns its episodes' metadata (ids prefixed with `name/`)."""
+    ds = EpisodeDataset.open(Path(path).expanduser(), quiet=True)
+    metas = []
+    for i in range(len(ds)):
+        m = dict(ds.metadata(i))
+        m["episode_id"] = f"{name}/{m['episode_id']}"
+        metas.append(m)
+    data.stores[name] = open_store(config, ds, name, data.encoder,
+                                   sorted({m["task"] for m in metas}))
+    return metas
 
 
 class WindowInputs:

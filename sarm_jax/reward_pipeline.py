@@ -3,8 +3,9 @@
 A dataset entry of `config.data.datasets` with a `generator` is produced by this job when its
 path holds no finished dataset (`path` empty: `<workdir>/data/<name>`), resumably.  Generators:
 
-  synthetic   `sarm_jax.data.synthetic` episodes: pixels and joint state show the task state,
-              durations vary, a fraction of annotations is defective (settings in `generate`).
+  synthetic            `sarm_jax.data.synthetic` episodes: pixels and joint state show the task
+                       state, durations vary, a fraction of annotations is defective.
+  synthetic_rollouts   unannotated SE / PSE / FE rollouts (`eval.rollouts`), tagged by outcome.
 """
 
 from __future__ import annotations
@@ -31,23 +32,42 @@ def _generate_synthetic(entry, name: str, path: Path, seed: int) -> None:
                 writer.add(ep)
 
 
-GENERATORS = {"synthetic": _generate_synthetic}
+def _generate_synthetic_rollouts(entry, name: str, path: Path, seed: int) -> None:
+    from sarm_jax.data.synthetic import synthetic_rollouts
+
+    g = entry.generate
+    with rlds.DatasetWriter(path, name=name, holdout_fraction=0.0, resume=True) as writer:
+        for ep in synthetic_rollouts(g.per_class, g.num_stages, task=g.task, image_size=g.image_size, fps=g.fps,
+                                     mean_seconds=g.mean_seconds, seed=seed):
+            if ep.episode_id not in writer:
+                writer.add(ep)
+
+
+GENERATORS = {"synthetic": _generate_synthetic, "synthetic_rollouts": _generate_synthetic_rollouts}
+
+
+def _prepare(entry, name: str, workdir: Path, seed: int) -> None:
+    generator = entry.get("generator", "")
+    if not generator:
+        return
+    if generator not in GENERATORS:
+        raise ConfigError(f"dataset {name!r}: unknown generator {generator!r}; expected one of {sorted(GENERATORS)}")
+    # A generated dataset's relative path is relative to the workdir (a sweep shares "../data/x").
+    path = Path(entry.path).expanduser() if entry.path else Path("data") / name
+    path = path if path.is_absolute() else (workdir / path).resolve()
+    if not (path / rlds.INDEX_FILE).exists():
+        print(f"generating dataset {name!r} ({generator}) into {path}")
+        GENERATORS[generator](entry, name, path, seed)
+    entry.path = str(path)
 
 
 def prepare_datasets(config, workdir: Path) -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict(config.to_dict())
     for i, name in enumerate(config.data.datasets.keys()):
-        entry = config.data.datasets[name]
-        generator = entry.get("generator", "")
-        if not generator:
-            continue
-        if generator not in GENERATORS:
-            raise ConfigError(f"dataset {name!r}: unknown generator {generator!r}; expected one of {sorted(GENERATORS)}")
-        path = Path(entry.path).expanduser() if entry.path else workdir / "data" / name
-        if not (path / rlds.INDEX_FILE).exists():
-            print(f"generating dataset {name!r} ({generator}) into {path}")
-            GENERATORS[generator](entry, name, path, config.seed * 1000 + i)
-        entry.path = str(path)
+        _prepare(config.data.datasets[name], name, workdir, config.seed * 1000 + i)
+    rollouts = config.get("eval", {}).get("rollouts", None)
+    if rollouts is not None:
+        _prepare(rollouts, "rollouts", workdir, config.seed * 1000 + 999)
     return config
 
 

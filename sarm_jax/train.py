@@ -164,6 +164,12 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     data = load_reward_data(config)
     for text in data.summaries.values():
         print(text)
+    if config.eval.get("checkpoint", ""):  # evaluation only, of a model trained elsewhere
+        source = Path(config.eval.checkpoint)
+        source = source if source.is_absolute() else (workdir / source).resolve()
+        model, learner = RewardModel.from_checkpoint(source)
+        print(f"evaluating the model trained in {source}")
+        return {"steps": float(int(learner.step)), **evaluate(config, model, data, learner, workdir)}
     spec = WindowSpec.from_config(config.window)
     sampler = WindowSampler(data.train, spec, seed=config.seed, protocols=data.protocol_names)
     model = RewardModel(config, data.protocols, data.proportions, sampler.texts, spec)
@@ -191,14 +197,15 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
         print(f"resumed from the checkpoint at step {start}")
     learner = parallel.replicate(learner, mesh)
     update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
-    evaluate = jax.jit(lambda l, b: l.evaluate(b))
+    eval_step = jax.jit(lambda l, b: l.evaluate(b))
 
     # A fixed set of hold-out windows (no augmentation) for the periodic evaluation.
     eval_batch = None
-    if data.holdout:
-        ho_sampler = WindowSampler(data.holdout, WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0),
+    own_holdout = [e for e in data.holdout if e.protocol in data.protocols]  # cross-validated sets differ
+    if own_holdout:
+        ho_sampler = WindowSampler(own_holdout, WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0),
                                    seed=config.seed + 1, protocols=data.protocol_names, wrong_instructions=())
-        ho_inputs = WindowInputs(data, data.holdout, sampler.texts, config.encoder.kind, config.data.use_joint_state,
+        ho_inputs = WindowInputs(data, own_holdout, sampler.texts, config.encoder.kind, config.data.use_joint_state,
                                  batch_texts=ho_sampler.texts)
         eval_batch = parallel.shard_batch(ho_inputs(ho_sampler.sample(0, batch_size)), mesh)
 
@@ -228,7 +235,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
                 )
             entry = {"step": done, **scalars, "samples_per_s": batch_size * log_every / max(1e-9, time.time() - t0)}
             if eval_batch is not None and (done % t.eval_every_steps == 0 or done == total_steps):
-                ev = {k: float(v) for k, v in jax.device_get(evaluate(learner, eval_batch)).items()}
+                ev = {k: float(v) for k, v in jax.device_get(eval_step(learner, eval_batch)).items()}
                 entry.update({f"eval_{k}": v for k, v in ev.items()})
             for k, v in entry.items():
                 if k != "step":
@@ -249,34 +256,119 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     metrics = {"steps": float(int(learner.step))}
     if history:
         metrics.update({k: v for k, v in history[-1].items() if k != "step"})
-    if int(learner.step) >= total_steps and data.holdout:
-        metrics.update(evaluate_holdout(config, model, data, learner, sampler, workdir))
+    if int(learner.step) >= total_steps:
+        metrics.update(evaluate(config, model, data, learner, workdir))
     ckpt.close()
     return metrics
 
 
-def evaluate_holdout(config, model: RewardModel, data: RewardData, learner, sampler, workdir: Path) -> dict:
-    """Demo MSE over every frame of every hold-out episode, plus a progress plot per episode."""
-    mode = config.eval.get("mode", "sparse")
-    route = model.protocols.index(mode) if mode in model.protocols else None
-    inputs_fn = WindowInputs(data, data.holdout, sampler.texts, config.encoder.kind, config.data.use_joint_state)
+def head_for(model: RewardModel, mode: str, protocol: str | None) -> int:
+    """The head an evaluated episode goes through: the `mode` head when the model has it, the
+    episode's own protocol's for mode "own", else the model's first (a single-scheme model)."""
+    if mode in model.protocols:
+        return model.protocols.index(mode)
+    if mode == "own" and protocol in model.protocols:
+        return model.protocols.index(protocol)
+    return 0
+
+
+def _curves(config, model, learner, data, episodes, heads) -> list[np.ndarray]:
+    inputs_fn = WindowInputs(data, episodes, model.texts + tuple(sorted({e.task for e in episodes} - set(model.texts))),
+                             config.encoder.kind, config.data.use_joint_state)
     predict_fn = jax.jit(lambda l, x: l.predict(x)["progress"])
-    preds, truths = [], []
-    plot_dir = workdir / "holdout_progress"
-    for i, ep in enumerate(data.holdout):
-        protocol = route if route is not None else model.protocols.index(ep.protocol)
-        y = predict_episode(model, learner, inputs_fn, i, ep.num_frames, protocol, predict_fn,
-                            int(config.eval.get("batch_size", 256)))
-        preds.append(y)
-        truths.append(ep.progress)
-        if i < int(config.eval.get("num_plots", 4)):
-            plotting.plot_progress(plot_dir / f"{ep.episode_id.replace('/', '__')}.png",
-                                   {"ground truth": ep.progress, model.kind: y},
-                                   f"{ep.episode_id} ({ep.protocol}; predicted in {mode if route is not None else 'own'} mode)")
-    out = {"demo_mse": demo_mse(preds, truths), "holdout_episodes": float(len(preds))}
-    atomic_write_json(workdir / "holdout_eval.json", {
-        **out, "mode": mode, "episodes": [e.episode_id for e in data.holdout],
-        "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
-    })
-    print(f"hold-out demo MSE ({mode} mode): {out['demo_mse']:.5f} over {len(preds)} episodes")
+    bs = int(config.eval.get("batch_size", 256))
+    return [predict_episode(model, learner, inputs_fn, i, e.num_frames, h, predict_fn, bs)
+            for i, (e, h) in enumerate(zip(episodes, heads))]
+
+
+def _vb_copy(config, data: RewardData, name: str, source_name: str, episode_ids, workdir: Path) -> str:
+    """A brightness-perturbed copy of some episodes of a dataset; returns the new store's name."""
+    from sarm_jax.data.perturb import brightness_copy
+    from sarm_jax.data.rlds import EpisodeDataset
+    from sarm_jax.reward_data import add_eval_dataset
+
+    src = EpisodeDataset.open(_dataset_path(config, source_name), quiet=True)
+    wanted = set(episode_ids)
+    idx = [i for i, e in enumerate(src.episode_ids) if e in wanted]
+    path = brightness_copy(src, workdir / "vb_data" / name, max_delta=float(config.eval.brightness),
+                           seed=config.seed, episodes=idx, name=name)
+    add_eval_dataset(config, data, name, path)
+    return name
+
+
+def _dataset_path(config, name: str) -> Path:
+    if name == "rollouts":
+        return Path(config.eval.rollouts.path).expanduser()
+    return Path(config.data.datasets[name].path).expanduser()
+
+
+def evaluate(config, model: RewardModel, data: RewardData, learner, workdir: Path) -> dict:
+    """Demo MSE on the hold-out and, with `eval.rollouts`, the SE/PSE/FE rollout classification.
+
+    With `eval.brightness` > 0 both run on copies whose frames have perturbed brightness (VB).
+    """
+    import types
+
+    from sarm_jax.evaluation import rollout_report
+    from sarm_jax.reward_data import add_eval_dataset
+
+    mode = config.eval.get("mode", "sparse")
+    vb = float(config.eval.get("brightness", 0.0) or 0.0) > 0
+    out: dict = {}
+    holdout = list(data.holdout)
+    if vb and holdout:  # same episodes and labels, perturbed frames
+        by_dataset: dict[str, list[str]] = {}
+        for e in holdout:
+            d, _, local = e.episode_id.partition("/")
+            by_dataset.setdefault(d, []).append(local)
+        for d, ids in by_dataset.items():
+            _vb_copy(config, data, f"vb_{d}", d, ids, workdir)
+        holdout = [dataclasses.replace(e, episode_id="vb_" + e.episode_id) for e in holdout]
+    if holdout:
+        heads = [head_for(model, mode, e.protocol) for e in holdout]
+        preds = _curves(config, model, learner, data, holdout, heads)
+        truths = [e.progress for e in holdout]
+        out["demo_mse"] = demo_mse(preds, truths)
+        out["holdout_episodes"] = float(len(holdout))
+        for i, (e, y) in enumerate(zip(holdout, preds)):
+            if i < int(config.eval.get("num_plots", 4)):
+                plotting.plot_progress(workdir / "holdout_progress" / f"{e.episode_id.replace('/', '__')}.png",
+                                       {"ground truth": e.progress, model.kind: y},
+                                       f"{e.episode_id} ({e.protocol}; {mode} mode{', VB' if vb else ''})")
+        atomic_write_json(workdir / "holdout_eval.json", {
+            "demo_mse": out["demo_mse"], "mode": mode, "brightness": config.eval.get("brightness", 0.0),
+            "episodes": [e.episode_id for e in holdout],
+            "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
+        })
+        print(f"hold-out demo MSE ({mode} mode{', VB' if vb else ''}): {out['demo_mse']:.5f} over {len(holdout)} episodes")
+    rollouts_cfg = config.eval.get("rollouts", None)
+    if rollouts_cfg is not None and rollouts_cfg.get("path", ""):
+        metas = add_eval_dataset(config, data, "rollouts", rollouts_cfg.path)
+        missing = [m["episode_id"] for m in metas if m["tags"].get("outcome") not in ("SE", "PSE", "FE")]
+        if missing:
+            raise ConfigError(f"rollouts {missing[:3]} in {rollouts_cfg.path} have no tags['outcome'] in SE/PSE/FE")
+        if vb:
+            _vb_copy(config, data, "vb_rollouts", "rollouts", [m["episode_id"].partition("/")[2] for m in metas], workdir)
+            for m in metas:
+                m["episode_id"] = "vb_" + m["episode_id"]
+        eps = [types.SimpleNamespace(episode_id=m["episode_id"], task=m["task"], num_frames=m["num_frames"])
+               for m in metas]
+        curves = _curves(config, model, learner, data, eps, [head_for(model, mode, None)] * len(eps))
+        truth = [m["tags"]["outcome"] for m in metas]
+        report = rollout_report(curves, truth)
+        out["rollout_rho"] = report["rho"]
+        for c in ("SE", "PSE", "FE"):
+            out[c] = f"{report[c + '_correct']}/{report[c + '_total']}"
+        shown: dict[str, int] = {}
+        for m, y, label in zip(metas, curves, report["labels"]):
+            k = m["tags"]["outcome"]
+            shown[k] = shown.get(k, 0) + 1
+            if shown[k] <= int(config.eval.get("num_plots", 4)):
+                plotting.plot_progress(workdir / "rollout_progress" / f"{m['episode_id'].replace('/', '__')}.png",
+                                       {model.kind: y}, f"{m['episode_id']}: true {k}, classified {label}")
+        atomic_write_json(workdir / "rollout_eval.json", {
+            **report, "episodes": [m["episode_id"] for m in metas], "truth": truth,
+            "mean_progress": [float(np.mean(c)) for c in curves], "final_progress": [float(c[-1]) for c in curves],
+        })
+        print(f"rollouts: rho {report['rho']:.2f}, SE {out['SE']}, PSE {out['PSE']}, FE {out['FE']}")
     return out

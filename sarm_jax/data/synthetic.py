@@ -135,3 +135,51 @@ def synthetic_episodes(records: Sequence[dict], *, image_size: int = 16, fps: fl
             annotations=annotations, mistakes=rec.get("mistakes", []),
             tags={k: v for k, v in rec["tags"].items() if v},
         )
+
+
+ROLLOUT_CLASSES = ("SE", "PSE", "FE")
+
+
+def _rollout_state(kind: str, num_stages: int, num_frames: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Stage and within-stage position over a rollout of one outcome class.
+
+    SE: completes every stage (at a varying pace) and holds at the end.  PSE: real partial
+    progress, part of the stages done, then stalls or falls back (a dropped object).  FE: never
+    leaves the first stage's early part, wandering back and forth.
+    """
+    t = np.arange(num_frames)
+    if kind == "SE":
+        reach = num_stages
+    elif kind == "PSE":
+        reach = 1 + rng.random() * (num_stages - 1.5)  # ends somewhere in the middle stages
+    else:
+        reach = 0.25 * rng.random()
+    peak = int(num_frames * rng.uniform(0.55, 0.85))
+    phase = np.minimum(t / max(1, peak), 1.0) * reach
+    if kind == "PSE" and rng.random() < 0.5:  # drop: part of the progress is lost at the end
+        fall = t > peak
+        phase = np.where(fall, phase - (t - peak) / max(1, num_frames - peak) * 0.5 * reach, phase)
+    if kind == "FE":
+        phase = np.abs(phase * np.sin(t / max(4, num_frames / 6)))
+    phase = np.clip(phase, 0, num_stages - 1e-6)
+    return np.floor(phase).astype(np.int64), phase - np.floor(phase)
+
+
+def synthetic_rollouts(per_class: int, num_stages: int, *, task: str, image_size: int = 16, fps: float = 30.0,
+                       mean_seconds: float = 12.0, seed: int = 0, id_prefix: str = "rollout_"):
+    """Unannotated evaluation rollouts tagged `outcome` SE / PSE / FE by their true progress."""
+    from sarm_jax.data.episode import Episode
+
+    rng = np.random.default_rng(seed)
+    for kind in ROLLOUT_CLASSES:
+        for i in range(per_class):
+            t = int(max(30, round(mean_seconds * fps * rng.lognormal(0.0, 0.2))))
+            stage, tau = _rollout_state(kind, num_stages, t, rng)
+            frames = render_progress_frames(stage, tau, image_size, rng)
+            joint = np.stack([stage.astype(np.float32), tau.astype(np.float32),
+                              rng.normal(0, 0.01, t).astype(np.float32)], -1)
+            yield Episode(
+                episode_id=f"{id_prefix}{kind}_{i:03d}", task=task, fps=fps, images={"top": frames},
+                joint_state=joint, action=np.diff(joint, axis=0, prepend=joint[:1]),
+                tags={"source": "synthetic", "outcome": kind},
+            )
