@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import optax
 
 from sarm_jax.models.sarm import Backbone, MLPHead
-from sarm_jax.models.sarm_learner import INPUT_KEYS, masked_mean
+from sarm_jax.models.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
 
 
 class ReWiNDModel(nn.Module):
@@ -53,12 +53,7 @@ class ReWiNDLearner(struct.PyTreeNode):
         return mse, {"loss": mse, "progress_mse": mse}
 
     def update(self, batch):
-        rng = jax.random.fold_in(self.rng, self.step)
-        grads, info = jax.grad(self.loss, has_aux=True)(self.params, batch, rng)
-        updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
-        info["grad_norm"] = optax.tree_utils.tree_norm(grads)
-        return self.replace(step=self.step + 1, params=optax.apply_updates(self.params, updates),
-                            opt_state=opt_state), info
+        return gradient_step(self, batch)
 
     def predict(self, inputs) -> dict:
         inputs = {k: inputs[k] for k in INPUT_KEYS if k in inputs}

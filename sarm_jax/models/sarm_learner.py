@@ -10,14 +10,13 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-import flax
 import flax.struct as struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress, stage_valid
+from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
 TARGET_KEYS = ("stage", "tau", "progress")
@@ -100,12 +99,7 @@ class SARMLearner(struct.PyTreeNode):
         return stage_loss + tau_loss, info
 
     def update(self, batch) -> tuple["SARMLearner", dict]:
-        rng = jax.random.fold_in(self.rng, self.step)
-        grads, info = jax.grad(self.loss, has_aux=True)(self.params, batch, rng)
-        updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
-        params = optax.apply_updates(self.params, updates)
-        info["grad_norm"] = optax.tree_utils.tree_norm(grads)
-        return self.replace(step=self.step + 1, params=params, opt_state=opt_state), info
+        return gradient_step(self, batch)
 
     def predict(self, inputs) -> dict:
         """Stage, tau and progress per slot, conditioned on the predicted stage (inference)."""
@@ -122,6 +116,16 @@ class SARMLearner(struct.PyTreeNode):
         return info
 
 
+def gradient_step(learner, batch):
+    """One optimizer step of a learner with `loss(params, batch, rng)`; dropout keys from (rng, step)."""
+    rng = jax.random.fold_in(learner.rng, learner.step)
+    grads, info = jax.grad(learner.loss, has_aux=True)(learner.params, batch, rng)
+    updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
+    info["grad_norm"] = optax.tree_utils.tree_norm(grads)
+    return learner.replace(step=learner.step + 1, params=optax.apply_updates(learner.params, updates),
+                           opt_state=opt_state), info
+
+
 def pad_priors(proportions: Sequence[np.ndarray]) -> np.ndarray:
     k_max = max(len(p) for p in proportions)
     out = np.zeros((len(proportions), k_max), np.float32)
@@ -134,4 +138,3 @@ def count_params(tree) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
 
 
-__all__ = ["SARMLearner", "make_optimizer", "masked_mean", "pad_priors", "count_params", "stage_valid", "flax"]
