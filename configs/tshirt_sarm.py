@@ -58,6 +58,8 @@ def get_config(arg=None):
     c.data.fps = 30  # [paper]
     c.data.cameras = ("top",)  # [paper] wrist cameras excluded from the final design
     c.data.use_joint_state = True  # [paper]
+    c.data.train_on = ()  # dataset names trained on; empty: all
+    c.data.cache_dir = ""  # default: beside each dataset
     c.data.missing_hint = (
         "It needs two RLDS datasets of T-shirt folding demonstrations written by sarm_jax "
         "(top camera at 30 fps, joint state, subtask annotations under the 'sparse' protocol "
@@ -84,8 +86,11 @@ def get_config(arg=None):
     c.encoder.name = "clip-vit-base-patch32"  # [paper]
     c.encoder.checkpoint = "~/models/clip-vit-base-patch32"  # local Hugging Face directory
     c.encoder.embed_dim = 512
+    c.encoder.image_size = 224
 
     c.model = ml_collections.ConfigDict()
+    c.model.kind = "sarm"  # or "rewind" (the ReWiND baseline, matched backbone)
+    c.model.dtype = "auto"  # bf16 compute on GPU, fp32 on CPU
     c.model.num_layers = 8  # [paper]
     c.model.num_heads = 12  # [paper]
     c.model.d_model = 768  # [paper]
@@ -106,10 +111,26 @@ def get_config(arg=None):
     c.train.eval_every_steps = 500
     c.train.checkpoint_every_steps = 1000
     c.train.max_steps = -1  # -1: `epochs` decides
+    c.train.log_every_steps = 50
+    c.train.halt_after_steps = -1
+    c.train.progress = True
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.mode = "sparse"  # [paper] two-scheme models are evaluated in sparse mode
+    c.eval.holdout_from = ()  # default: the hold-out of every trained dataset (union of each 10%)
+    c.eval.batch_size = 1024
+    c.eval.num_plots = 8
+    c.eval.brightness = 0.0  # 0.3 for the paper's SARM (VB)
+    c.eval.checkpoint = ""  # evaluate a model trained elsewhere instead of training
+    # Policy rollouts (an RLDS dataset whose episodes carry tags['outcome'] in SE/PSE/FE), if any.
+    c.eval.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
 
     if arg.smoke:
         c.model.num_layers, c.model.num_heads, c.model.d_model = 1, 2, 32
         c.model.mlp_dim, c.model.head_dim = 64, 32
         c.train.batch_size, c.train.epochs = 4, 1
         c.train.max_steps = 2
+        c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 1, 2, 2
+        c.train.progress = False
+        c.eval.batch_size, c.eval.num_plots = 64, 1
     return c
