@@ -1,0 +1,107 @@
+"""The MJX cube-lift env: API, determinism, batched == per-world, auto-reset, no NaNs, demos.
+
+MJX compiles slowly on CPU, so the module jits five functions once and reuses them.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sarm_jax.envs import make_env, rollouts
+from sarm_jax.envs.base import ACTION_SIZE, JOINT_STATE_SIZE, State
+from sarm_jax.envs.wrappers import AutoReset
+
+B = 3
+MAX_STEPS = 40  # short episodes so random rollouts cross several auto-resets
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("cube_lift", max_steps=MAX_STEPS)
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    batch = AutoReset(env, B)
+    return {"reset": jax.jit(env.reset), "step": jax.jit(env.step),
+            "breset": jax.jit(batch.reset), "bstep": jax.jit(batch.step)}
+
+
+def _actions(env, key, n):
+    noise = 0.5 * jax.random.normal(key, (n, B, ACTION_SIZE)) * jnp.array([1, 1, 1, 1, 1, 1, 0.1])
+    return env.home_action + noise
+
+
+def test_reset_and_observation(env, fns):
+    s = fns["reset"](jax.random.key(0))
+    assert isinstance(s, State)
+    assert s.obs["joint_state"].shape == (JOINT_STATE_SIZE,)
+    assert s.obs["gripper_opening"].shape == (1,)
+    assert s.obs["cube_pos"].shape == (1, 3) and s.obs["privileged"].shape == (22,)
+    c = np.asarray(s.obs["cube_pos"][0])
+    cfg = env.config
+    assert cfg.cube_x[0] <= c[0] <= cfg.cube_x[1] and cfg.cube_y[0] <= c[1] <= cfg.cube_y[1]
+    assert abs(c[2] - 0.025) < 1e-6
+    np.testing.assert_allclose(s.obs["grasp_pos"], s.data.site_xpos[env.index.grasp_site], atol=1e-5)
+    assert not bool(s.done) and float(s.reward) == 0.0
+    assert set(s.metrics) == {"reward/lifted", "cube_height", "in_goal", "grasped", "goal_distance"}
+    other = fns["reset"](jax.random.key(1))
+    assert not np.allclose(other.obs["cube_pos"], s.obs["cube_pos"])
+
+
+def test_determinism_and_batched_equals_loop(env, fns):
+    acts = _actions(env, jax.random.key(5), 6)
+
+    def run():
+        s = fns["breset"](jax.random.key(3))
+        for a in acts:
+            s = fns["bstep"](s, a)
+        return s
+
+    s1, s2 = run(), run()
+    for a, b in zip(jax.tree.leaves(s1.data), jax.tree.leaves(s2.data)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # same seed, same bits
+    # per-world loop from the same per-world keys
+    keys = jax.random.split(jax.random.key(3), B)
+    for i in range(B):
+        s = fns["reset"](keys[i])
+        for a in acts:
+            s = fns["step"](s, a[i])
+        np.testing.assert_allclose(s.data.qpos, s1.data.qpos[i], atol=2e-4)
+        np.testing.assert_allclose(s.obs["joint_state"], s1.obs["joint_state"][i], atol=2e-3)
+        assert int(s.info["step"]) == int(s1.info["step"][i]) == len(acts)
+
+
+def test_long_random_rollout_auto_resets_without_nans(env, fns):
+    s = fns["breset"](jax.random.key(11))
+    firsts = [np.asarray(s.info["cube_init"])]
+    n_done = 0
+    for a in _actions(env, jax.random.key(12), 2 * MAX_STEPS + 5):
+        s = fns["bstep"](s, a)
+        assert np.all(np.isfinite(np.asarray(s.data.qpos))) and np.all(np.isfinite(np.asarray(s.data.qvel)))
+        assert np.all(np.isfinite(np.asarray(s.obs["joint_state"])))
+        if np.any(s.done):
+            d = np.asarray(s.done)
+            assert np.all(np.asarray(s.info["step"])[d] == 0)  # a fresh episode
+            assert np.all(np.asarray(s.info["truncation"])[d])  # random arms never succeed
+            firsts.append(np.asarray(s.info["cube_init"]))
+            n_done += int(d.sum())
+    assert n_done == 2 * B
+    inits = np.concatenate(firsts)  # [episodes, 3]: every world, every episode re-randomised
+    assert len(np.unique(inits[:, 0])) == len(inits)
+
+
+def test_expert_demonstrator_on_mjx_physics(env):
+    """The scripted expert also succeeds on MJX physics (same seeds as the host backend)."""
+    lift = make_env("cube_lift")
+    r = rollouts.rollout_mjx(lift, jax.random.key(21), ["expert"] * 2, horizon=140)
+    assert r.success.all()
+    for i in range(2):
+        subs = rollouts.stage_annotations(r.stage[i, : r.length[i]], lift.protocols["dense"])
+        assert [s.name for s in subs] == list(lift.protocols["dense"])
+        assert subs[-1].end == r.length[i] - 1
+    h = rollouts.rollout_host(lift, jax.random.key(21), ["expert"] * 2, horizon=140)
+    # same initial state for the same keys on both backends
+    np.testing.assert_allclose(h.qpos[:, 0], r.qpos[:, 0], atol=1e-6)
+    assert np.all(np.abs(h.length - r.length) < 30)
