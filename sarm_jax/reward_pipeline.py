@@ -6,6 +6,8 @@ path holds no finished dataset (`path` empty: `<workdir>/data/<name>`), resumabl
   synthetic            `sarm_jax.data.synthetic` episodes: pixels and joint state show the task
                        state, durations vary, a fraction of annotations is defective.
   synthetic_rollouts   unannotated SE / PSE / FE rollouts (`eval.rollouts`), tagged by outcome.
+  sim                  one set of the MJX tasks' scripted demonstrations or rollouts
+                       (`sarm_jax.envs.generate`; see configs/sim_sarm.py).
 """
 
 from __future__ import annotations
@@ -43,7 +45,21 @@ def _generate_synthetic_rollouts(entry, name: str, path: Path, seed: int) -> Non
                 writer.add(ep)
 
 
-GENERATORS = {"synthetic": _generate_synthetic, "synthetic_rollouts": _generate_synthetic_rollouts}
+def _generate_sim(entry, name: str, path: Path, seed: int) -> None:
+    """One set of `sarm_jax.envs.generate` (the fields of configs/make_sim_dataset.py's sets)."""
+    from sarm_jax.envs.generate import generate_set
+
+    g = ml_collections.ConfigDict(entry.generate.to_dict())
+    settings = ml_collections.ConfigDict({k: g[k] for k in (
+        "seed", "resolution", "cameras", "image_format", "batch_size", "sim_threads", "render_processes")})
+    spec = ml_collections.ConfigDict({k: g[k] for k in (
+        "task", "episodes", "profiles", "protocols", "annotate", "failures", "env")})
+    spec.name = path.name  # the set's directory is <root>/<name>
+    generate_set(settings, spec, path.parent)
+
+
+GENERATORS = {"synthetic": _generate_synthetic, "synthetic_rollouts": _generate_synthetic_rollouts,
+              "sim": _generate_sim}
 
 
 def _prepare(entry, name: str, workdir: Path, seed: int) -> None:

@@ -1,0 +1,105 @@
+r"""SARM on the simulated MuJoCo tasks: generate demonstrations, train, evaluate, label.
+
+Command:
+  python launch.py --config=configs/sim_sarm.py --workdir=workdirs/sim_sarm               # cube-lift
+  python launch.py --config=configs/sim_sarm.py:unload --workdir=workdirs/sim_sarm_unload
+  python launch.py --config=configs/sim_sarm.py:demo --workdir=workdirs/demo              # ~CPU minutes
+  python launch.py --config=experiments/sweeps/table1.py:base=configs/sim_sarm.py --workdir=workdirs/table1
+
+Generates (once, resumably, into <workdir>/data/) the task's mixed-quality demonstrations of
+expert / average / poor scripted operators with automatic subtask annotations — a
+sparse-annotated set and a dense-annotated set of distinct episodes, the paper's 500 and 200 —
+and 12 SE / 12 PSE / 12 FE rollouts labelled by simulator ground truth; trains the stage and
+subtask models with twin heads on the union (a small conv encoder on the top camera trained
+jointly, joint state, learned task text), evaluates the hold-out Demo MSE in sparse mode and the
+rollout classification (rho, per-class counts), and writes plots, metrics and checkpoints.
+
+Variants (after ':'):
+  unload   the long-horizon unload task instead of cube-lift
+  demo     a small set and a short run, for the README's main job on a 2-core CPU
+  smoke    a handful of episodes, a tiny model, a few steps (tests)
+  rewind   the ReWiND baseline on the same data
+"""
+
+import ml_collections
+
+from sarm_jax.configlib import parse_arg
+
+MIXED = {"expert": 0.4, "average": 0.4, "poor": 0.2}
+
+
+def _sim(task, episodes, profiles, protocols, failures=None, resolution=64, env=None, seed=0):
+    return {
+        "task": task, "episodes": episodes, "profiles": dict(profiles), "protocols": tuple(protocols),
+        "annotate": episodes, "failures": dict(failures or {}), "env": dict(env or {}),
+        "seed": seed, "resolution": resolution, "cameras": ("top", "left_wrist"), "image_format": "raw",
+        "batch_size": 64, "sim_threads": 2, "render_processes": 2,
+    }
+
+
+def _eval_failures(task, per_class):
+    half = per_class // 2
+    pse = {"drop_giveup": per_class} if task == "cube_lift" else {"stop_after_one": half, "drop_giveup": per_class - half}
+    return {**pse, "miss_giveup": half, "push_away": per_class - half}
+
+
+def get_config(arg=None):
+    arg = parse_arg(arg, unload=False, demo=False, smoke=False, rewind=False, resolution=64)
+    task = "unload" if arg.unload else "cube_lift"
+    n_sparse, n_dense, per_class = 500, 200, 12
+    if arg.demo:
+        n_sparse, n_dense, per_class = 48, 24, 4
+    if arg.smoke:
+        n_sparse, n_dense, per_class = 4, 4, 1
+    resolution = 32 if arg.smoke else arg.resolution
+    env = {"n_cubes": 2} if (task == "unload" and (arg.smoke or arg.demo)) else {}
+    c = ml_collections.ConfigDict()
+    c.job = "sarm_jax.reward_pipeline:run"
+    c.seed = 0
+    c.data = ml_collections.ConfigDict()
+    c.data.datasets = ml_collections.ConfigDict({
+        "sparse": {"path": "", "protocol": "sparse", "generator": "sim",
+                   "generate": _sim(task, n_sparse, MIXED, ("sparse",), resolution=resolution, env=env)},
+        "dense": {"path": "", "protocol": "dense", "generator": "sim",
+                  "generate": _sim(task, n_dense, MIXED, ("dense",), resolution=resolution, env=env, seed=1)},
+    })
+    c.data.train_on = ()
+    c.data.cameras = ("top",)  # paper default: top camera only
+    c.data.use_joint_state = True
+    c.data.cache_dir = ""
+    c.protocols = ml_collections.ConfigDict()  # taken from the datasets
+    c.window = ml_collections.ConfigDict(dict(observation_steps=8, frame_gap=30, max_rewind=4,
+                                              rewind_prob=0.8, perturb_prob=0.2))
+    c.encoder = ml_collections.ConfigDict({"kind": "conv", "image_size": min(64, resolution)})
+    c.model = ml_collections.ConfigDict(dict(
+        kind="rewind" if arg.rewind else "sarm", d_model=256, num_layers=4, num_heads=8, mlp_dim=1024,
+        head_layers=2, head_dim=256, dropout=0.1, stage_conditioning_gt_prob=0.75, dtype="auto"))
+    c.train = ml_collections.ConfigDict(dict(
+        learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
+        grad_clip_norm=1.0, log_every_steps=50, eval_every_steps=500, checkpoint_every_steps=1000,
+        halt_after_steps=-1, progress=True))
+    c.eval = ml_collections.ConfigDict(dict(
+        mode="sparse", batch_size=256, num_plots=6, holdout_from=(), brightness=0.0, checkpoint=""))
+    c.eval.rollouts = ml_collections.ConfigDict({
+        "path": "", "generator": "sim",
+        "generate": _sim(task, 3 * per_class, {"expert": 1}, ("sparse", "dense"),
+                         failures=_eval_failures(task, per_class), resolution=resolution, env=env, seed=2),
+    })
+    if arg.demo:
+        c.model.d_model, c.model.num_layers, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 128, 2, 4, 256, 128
+        c.model.dropout = 0.0
+        c.encoder.image_size = 32
+        c.train.batch_size, c.train.max_steps, c.train.learning_rate = 32, 600, 1e-3
+        c.train.eval_every_steps, c.train.checkpoint_every_steps = 200, 300
+    if arg.smoke:
+        c.model.d_model, c.model.num_layers, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 32, 1, 2, 64, 32
+        c.model.dropout = 0.0
+        c.encoder.image_size = 16
+        c.train.batch_size, c.train.max_steps = 8, 4
+        c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 1, 2, 2
+        c.train.progress = False
+        c.eval.batch_size, c.eval.num_plots = 64, 1
+        for name in ("sparse", "dense"):
+            c.data.datasets[name].generate.render_processes = 1
+        c.eval.rollouts.generate.render_processes = 1
+    return c
