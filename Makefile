@@ -12,8 +12,15 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: demo test setup system-deps clean
 
+# Main job (about 15-20 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
+# SARM and ReWiND trained and evaluated (table + pictures); per-frame progress labels.
 demo: $(STAMP)
-	$(PY) launch.py --config=configs/label_demo.py --workdir=$(WORKDIR)
+	$(PY) launch.py --config=configs/label_demo.py:smoke --workdir=$(WORKDIR)/annotation_labels
+	$(PY) launch.py --config=experiments/sweeps/table1.py:base=configs/sim_sarm.py,base_arg=demo \
+	    --only=SARM,ReWiND --workdir=$(WORKDIR)
+	$(PY) launch.py --config=configs/label_progress.py --workdir=$(WORKDIR)/label_progress \
+	    --config.checkpoint=$(WORKDIR)/SARM --config.dataset=$(WORKDIR)/data/sparse
+	@cat $(WORKDIR)/summary.md
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests

@@ -1,0 +1,29 @@
+"""The README main job's pipeline at smoke size: MJX-task data -> SARM -> evaluation -> labels."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from sarm_jax import configlib
+from sarm_jax.label_progress import label_dataset
+from sarm_jax.reward_pipeline import run
+from sarm_jax.train import RewardModel
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_sim_pipeline_smoke(tmp_path):
+    c = configlib.load_config(str(REPO / "configs/sim_sarm.py") + ":smoke")
+    metrics = run(c, str(tmp_path))
+    assert metrics["steps"] == 4 and np.isfinite(metrics["demo_mse"])
+    ev = json.loads((tmp_path / "rollout_eval.json").read_text())
+    assert sorted(ev["truth"]) == ["FE", "PSE", "SE"]  # one rollout of each class, by simulator truth
+    assert len(ev["labels"]) == 3 and -1 <= ev["rho"] <= 1
+    for key in ("SE", "PSE", "FE"):
+        assert metrics[key].endswith("/1")
+    model, learner = RewardModel.from_checkpoint(tmp_path)
+    assert model.protocol_names["sparse"] == ("reach the cube", "grasp and lift the cube into the goal region")
+    z = np.load(label_dataset(model, learner, tmp_path / "data/sparse", batch_size=64))
+    assert z["progress_sparse"].shape == z["progress_dense"].shape == (int(z["offsets"][-1]),)
+    assert (tmp_path / "loss_curves.png").exists() and list((tmp_path / "rollout_progress").glob("*.png"))
