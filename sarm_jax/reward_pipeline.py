@@ -71,7 +71,7 @@ def _prepare(entry, name: str, workdir: Path, seed: int) -> None:
     # A generated dataset's relative path is relative to the workdir (a sweep shares "../data/x").
     path = Path(entry.path).expanduser() if entry.path else Path("data") / name
     path = path if path.is_absolute() else (workdir / path).resolve()
-    if not (path / rlds.INDEX_FILE).exists():
+    if not rlds.is_complete(path):
         print(f"generating dataset {name!r} ({generator}) into {path}")
         GENERATORS[generator](entry, name, path, seed)
     entry.path = str(path)

@@ -33,7 +33,7 @@ def perturb_brightness(frames: np.ndarray, deltas: np.ndarray) -> np.ndarray:
 def brightness_copy(ds: rlds.EpisodeDataset, out, *, max_delta: float = 0.3, seed: int = 0,
                     episodes: Sequence[int] | None = None, name: str | None = None) -> Path:
     out = Path(out)
-    if (out / rlds.INDEX_FILE).exists():
+    if rlds.is_complete(out):
         return out
     indices = range(len(ds)) if episodes is None else episodes
     with rlds.DatasetWriter(out, name=name or f"{ds.summary.get('name', 'dataset')}_vb", protocols=ds.protocols,

@@ -483,7 +483,8 @@ def _staging_dir(directory: pathlib.Path) -> pathlib.Path:
     return directory.parent / f".{directory.name}.incomplete"
 
 
-def _is_complete(directory: pathlib.Path) -> bool:
+def is_complete(directory: pathlib.Path) -> bool:
+    """Whether a finished dataset is at `directory` (what a resumable generator skips)."""
     return (directory / INDEX_FILE).is_file() and (directory / "dataset_info.json").is_file()
 
 
@@ -552,7 +553,7 @@ class DatasetWriter:
         self._ids: set[str] = set()
 
         if self.directory.exists() and not overwrite:
-            what = "a complete dataset" if _is_complete(self.directory) else "something"
+            what = "a complete dataset" if is_complete(self.directory) else "something"
             raise DatasetError(f"{self.directory} already holds {what}; pass overwrite=True to replace it")
         if self._staging.exists():
             if resume:

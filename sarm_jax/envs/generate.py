@@ -97,10 +97,10 @@ def _episode(env, spec, i: int, ep: dict, images: dict, profile: str, failure: s
 
 
 def generate_set(config, spec, root: pathlib.Path, progress=None) -> dict[str, float]:
-    from sarm_jax.data.rlds import DatasetWriter, _is_complete
+    from sarm_jax.data.rlds import DatasetWriter, is_complete
 
     directory = root / spec.name
-    if _is_complete(directory):
+    if is_complete(directory):
         return {f"{spec.name}/skipped": 1.0}
     env = make_env(spec.task, **dict(spec.get("env", {}) or {}))
     unknown = [p for p in spec.protocols if p not in env.protocols]
