@@ -17,7 +17,6 @@ each episode, off by default because RA-BC uses the raw progress deltas of the p
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import time
 import types
@@ -28,10 +27,9 @@ import numpy as np
 
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.rlds import EpisodeDataset
-from sarm_jax.data.sampling import full_window
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 from sarm_jax.reward_data import RewardData, WindowInputs, load_frozen_encoder, open_store
-from sarm_jax.train import RewardModel
+from sarm_jax.train import RewardModel, predict_frames
 
 
 def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:
@@ -54,41 +52,27 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
     metas = [ds.metadata(i) for i in range(len(ds))]
-    encoder = load_frozen_encoder(cfg) if cfg.encoder.kind == "clip" else None
-    store = open_store(cfg, ds, "label", encoder, sorted({m["task"] for m in metas} | set(model.texts)))
     unknown = sorted({m["task"] for m in metas} - set(model.texts))
     if unknown and cfg.encoder.kind != "clip":
         raise ConfigError(f"{ds.path}: tasks {unknown[:3]} were not in the reward model's training data, "
                           "and its learned text table cannot embed them")
+    texts = model.texts_for(m["task"] for m in metas)
+    encoder = load_frozen_encoder(cfg) if cfg.encoder.kind == "clip" else None
+    store = open_store(cfg, ds, "label", encoder, sorted(texts))
     episodes = [types.SimpleNamespace(episode_id=f"label/{m['episode_id']}", task=m["task"]) for m in metas]
     data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
-    texts_all = model.texts + tuple(sorted({m["task"] for m in metas} - set(model.texts)))
-    inputs_fn = WindowInputs(data, episodes, texts_all, cfg.encoder.kind, cfg.data.use_joint_state)
+    inputs_fn = WindowInputs(data, episodes, texts, cfg.encoder.kind)
     lengths = np.array([m["num_frames"] for m in metas], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     episode_of = np.repeat(np.arange(len(metas)), lengths)
     frame_of = np.arange(offsets[-1]) - offsets[episode_of]
-    texts = model.texts + tuple(sorted({m["task"] for m in metas} - set(model.texts)))  # frozen encoder: any text
-    text_of = np.array([texts.index(m["task"]) for m in metas], np.int32)
     predict = jax.jit(lambda l, x: l.predict(x)["progress"])
     heads = model.protocols if model.kind == "sarm" else ("progress",)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
-    n, slot = int(offsets[-1]), model.spec.observation_steps
-    # Rewind slots are empty when labelling; masked slots change nothing, so leave them out.
-    spec = dataclasses.replace(model.spec, max_rewind=0)
+    n = int(offsets[-1])
     t0 = time.perf_counter()
     for h, head in enumerate(heads):
-        out = np.zeros(n, np.float32)
-        for a in range(0, n, batch_size):
-            sel = np.arange(a, min(n, a + batch_size))
-            sel = np.pad(sel, (0, batch_size - sel.size), mode="edge")  # one shape, one compile
-            ep, t = episode_of[sel], frame_of[sel]
-            idx, mask = full_window(t, np.zeros_like(t), spec)
-            batch = {"episode": ep, "indices": idx, "mask": mask, "text_id": text_of[ep],
-                     "protocol": np.full(batch_size, h, np.int32)}
-            y = np.asarray(predict(learner, inputs_fn(batch)))[:, slot]
-            k = min(batch_size, n - a)
-            out[a : a + k] = y[:k]
+        out = predict_frames(model, learner, inputs_fn, episode_of, frame_of, np.full(n, h), predict, batch_size)
         key = f"progress_{head}" if model.kind == "sarm" else "progress"
         arrays[key] = out
         if smoothing_window > 1:

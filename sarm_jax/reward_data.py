@@ -19,7 +19,6 @@ from sarm_jax.data import annotations as ann
 from sarm_jax.data.frame_store import FrameStore
 from sarm_jax.data.labels import EpisodeLabels, build_labels
 from sarm_jax.data.rlds import EpisodeDataset, format_summary
-from sarm_jax.data.sampling import full_window
 
 # Protocols in a fixed order: the model's head index of a protocol is its position here.
 PROTOCOL_ORDER = ("sparse", "dense")
@@ -215,14 +214,16 @@ class WindowInputs:
     """Turns sampler output (episode indices into `episodes`, slot frame indices) into model inputs."""
 
     def __init__(self, data: RewardData, episodes: Sequence[EpisodeLabels], texts: Sequence[str],
-                 encoder: str, use_joint_state: bool, batch_texts: Sequence[str] | None = None):
+                 encoder: str, batch_texts: Sequence[str] | None = None):
         """`texts` is the model's text table; `batch_texts` the table the batches' text ids index
         (a sampler's `texts`; defaults to the model's)."""
         self.data = data
         self.episodes = list(episodes)
         self.encoder = encoder
-        self.use_joint_state = use_joint_state
         self.texts = tuple(texts)
+        # Each episode's own task in the model's table (-1: not in it), for un-augmented windows.
+        self.task_ids = np.array([self.texts.index(e.task) if e.task in self.texts else -1 for e in self.episodes],
+                                 np.int32)
         batch_texts = self.texts if batch_texts is None else tuple(batch_texts)
         unseen = [t for t in batch_texts if t not in self.texts]
         if unseen and encoder != "clip":
@@ -276,11 +277,3 @@ class WindowInputs:
             if key in batch:
                 out[key] = batch[key]
         return out
-
-
-def frame_windows(num_frames: int, frames: np.ndarray, spec) -> tuple[np.ndarray, np.ndarray]:
-    """Un-augmented windows ending at each of `frames` (labelling and evaluation)."""
-    frames = np.asarray(frames, np.int64)
-    if frames.size and (frames.min() < 0 or frames.max() >= num_frames):
-        raise ValueError(f"frames outside an episode of {num_frames} frames")
-    return full_window(frames, np.zeros_like(frames), spec)

@@ -32,12 +32,11 @@ import numpy as np
 from sarm_jax import parallel, plotting
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.configlib import ConfigError
-from sarm_jax.data.labels import EpisodeLabels
-from sarm_jax.data.sampling import WindowSampler, WindowSpec
+from sarm_jax.data.sampling import WindowSampler, WindowSpec, full_window
 from sarm_jax.evaluation import demo_mse
 from sarm_jax.fileio import atomic_write_json, atomic_write_text
 from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
-from sarm_jax.reward_data import PROTOCOL_ORDER, RewardData, WindowInputs, frame_windows, load_reward_data
+from sarm_jax.reward_data import PROTOCOL_ORDER, RewardData, WindowInputs, load_reward_data
 
 
 class TrainingError(RuntimeError):
@@ -75,6 +74,10 @@ class RewardModel:
         self.num_stages = [len(self.protocol_names[p]) for p in self.protocols]
         self.priors = pad_priors([self.proportions[p] for p in self.protocols])
         self.kind = config.model.get("kind", "sarm")
+
+    def texts_for(self, tasks) -> tuple[str, ...]:
+        """The model's text table, extended by tasks it never saw (a frozen text encoder embeds any)."""
+        return self.texts + tuple(sorted(set(tasks) - set(self.texts)))
 
     def create_learner(self, example: dict, total_steps: int):
         t = self.config.train
@@ -140,22 +143,37 @@ def _curve_plot(workdir: Path, history: list[dict]) -> None:
     atomic_write_text(workdir / "train_log.csv", buf.getvalue())
 
 
+def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode, frames, protocol,
+                   predict_fn, batch_size: int) -> np.ndarray:
+    """Progress at frames[i] of episodes[i] (indices into `inputs_fn.episodes`), through head protocol[i].
+
+    Each frame's window (episode start + N frames, no rewind slots: empty slots are masked and
+    change nothing, so they are left out) with the episode's own task text; fixed-size padded
+    batches, so one compile serves every call.
+    """
+    spec = dataclasses.replace(model.spec, max_rewind=0)
+    episode, frames, protocol = (np.asarray(x, np.int64) for x in (episode, frames, protocol))
+    text_id = inputs_fn.task_ids[episode]
+    if (text_id < 0).any():
+        raise ConfigError(f"episode {inputs_fn.episodes[int(episode[np.argmax(text_id < 0)])].episode_id!r}: "
+                          "its task is not in the model's text table")
+    n = episode.size
+    out = np.zeros(n, np.float32)
+    for a in range(0, n, batch_size):
+        sel = np.pad(np.arange(a, min(n, a + batch_size)), (0, max(0, a + batch_size - n)), mode="edge")
+        idx, mask = full_window(frames[sel], np.zeros(batch_size, np.int64), spec)
+        batch = {"episode": episode[sel], "indices": idx, "mask": mask, "text_id": text_id[sel],
+                 "protocol": protocol[sel].astype(np.int32)}
+        k = min(batch_size, n - a)
+        out[a : a + k] = np.asarray(predict_fn(learner, inputs_fn(batch)))[:k, spec.observation_steps]
+    return out
+
+
 def predict_episode(model: RewardModel, learner, inputs_fn: WindowInputs, episode: int, num_frames: int,
                     protocol: int, predict_fn, batch_size: int) -> np.ndarray:
     """Progress of every frame of one episode (the prediction at each window's current slot)."""
-    spec = dataclasses.replace(model.spec, max_rewind=0)  # no rewind when evaluating: drop those slots
-    out = np.zeros(num_frames, np.float32)
-    text_id = inputs_fn.texts.index(inputs_fn.episodes[episode].task)
-    for a in range(0, num_frames, batch_size):
-        frames = np.arange(a, min(num_frames, a + batch_size))
-        n = frames.size
-        frames_p = np.pad(frames, (0, batch_size - n), mode="edge")  # fixed shape: one compile
-        idx, mask = frame_windows(num_frames, frames_p, spec)
-        batch = {"episode": np.full(batch_size, episode), "indices": idx, "mask": mask,
-                 "text_id": np.full(batch_size, text_id, np.int32), "protocol": np.full(batch_size, protocol, np.int32)}
-        pred = predict_fn(learner, inputs_fn(batch))
-        out[a : a + n] = np.asarray(pred)[:n, spec.observation_steps]
-    return out
+    return predict_frames(model, learner, inputs_fn, np.full(num_frames, episode), np.arange(num_frames),
+                          np.full(num_frames, protocol), predict_fn, batch_size)
 
 
 def train_and_evaluate(config, workdir: str) -> dict[str, float]:
@@ -173,7 +191,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     spec = WindowSpec.from_config(config.window)
     sampler = WindowSampler(data.train, spec, seed=config.seed, protocols=data.protocol_names)
     model = RewardModel(config, data.protocols, data.proportions, sampler.texts, spec)
-    inputs_fn = WindowInputs(data, data.train, sampler.texts, config.encoder.kind, config.data.use_joint_state)
+    inputs_fn = WindowInputs(data, data.train, sampler.texts, config.encoder.kind)
 
     t = config.train
     batch_size = int(t.batch_size)
@@ -205,8 +223,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     if own_holdout:
         ho_sampler = WindowSampler(own_holdout, WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0),
                                    seed=config.seed + 1, protocols=data.protocol_names, wrong_instructions=())
-        ho_inputs = WindowInputs(data, own_holdout, sampler.texts, config.encoder.kind, config.data.use_joint_state,
-                                 batch_texts=ho_sampler.texts)
+        ho_inputs = WindowInputs(data, own_holdout, sampler.texts, config.encoder.kind, batch_texts=ho_sampler.texts)
         eval_batch = parallel.shard_batch(ho_inputs(ho_sampler.sample(0, batch_size)), mesh)
 
     from tensorboardX import SummaryWriter
@@ -273,8 +290,7 @@ def head_for(model: RewardModel, mode: str, protocol: str | None) -> int:
 
 
 def _curves(config, model, learner, data, episodes, heads) -> list[np.ndarray]:
-    inputs_fn = WindowInputs(data, episodes, model.texts + tuple(sorted({e.task for e in episodes} - set(model.texts))),
-                             config.encoder.kind, config.data.use_joint_state)
+    inputs_fn = WindowInputs(data, episodes, model.texts_for(e.task for e in episodes), config.encoder.kind)
     predict_fn = jax.jit(lambda l, x: l.predict(x)["progress"])
     bs = int(config.eval.get("batch_size", 256))
     return [predict_episode(model, learner, inputs_fn, i, e.num_frames, h, predict_fn, bs)

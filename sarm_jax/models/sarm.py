@@ -182,12 +182,6 @@ class SubtaskModel(nn.Module):
         return jax.nn.sigmoid(raw[..., 0])
 
 
-def stage_valid(num_stages: Sequence[int], protocol):
-    """[B, k_max] mask of the stages that exist in each sample's protocol."""
-    k = jnp.asarray(num_stages)[protocol]
-    return jnp.arange(max(num_stages))[None, :] < k[:, None]
-
-
 def predict_progress(stage_logits, tau, priors, protocol):
     """Inference-side progress: argmax stage, then y = P_{k-1} + alpha_bar_k * tau.
 

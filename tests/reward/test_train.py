@@ -111,7 +111,7 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     ep = next(e for e in data.holdout if e.episode_id.startswith("dense/"))
     local = ep.episode_id.split("/", 1)[1]
     i = list(z["episode_ids"]).index(local)
-    inputs_fn = WindowInputs(data, data.holdout, model.texts, "state", True)
+    inputs_fn = WindowInputs(data, data.holdout, model.texts, "state")
     y = predict_episode(model, learner, inputs_fn, data.holdout.index(ep), ep.num_frames, 1,
                         jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
     np.testing.assert_allclose(z["progress_dense"][z["offsets"][i]:z["offsets"][i + 1]], y, atol=1e-5)

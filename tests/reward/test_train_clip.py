@@ -33,7 +33,7 @@ def test_clip_encoder_path_end_to_end(tmp_path):
     # Batches carry cached frame embeddings and the task's text embedding, never pixels.
     data = load_reward_data(c)
     model, learner = RewardModel.from_checkpoint(tmp_path / "wd")
-    inputs = WindowInputs(data, data.train, model.texts, "clip", True)
+    inputs = WindowInputs(data, data.train, model.texts, "clip")
     from sarm_jax.data.sampling import WindowSampler
 
     sampler = WindowSampler(data.train, model.spec, seed=0, protocols=model.protocols)
