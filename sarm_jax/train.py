@@ -49,12 +49,25 @@ def compute_dtype(name: str):
     return jnp.dtype(name)
 
 
+def fuse_models(value) -> bool:
+    """`model.fuse_models`: "auto" fuses on GPUs, where a small-batch step is latency-bound."""
+    if isinstance(value, bool):
+        return value
+    text = str(value).lower()
+    if text == "auto":
+        return jax.default_backend() == "gpu"
+    if text in ("true", "false"):
+        return text == "true"
+    raise ConfigError(f"model.fuse_models must be 'auto', True or False, got {value!r}")
+
+
 def backbone_config(config, text_vocab: int) -> dict:
     m = config.model
     return dict(
         d_model=m.d_model, num_layers=m.num_layers, num_heads=m.num_heads, mlp_dim=m.mlp_dim,
         dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
         text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
+        attention=m.get("attention", "xla"),
     )
 
 
@@ -91,7 +104,8 @@ class RewardModel:
                                         self.config.model.head_layers)
         return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx,
                                   self.config.model.head_dim, self.config.model.head_layers,
-                                  self.config.model.stage_conditioning_gt_prob)
+                                  self.config.model.stage_conditioning_gt_prob,
+                                  fuse_models(self.config.model.get("fuse_models", "auto")))
 
     def metadata(self, example: dict, total_steps: int) -> dict:
         return {

@@ -1,27 +1,399 @@
-r"""SARM labelling throughput: frames/s of the jitted stage + subtask forward pass.
+r"""SARM progress-labelling throughput (frames/s), through the project's real labelling path.
 
-Command (GPU machine):
-  python experiments/benchmarks/sarm_label_throughput.py --batch=1024,4096
+GPU command (one H100/H200; about 2-3 minutes; the GPU machine lacks tensorflow-datasets,
+array_record, ml-collections and matplotlib, so carry [".whl"] and install them first):
 
-Paper size (two 8 x 768 models), one window per frame (episode start + 8 frames; no rewind
-slots when labelling), cached 512-d embeddings of the top camera + joint state.  Prints frames/s
-for one protocol head; labelling both heads costs two passes.  With --clip it also times CLIP
-ViT-B/32 encoding each frame once (the other 8 slots reuse cached embeddings of earlier frames),
-i.e. the cost of labelling a dataset from pixels.  Target (issue 5): >= 20,000 frames/s from
-cached embeddings, >= 10,000 frames/s including encoding.
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+      --target "$HOME/site" .whl/*.whl .whl/extra/*.whl && export PYTHONPATH="$HOME/site:$PYTHONPATH" || exit; \
+  PYTHONPATH=$PWD:$PYTHONPATH python3 experiments/benchmarks/sarm_label_throughput.py \
+      --source=dataset --clip=vit-b32 --episodes=40 --frames=500 --budget-s=420; \
+  PYTHONPATH=$PWD:$PYTHONPATH python3 experiments/benchmarks/sarm_label_throughput.py --source=arrays
+
+Targets (issue 5), paper-size model: >= 20,000 frames/s labelled from cached embeddings and
+>= 10,000 frames/s including CLIP ViT-B/32 encoding of each frame once.  The verdict lines
+compare *dataset* frames/s with both heads labelled (the strict reading); per-head figures
+(one head's pass, the unit of `--source=arrays` and of earlier reports) are printed beside.
+
+Modes
+- `--source=arrays`: the jitted stage + subtask forward alone (`learner.predict`, one head) on
+  random cached-embedding arrays already on the device, at each `--batch`; no host work.
+- `--source=dataset` (the real path): writes, untimed, an RLDS dataset (`DatasetWriter`) of
+  `--episodes` x `--frames` frames with a `top` camera of `--image_size`^2 uint8 frames (noise,
+  as incompressible as camera data: 40 x 500 at 224 is 3 GB on disk), 14-d joint state and
+  sparse/dense annotations; a random-weights CLIP saved as a local
+  Hugging Face directory (`transformers.CLIPModel(config).save_pretrained` + a small offline
+  BPE tokenizer; `--clip=vit-b32` is the real ViT-B/32 architecture, `--clip=tiny` a tiny one
+  for CPU tests); and an untrained SARM `RewardModel` from `configs/tshirt_sarm.py` (the
+  paper recipe: clip encoder, top camera + joint state, 9 frames at gap 30, sparse 5 + dense 8
+  stages; `--layers/--d_model/--heads/--head_dim` shrink it).  It then times
+  `sarm_jax.label_progress.label_dataset`, wall clock around the whole call:
+    (a) "encode": no embedding cache present: dataset open, CLIP checkpoint load, decode of
+        every frame, CLIP encoding of each frame once, cache write, then labelling of every
+        frame under both heads, and writing the labels;
+    (b) "cached": the same call again with the cache present (checked: the cache index is
+        untouched, nothing is re-encoded): labelling from cached embeddings alone.
+  Every call of label_dataset builds a fresh `jax.jit` and reloads the CLIP checkpoint, so
+  each has a fixed cost independent of the dataset size (tracing/compiling, loading and
+  fingerprinting the CLIP weights).  At benchmark sizes that cost rivals the work itself, so
+  two figures are printed per case: `end-to-end` = frames / wall seconds of the call on the
+  benchmark dataset, and `steady` = the marginal rate from two dataset sizes,
+  (N_main - N_warm) / (T_main - T_warm), where the warm-up dataset is `--warmup-episodes`
+  episodes of the same length labelled the same way just before (a first, untimed-for-the-
+  rate call on it compiles everything; XLA executables go to a persistent compilation cache in
+  the work directory so later calls trace and load instead of recompiling).  The steady rate
+  is what a real dataset (hundreds of thousands of frames) sees.  Also printed: the labelling
+  loop's own `seconds` from the label json written by label_dataset (both heads; it includes
+  the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
+  write, including the CLIP image function's trace/compile).
+Everything is written under `<workdir>/sarm_label_bench/` (default: a temporary directory) and
+removed at the end unless `--keep`.  `--budget-s` skips the phases that would start after that
+many seconds (they are listed), so a device call cannot overrun.
+`main(argv)` returns the figures as a dict (tests/reward/test_label_benchmark.py).
 """
 
+from __future__ import annotations
+
 import argparse
+import contextlib
+import io
+import json
+import shutil
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
+REPO = Path(__file__).resolve().parents[2]
+TARGET_CACHED = 20_000
+TARGET_ENCODED = 10_000
+_POOL = 32
+TASK = "fold the shirt"  # letters and spaces only: the offline tokenizer knows every character
+
+# ---------------------------------------------------------------------------------------------
+# Offline CLIP checkpoint directory (random weights)
+
+_LETTERS = "abcdefghijklmnopqrstuvwxyz"
+_MERGES = ("t h", "th e</w>", "f o", "fo l", "fol d</w>", "s h", "sh i", "shi r", "shir t</w>")
+# Special tokens last, as in openai's vocabulary (49406, 49407): end-of-text is the largest id,
+# which transformers' legacy pooling rule (eos_token_id == 2, ViT-B/32's config) relies on.
+_SPECIALS = ("<|startoftext|>", "<|endoftext|>")
 
 
-def timed(fn, *args, iters=20):
+def _vocab() -> dict[str, int]:
+    tokens = list(_LETTERS) + [c + "</w>" for c in _LETTERS] + ["".join(m.split()) for m in _MERGES]
+    return {t: i for i, t in enumerate(tokens + list(_SPECIALS))}
+
+
+def clip_config(kind: str):
+    """transformers.CLIPConfig: 'vit-b32' (openai/clip-vit-base-patch32's numbers) or 'tiny'."""
+    import transformers
+
+    from sarm_jax.models import clip
+
+    if kind == "vit-b32":
+        return clip.vit_b32_config()
+    if kind != "tiny":
+        raise ValueError(f"--clip must be 'vit-b32' or 'tiny', got {kind!r}")
+    v = _vocab()
+    text = dict(vocab_size=len(v), hidden_size=24, intermediate_size=48, num_hidden_layers=1, num_attention_heads=2,
+                max_position_embeddings=16, hidden_act="quick_gelu", bos_token_id=v["<|startoftext|>"],
+                eos_token_id=v["<|endoftext|>"], pad_token_id=v["<|endoftext|>"])
+    vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=32,
+                  patch_size=8, hidden_act="quick_gelu")
+    return transformers.CLIPConfig(text_config=text, vision_config=vision, projection_dim=16)
+
+
+def write_clip_dir(directory: Path, kind: str, seed: int = 0) -> Path:
+    """A local Hugging Face CLIP directory with random weights, a BPE tokenizer and a
+    preprocessor config, in the layout `sarm_jax.models.clip.load_encoder` reads."""
+    import torch
+    import transformers
+
+    from sarm_jax.models import clip
+
+    directory.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    cfg = clip_config(kind)
+    transformers.CLIPModel(cfg).eval().save_pretrained(directory)
+    (directory / "vocab.json").write_text(json.dumps(_vocab()))
+    (directory / "merges.txt").write_text("#version: 0.2\n" + "\n".join(_MERGES) + "\n")
+    s = int(cfg.vision_config.image_size)
+    (directory / "preprocessor_config.json").write_text(json.dumps({  # CLIPImageProcessor's fields
+        "do_resize": True, "size": {"shortest_edge": s}, "resample": 3, "do_center_crop": True,
+        "crop_size": {"height": s, "width": s}, "do_rescale": True, "rescale_factor": 1 / 255,
+        "do_normalize": True, "image_mean": list(clip.OPENAI_CLIP_MEAN), "image_std": list(clip.OPENAI_CLIP_STD),
+    }))
+    return directory
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic RLDS dataset
+
+
+def _annotations(t: int, names) -> list[tuple[str, int, int]]:
+    """`names` tiling [0, t-1] in equal parts."""
+    edges = np.linspace(0, t, len(names) + 1).astype(int)
+    return [(n, int(a), int(b) - 1) for n, a, b in zip(names, edges[:-1], edges[1:])]
+
+
+def write_bench_dataset(directory: Path, *, episodes: int, frames: int, image_size: int, state_dim: int = 14,
+                        seed: int = 0, prefix: str = "ep") -> Path:
+    """`episodes` x `frames` frames, top camera only, alternating sparse/dense annotations."""
+    from sarm_jax.data.episode import Episode
+    from sarm_jax.data.rlds import DatasetWriter
+
+    tshirt = _tshirt_module()
+    protocols = {"sparse": tshirt.SPARSE_SUBTASKS, "dense": tshirt.DENSE_SUBTASKS}
+    rng = np.random.default_rng(seed)
+    # Distinct noise frames repeating only every _POOL frames, further apart than zstd's match
+    # window (2 MiB at array_record's level 3): records are as incompressible as camera data
+    # (raw + zstd ~1.04x), where smoothly moving content would shrink ~40x and decode faster.
+    pool = rng.integers(0, 256, (_POOL, image_size, image_size, 3), dtype=np.uint8)
+    with DatasetWriter(directory, name="label_bench", protocols=protocols) as writer:
+        for i in range(episodes):
+            imgs = pool[(np.arange(frames) + int(rng.integers(_POOL))) % _POOL]
+            proto = "sparse" if i % 2 == 0 else "dense"
+            ann = {proto: _annotations(frames, protocols[proto])} if frames >= len(protocols[proto]) else {}
+            writer.add(Episode(
+                episode_id=f"{prefix}{i:05d}", task=TASK, fps=30.0, images={"top": imgs},
+                joint_state=rng.normal(size=(frames, state_dim)).astype(np.float32),
+                action=rng.normal(size=(frames, state_dim)).astype(np.float32), annotations=ann,
+            ))
+    return Path(directory)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reward model (untrained)
+
+
+def _tshirt_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_tshirt_sarm_config", REPO / "configs" / "tshirt_sarm.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def make_reward_model(args, clip_dir: Path):
+    """The paper recipe (configs/tshirt_sarm.py) with its CLIP at `clip_dir`; sizes from args."""
+    from sarm_jax.data.sampling import WindowSpec
+    from sarm_jax.models import clip
+    from sarm_jax.train import RewardModel
+
+    tshirt = _tshirt_module()
+    c = tshirt.get_config()
+    spec = clip.read_config(clip_dir)
+    c.encoder.checkpoint = str(clip_dir)
+    c.encoder.name = f"random-{args.clip}"
+    c.encoder.embed_dim = spec.projection_dim
+    c.encoder.image_size = spec.vision.image_size
+    c.data.cache_dir = ""  # the paper config's default: beside each dataset
+    c.model.num_layers, c.model.d_model, c.model.num_heads = args.layers, args.d_model, args.heads
+    c.model.mlp_dim, c.model.head_dim = 4 * args.d_model, args.head_dim
+    c.model.dtype = args.dtype
+    c.train.progress = False  # no progress bars in the timed calls
+    model = RewardModel(c, {"sparse": tshirt.SPARSE_SUBTASKS, "dense": tshirt.DENSE_SUBTASKS},
+                        {"sparse": tshirt.SPARSE_REPORTED_PORTIONS, "dense": tshirt.DENSE_REPORTED_PORTIONS},
+                        (TASK,), WindowSpec.from_config(c.window))
+    w, d = model.spec.length, spec.projection_dim
+    example = {
+        "frames": np.zeros((1, w, len(c.data.cameras), d), np.float16), "text": np.zeros((1, d), np.float32),
+        "text_id": np.zeros((1,), np.int32), "state": np.zeros((1, w, args.state_dim), np.float32),
+        "mask": np.ones((1, w), bool), "protocol": np.zeros((1,), np.int32),
+    }
+    return model, model.create_learner(example, total_steps=1000)
+
+
+# ---------------------------------------------------------------------------------------------
+# Timed calls
+
+
+def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool) -> dict:
+    """Wall clock of one `label_dataset` call, plus what it recorded (label json, cache stats)."""
+    from sarm_jax.data.embeddings import EmbeddingCache, default_cache_root
+    from sarm_jax.label_progress import label_dataset
+
+    root = default_cache_root(dataset)
+    before = {p: p.stat().st_mtime_ns for p in root.glob("*/index.json")} if root.exists() else {}
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out) if not verbose else contextlib.nullcontext():
+        t0 = time.perf_counter()
+        path = label_dataset(model, learner, dataset, name=name, batch_size=batch)
+        wall = time.perf_counter() - t0
+    info = json.loads(path.with_suffix(".json").read_text())
+    indexes = sorted(root.glob("*/index.json"))
+    if len(indexes) != 1:
+        raise RuntimeError(f"{root}: expected one embedding cache, found {len(indexes)}")
+    cache = EmbeddingCache.open(indexes[0].parent)
+    rebuilt = before.get(indexes[0]) != indexes[0].stat().st_mtime_ns
+    return {
+        "wall_s": wall, "label_loop_s": float(info["seconds"]), "frames": int(info["frames"]),
+        "heads": len(info["heads"]), "labels": path, "cache_rebuilt": rebuilt,
+        "build_stats": dict(cache.build_stats), "encoded_frames": int(cache.build_stats["encoded_frames"]) if rebuilt else 0,
+        "cache": indexes[0].parent,
+    }
+
+
+class Budget:
+    def __init__(self, seconds: float):
+        self.start, self.seconds, self.skipped = time.perf_counter(), seconds, []
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def allows(self, what: str) -> bool:
+        if self.seconds > 0 and self.elapsed() > self.seconds:
+            self.skipped.append(what)
+            return False
+        return True
+
+
+@contextlib.contextmanager
+def persistent_compile_cache(directory: Path | None):
+    """JAX's persistent compilation cache in `directory` for the block (None: unchanged);
+    the process's previous settings are restored afterwards."""
+    if directory is None:
+        yield
+        return
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+            "jax_persistent_cache_min_entry_size_bytes")
+    old = {k: getattr(jax.config, k) for k in keys}
+    cc.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            jax.config.update(k, v)
+        cc.reset_cache()
+
+
+def _rate(n: float, seconds: float) -> float:
+    return n / seconds if seconds > 0 else float("nan")
+
+
+def bench_dataset(args, budget: Budget) -> dict:
+    from sarm_jax.data.embeddings import default_cache_root
+
+    own_tmp = not args.workdir
+    base = Path(tempfile.mkdtemp(prefix="sarm_label_bench_")) if own_tmp else Path(args.workdir).expanduser()
+    work = base / "sarm_label_bench"
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    batch = _batches(args)[0]
+    res: dict = {"frames": 0}
+    try:
+        t0 = time.perf_counter()
+        clip_dir = write_clip_dir(work / "clip", args.clip, args.seed)
+        model, learner = make_reward_model(args, clip_dir)
+        from sarm_jax.models.sarm_learner import count_params
+
+        n_params = count_params(learner.params)
+        print(f"setup: random {args.clip} CLIP at {clip_dir} + SARM {args.layers} layers x {args.d_model}"
+              f" ({n_params / 1e6:.1f}M params, stage + subtask), {model.spec.observation_steps + 1} frames at gap"
+              f" {model.spec.frame_gap}, heads {list(model.protocols)}, label batch {batch}, model dtype {args.dtype}"
+              f" ({time.perf_counter() - t0:.1f} s)", flush=True)
+        t0 = time.perf_counter()
+        warm = write_bench_dataset(work / "warm", episodes=args.warmup_episodes, frames=args.frames,
+                                   image_size=args.image_size, state_dim=args.state_dim, seed=args.seed + 1,
+                                   prefix="warm")
+        write_rate = args.warmup_episodes * args.frames / (time.perf_counter() - t0)
+        n_warm = args.warmup_episodes * args.frames
+        n_main = args.episodes * args.frames
+        projected = n_main / write_rate
+        main = None
+        if budget.seconds <= 0 or budget.elapsed() + 1.5 * projected < budget.seconds:
+            t0 = time.perf_counter()
+            main = write_bench_dataset(work / "data", episodes=args.episodes, frames=args.frames,
+                                       image_size=args.image_size, state_dim=args.state_dim, seed=args.seed)
+            print(f"wrote (untimed) {args.episodes} x {args.frames} frames of {args.image_size}x{args.image_size}"
+                  f" in {time.perf_counter() - t0:.1f} s, plus a warm-up dataset of {n_warm} frames", flush=True)
+        else:
+            budget.skipped.append(f"the main dataset (writing it would take ~{projected:.0f} s)")
+        cc_dir = work / "jax_cache" if args.compile_cache else None
+        with persistent_compile_cache(cc_dir):
+            runs = {}
+            plan = [("cold", warm, False), ("warm_encode", warm, True), ("warm_cached", warm, False)]
+            if main is not None:
+                plan += [("encode", main, False), ("cached", main, False)]
+            for tag, ds, drop_cache in plan:
+                if not budget.allows(f"label_dataset {tag}"):
+                    continue
+                if drop_cache:
+                    shutil.rmtree(default_cache_root(ds))
+                runs[tag] = timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)
+        heads = len(model.protocols)
+        res["heads"] = heads
+        if "cold" in runs:
+            r = runs["cold"]
+            res["first_call_s"] = r["wall_s"]
+            print(f"first call (warm-up dataset, {n_warm} frames, compiles CLIP + both models): {r['wall_s']:.2f} s",
+                  flush=True)
+        for case, what in (("encode", "decode + CLIP encoding of each frame once + cache write + labelling, both heads"),
+                           ("cached", "labelling from the embedding cache, both heads")):
+            if case not in runs:
+                continue
+            r, w = runs[case], runs.get(f"warm_{case}")
+            n = r["frames"]
+            res.update({"frames": n, f"{case}_wall_s": r["wall_s"], f"{case}_frames_per_s": _rate(n, r["wall_s"]),
+                        f"{case}_frames_per_s_per_head": _rate(n * heads, r["wall_s"]),
+                        f"{case}_label_loop_s": r["label_loop_s"], f"{case}_encoded_frames": r["encoded_frames"],
+                        f"{case}_labels": str(r["labels"])})
+            print(f"({'a' if case == 'encode' else 'b'}) {case:6s} end-to-end: {_rate(n, r['wall_s']):9,.0f} dataset frames/s"
+                  f" ({_rate(n * heads, r['wall_s']):9,.0f} per head); label_dataset wall clock {r['wall_s']:.2f} s"
+                  f" for {n:,} frames: {what}, with the call's fixed costs", flush=True)
+            if w is not None and r["wall_s"] > w["wall_s"]:
+                steady = (n - w["frames"]) / (r["wall_s"] - w["wall_s"])
+                overhead = w["wall_s"] - w["frames"] / steady
+                res.update({f"{case}_steady_frames_per_s": steady, f"{case}_steady_frames_per_s_per_head": steady * heads,
+                            f"{case}_fixed_s": overhead})
+                print(f"({'a' if case == 'encode' else 'b'}) {case:6s} steady:     {steady:9,.0f} dataset frames/s"
+                      f" ({steady * heads:9,.0f} per head) = ({n:,} - {w['frames']:,}) frames / ({r['wall_s']:.2f} -"
+                      f" {w['wall_s']:.2f}) s of wall clock; fixed cost per call {overhead:.2f} s", flush=True)
+            loop = r["label_loop_s"]
+            print(f"    label json 'seconds' (labelling loop alone, both heads, incl. tracing the predict function):"
+                  f" {loop:.2f} s = {_rate(n, loop):,.0f} dataset frames/s ({_rate(n * heads, loop):,.0f} per head)",
+                  flush=True)
+            if case == "encode":
+                bs = r["build_stats"]
+                res.update(cache_build_s=bs["seconds"], cache_build_frames_per_s=bs["frames_per_s"])
+                print(f"    cache build_stats: {bs['encoded_frames']:,} frames encoded in {bs['seconds']:.2f} s ="
+                      f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing)",
+                      flush=True)
+            else:
+                print(f"    cache untouched by this call: {not r['cache_rebuilt']} (frames encoded: {r['encoded_frames']})",
+                      flush=True)
+        for case, target in (("cached", TARGET_CACHED), ("encode", TARGET_ENCODED)):
+            key = f"{case}_steady_frames_per_s" if f"{case}_steady_frames_per_s" in res else f"{case}_frames_per_s"
+            if key in res:
+                v = res[key]
+                print(f"target {case}: {v:,.0f} dataset frames/s ({key.replace('_frames_per_s', '')}, both heads) vs"
+                      f" {target:,}: {'meets' if v >= target else 'BELOW'}", flush=True)
+        if args.keep:
+            res["workdir"] = str(work)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+            if own_tmp:
+                shutil.rmtree(base, ignore_errors=True)
+    return res
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward pass alone on random arrays
+
+
+def _timed(fn, *args, iters=20):
     out = fn(*args)
     jax.block_until_ready(out)
     t0 = time.perf_counter()
@@ -31,50 +403,86 @@ def timed(fn, *args, iters=20):
     return (time.perf_counter() - t0) / iters
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--batch", default="1024,4096")
-    ap.add_argument("--layers", type=int, default=8)
-    ap.add_argument("--dtype", default="bfloat16")
-    ap.add_argument("--clip", action="store_true")
-    args = ap.parse_args()
-    dtype = jnp.dtype(args.dtype)
-    print(f"devices: {jax.devices()}  dtype={dtype.name}")
-    backbone = dict(d_model=768, num_layers=args.layers, num_heads=12, mlp_dim=3072, dropout=0.1, dtype=dtype)
+def bench_arrays(args, budget: Budget) -> dict:
+    from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
+    from sarm_jax.train import compute_dtype
+
+    dtype = compute_dtype(args.dtype)
+    backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=args.heads, mlp_dim=4 * args.d_model,
+                    dropout=0.1, dtype=dtype)
     rng = np.random.default_rng(0)
-    w = 9
-    for b in [int(x) for x in args.batch.split(",")]:
+    w, res = 9, {}
+    for b in _batches(args):
+        if not budget.allows(f"arrays batch {b}"):
+            continue
         inputs = {
             "frames": jnp.asarray(rng.normal(size=(b, w, 1, 512)), dtype),
             "text": jnp.asarray(rng.normal(size=(b, 512)), dtype),
-            "state": jnp.asarray(rng.normal(size=(b, w, 14)), jnp.float32),
+            "state": jnp.asarray(rng.normal(size=(b, w, args.state_dim)), jnp.float32),
             "mask": jnp.ones((b, w), bool),
             "protocol": jnp.zeros((b,), jnp.int32),
         }
         learner = SARMLearner.create(jax.random.PRNGKey(0), inputs, [5, 8], pad_priors([np.full(5, 0.2), np.full(8, 0.125)]),
-                                     backbone, make_optimizer(5e-5, 1e-3, 100, 10, 1.0))
+                                     backbone, make_optimizer(5e-5, 1e-3, 100, 10, 1.0), args.head_dim)
         learner = learner.replace(opt_state=None)
         predict = jax.jit(lambda l, x: l.predict(x)["progress"][:, 8])
-        dt = timed(predict, learner, inputs)
-        print(f"batch {b:5d}: {b / dt:10.0f} frames/s from cached embeddings ({dt * 1e3:.2f} ms/batch)", flush=True)
-        if args.clip:
-            from sarm_jax.models import clip
+        dt = _timed(predict, learner, inputs, iters=args.iters)
+        res[f"arrays_batch{b}_frames_per_s_per_head"] = b / dt
+        print(f"arrays batch {b:5d}: {b / dt:10,.0f} frames/s per head, jitted forward on device-resident random"
+              f" embeddings ({dt * 1e3:.2f} ms/batch; both heads: {b / dt / 2:,.0f} dataset frames/s)", flush=True)
+    return res
 
-            spec = clip.vit_b32_config() if not callable(getattr(clip, "vit_b32_spec", None)) else clip.vit_b32_spec()
-            enc = clip.CLIPEncoder.random(spec, dtype=dtype) if hasattr(clip.CLIPEncoder, "random") else None
-            if enc is None:
-                print("  (clip encoder timing skipped: no random-weights constructor)")
-                continue
-            images = jnp.asarray(rng.integers(0, 255, (b, 224, 224, 3)), jnp.uint8)
 
-            def both(l, x, imgs):
-                e = enc.encode_images(imgs)
-                x = dict(x, frames=x["frames"].at[:, -1, 0].set(e.astype(x["frames"].dtype)))
-                return l.predict(x)["progress"][:, 8]
+def _batches(args) -> list[int]:
+    default = "1024,4096" if args.source == "arrays" else "1024"
+    out = [int(x) for x in (args.batch or default).split(",") if x]
+    if args.source == "dataset" and len(out) != 1:
+        raise SystemExit("--source=dataset takes one --batch (label_dataset's batch_size)")
+    return out
 
-            dt2 = timed(jax.jit(both), learner, inputs, images)
-            print(f"batch {b:5d}: {b / dt2:10.0f} frames/s including CLIP encoding of each frame once", flush=True)
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--source", choices=("arrays", "dataset"), default="arrays")
+    ap.add_argument("--batch", default="", help="arrays: comma list (1024,4096); dataset: one (1024)")
+    ap.add_argument("--layers", type=int, default=8)
+    ap.add_argument("--d_model", type=int, default=768)
+    ap.add_argument("--heads", type=int, default=12)
+    ap.add_argument("--head_dim", type=int, default=512)
+    ap.add_argument("--state_dim", type=int, default=14)
+    ap.add_argument("--dtype", default="auto", help="model compute dtype: auto (bf16 on GPU), bfloat16, float32")
+    ap.add_argument("--iters", type=int, default=20, help="arrays: timed calls per batch size")
+    ap.add_argument("--clip", choices=("vit-b32", "tiny"), default="vit-b32")
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--frames", type=int, default=500, help="frames per episode")
+    ap.add_argument("--image_size", type=int, default=224)
+    ap.add_argument("--warmup-episodes", dest="warmup_episodes", type=int, default=1)
+    ap.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
+                    help="do not use JAX's persistent compilation cache (every call then recompiles)")
+    ap.add_argument("--workdir", default="", help="parent of sarm_label_bench/ (default: a temporary directory)")
+    ap.add_argument("--keep", action="store_true", help="keep the datasets, cache and labels")
+    ap.add_argument("--budget-s", dest="budget_s", type=float, default=0.0, help="0: no limit")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--verbose", action="store_true", help="show label_dataset's own output")
+    args = ap.parse_args(argv)
+    if args.source == "dataset" and args.episodes <= args.warmup_episodes:
+        raise SystemExit(f"--episodes ({args.episodes}) must exceed --warmup-episodes ({args.warmup_episodes})")
+    budget = Budget(args.budget_s)
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} {dev.device_kind} x{jax.device_count()} | jax {jax.__version__} | source={args.source}"
+          f" | model {args.layers} layers x {args.d_model}, {args.heads} heads, dtype {args.dtype}"
+          + (f" | {args.episodes} x {args.frames} frames at {args.image_size}x{args.image_size}, clip={args.clip},"
+             f" warm-up {args.warmup_episodes} episode(s), compile cache {'on' if args.compile_cache else 'off'}"
+             if args.source == "dataset" else ""), flush=True)
+    res = bench_arrays(args, budget) if args.source == "arrays" else bench_dataset(args, budget)
+    if budget.skipped:
+        print(f"not run (over --budget-s {args.budget_s:.0f}): " + "; ".join(budget.skipped), flush=True)
+    res["skipped"] = list(budget.skipped)
+    res["total_s"] = budget.elapsed()
+    print(f"total {res['total_s']:.1f} s", flush=True)
+    return res
 
 
 if __name__ == "__main__":
     main()
+    sys.exit(0)

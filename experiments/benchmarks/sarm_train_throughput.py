@@ -7,16 +7,22 @@ Paper size by default: two models of 8 layers x 768 (about 59M parameters each),
 9 + 4 slots, top camera (512-d CLIP embeddings) + joint state, twin heads (5 and 8 stages).
 Inputs are random: the step's cost does not depend on their values.  Prints one line per
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
+
+`--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
+device's busy fraction, kernels per step and the costliest kernel families; `--dropout` and
+`--prng` take comma-separated lists, run as separate configurations in one process.
 """
 
 import argparse
+import itertools
+import os
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sarm_jax import parallel
+from sarm_jax import parallel, profiling
 from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 
 
@@ -33,6 +39,57 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
+def run_config(args, mesh, rng, attention, fuse, prng, dropout, b):
+    jax.config.update("jax_default_prng_impl", prng)
+    dtype = jnp.dtype(args.dtype)
+    backbone = dict(d_model=768, num_layers=args.layers, num_heads=12, mlp_dim=3072, dropout=dropout, dtype=dtype,
+                    attention=attention)
+    batch = random_batch(rng, b)
+    learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
+                                 pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
+                                 make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=bool(args.flat_optimizer)),
+                                 gt_stage_prob=args.gt_prob, fuse_models=bool(fuse))
+    learner = parallel.replicate(learner, mesh)
+    k = args.steps_per_call
+    if k > 1:  # several optimizer steps per dispatch, over k different batches
+        data = parallel.shard_batch({key: np.stack([v] * k, 1) for key, v in batch.items()}, mesh)
+
+        def multi(l, bs):
+            return jax.lax.scan(lambda l, b: l.update(b), l, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), bs))
+
+        step = jax.jit(multi, donate_argnums=0)
+    else:
+        step = jax.jit(lambda l, bt: l.update(bt), donate_argnums=0)
+        data = parallel.shard_batch(batch, mesh)
+    t0 = time.perf_counter()
+    learner, info = step(learner, data)
+    jax.block_until_ready(info)
+    compile_s = time.perf_counter() - t0
+    for _ in range(3):
+        learner, info = step(learner, data)
+    jax.block_until_ready(info)
+    calls = max(1, args.steps // k)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        learner, info = step(learner, data)
+    jax.block_until_ready(info)
+    dt = time.perf_counter() - t0
+    n = calls * k * b
+    print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
+          f"compile {compile_s:.1f}s, params/model {count_params(learner.params['stage']) / 1e6:.1f}M, "
+          f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {args.gt_prob}, "
+          f"attention {attention})", flush=True)
+    if args.profile:
+        logdir = os.path.join(args.profile, f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}")
+        with jax.profiler.trace(logdir, create_perfetto_trace=True):
+            for _ in range(args.profile_steps):
+                learner, info = step(learner, data)
+            jax.block_until_ready(info)
+        for summary in profiling.summarize_trace(logdir):
+            print(summary.report(steps=args.profile_steps * k), flush=True)
+    return n / dt
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", default="64,256,1024")
@@ -41,49 +98,24 @@ def main():
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
     ap.add_argument("--flat_optimizer", type=int, default=1)
+    ap.add_argument("--dropout", default="0.1")
+    ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
+    ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
+    ap.add_argument("--attention", default="xla", help="xla or cudnn (list)")
+    ap.add_argument("--gt_prob", type=float, default=0.75, help="stage_conditioning_gt_prob (1: no stage pre-pass)")
+    ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
+    ap.add_argument("--profile_steps", type=int, default=5)
     args = ap.parse_args()
-    dtype = jnp.dtype(args.dtype)
     mesh = parallel.make_mesh()
-    print(f"devices: {jax.devices()}  dtype={dtype.name} layers={args.layers} flat_optimizer={args.flat_optimizer}")
-    backbone = dict(d_model=768, num_layers=args.layers, num_heads=12, mlp_dim=3072, dropout=0.1, dtype=dtype)
+    print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers} flat_optimizer={args.flat_optimizer}")
     rng = np.random.default_rng(0)
-    for b in [int(x) for x in args.batch.split(",")]:
-        batch = random_batch(rng, b)
-        learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
-                                     pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
-                                     make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=bool(args.flat_optimizer)))
-        learner = parallel.replicate(learner, mesh)
-        k = args.steps_per_call
-        if k > 1:  # several optimizer steps per dispatch, over k different batches
-            batches = parallel.shard_batch({key: np.stack([v] * k, 1) for key, v in batch.items()}, mesh)
-
-            def multi(l, bs):
-                def body(l, b):
-                    return l.update(b)
-                return jax.lax.scan(body, l, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), bs))
-
-            step = jax.jit(multi, donate_argnums=0)
-            data = batches
-        else:
-            step = jax.jit(lambda l, bt: l.update(bt), donate_argnums=0)
-            data = parallel.shard_batch(batch, mesh)
-        t0 = time.perf_counter()
-        learner, info = step(learner, data)
-        jax.block_until_ready(info)
-        compile_s = time.perf_counter() - t0
-        for _ in range(3):
-            learner, info = step(learner, data)
-        jax.block_until_ready(info)
-        calls = max(1, args.steps // k)
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            learner, info = step(learner, data)
-        jax.block_until_ready(info)
-        dt = time.perf_counter() - t0
-        n = calls * k * b
-        print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
-              f"compile {compile_s:.1f}s, params/model {count_params(learner.params['stage']) / 1e6:.1f}M, "
-              f"steps/call {k})", flush=True)
+    grid = itertools.product(args.attention.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
+                             [float(x) for x in args.dropout.split(",")], [int(x) for x in args.batch.split(",")])
+    for config in grid:
+        try:
+            run_config(args, mesh, rng, *config)
+        except Exception as e:  # one failing configuration (e.g. a cuDNN shape) must not end the sweep
+            print(f"{config}: failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ class EncoderBlock(nn.Module):
     mlp_dim: int
     dropout: float = 0.0
     dtype: jnp.dtype = jnp.float32
+    attention: str = "xla"  # jax.nn.dot_product_attention implementation: xla or cudnn (GPU, bf16)
 
     @nn.compact
     def __call__(self, x, key_mask, deterministic: bool):
@@ -38,7 +39,7 @@ class EncoderBlock(nn.Module):
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        attn = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :])
+        attn = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], implementation=self.attention)
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
@@ -90,6 +91,7 @@ class Backbone(nn.Module):
     use_joint_state: bool = True
     text_vocab: int = 0  # > 0: the task text is an id into a learned table (no frozen text encoder)
     dtype: jnp.dtype = jnp.float32
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, inputs: dict, slot_condition=None, deterministic: bool = True):
@@ -123,7 +125,8 @@ class Backbone(nn.Module):
         key_mask = jnp.concatenate([jnp.ones((b, 1), bool), jnp.repeat(mask, m, axis=1)], axis=1)
         x = seq
         for i in range(self.num_layers):
-            x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype, name=f"block{i}")(
+            x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype, self.attention,
+                             name=f"block{i}")(
                 x, key_mask, deterministic
             )
         x = nn.LayerNorm(dtype=self.dtype, name="ln_final")(x)
@@ -150,15 +153,26 @@ class TwinHeads(nn.Module):
 
 
 class StageModel(nn.Module):
+    """Stage logits per slot.  `encode` and `readout` are the two halves of `__call__`, so a
+    training step can run the backbones of both models as one batched computation."""
+
     num_stages: Sequence[int]  # K per protocol
     backbone: dict
     head_dim: int = 512
     head_layers: int = 2
 
-    @nn.compact
+    def setup(self):
+        self.encoder = Backbone(**self.backbone, name="backbone")
+        self.heads = TwinHeads(self.num_stages, self.head_dim, self.head_layers, name="heads")
+
+    def encode(self, inputs, slot_condition=None, deterministic: bool = True):
+        return self.encoder(inputs, slot_condition, deterministic)
+
+    def readout(self, fused, protocol):
+        return self.heads(fused, protocol)
+
     def __call__(self, inputs, deterministic: bool = True):
-        fused = Backbone(**self.backbone, name="backbone")(inputs, None, deterministic)
-        return TwinHeads(self.num_stages, self.head_dim, self.head_layers, name="heads")(fused, inputs["protocol"])
+        return self.readout(self.encode(inputs, None, deterministic), inputs["protocol"])
 
 
 class SubtaskModel(nn.Module):
@@ -169,17 +183,26 @@ class SubtaskModel(nn.Module):
     head_dim: int = 512
     head_layers: int = 2
 
-    @nn.compact
-    def __call__(self, inputs, stage, deterministic: bool = True):
+    def setup(self):
         k_max = max(self.num_stages)
         d = self.backbone.get("d_model", 768)
-        table = nn.Embed(len(self.num_stages) * k_max, d, name="stage_embed")
-        cond = table(inputs["protocol"][:, None] * k_max + stage)
-        fused = Backbone(**self.backbone, name="backbone")(inputs, cond, deterministic)
-        raw = TwinHeads([1] * len(self.num_stages), self.head_dim, self.head_layers, name="heads")(
-            fused, inputs["protocol"]
-        )
-        return jax.nn.sigmoid(raw[..., 0])
+        self.stage_table = nn.Embed(len(self.num_stages) * k_max, d, name="stage_embed")
+        self.encoder = Backbone(**self.backbone, name="backbone")
+        self.heads = TwinHeads([1] * len(self.num_stages), self.head_dim, self.head_layers, name="heads")
+
+    def condition(self, protocol, stage):
+        """The per-slot stage embedding [B, W, d] added to the slot's tokens."""
+        return self.stage_table(protocol[:, None] * max(self.num_stages) + stage)
+
+    def encode(self, inputs, slot_condition, deterministic: bool = True):
+        return self.encoder(inputs, slot_condition, deterministic)
+
+    def readout(self, fused, protocol):
+        return jax.nn.sigmoid(self.heads(fused, protocol)[..., 0])
+
+    def __call__(self, inputs, stage, deterministic: bool = True):
+        cond = self.condition(inputs["protocol"], stage)
+        return self.readout(self.encode(inputs, cond, deterministic), inputs["protocol"])
 
 
 def predict_progress(stage_logits, tau, priors, protocol):

@@ -4,6 +4,12 @@ Loss (paper Appendix): cross-entropy of the stage model plus MSE of the subtask 
 both averaged over valid slots only, so padding and absent rewind slots change nothing.  The
 subtask model is conditioned on the ground-truth stage with probability `gt_stage_prob` per
 sample, otherwise on the stage model's (stop-gradient) prediction, as at inference.
+
+`fuse_models` runs the two backbones of a training step as one batched (vmapped) computation:
+the same arithmetic in half as many, twice as large kernels, which is what a small-batch step on
+a GPU is bound by.  The stage prediction that conditions the subtask model is then computed by
+an extra stage forward pass with the same dropout key (so it equals the fused pass's logits);
+it is skipped when `gt_stage_prob` is 1.
 """
 
 from __future__ import annotations
@@ -51,11 +57,12 @@ class SARMLearner(struct.PyTreeNode):
     subtask_model: SubtaskModel = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
+    fuse_models: bool = struct.field(pytree_node=False, default=False)
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
-               gt_stage_prob: float = 0.75) -> "SARMLearner":
+               gt_stage_prob: float = 0.75, fuse_models: bool = False) -> "SARMLearner":
         num_stages = tuple(int(k) for k in num_stages)
         stage_model = StageModel(num_stages, dict(backbone), head_dim, head_layers)
         subtask_model = SubtaskModel(num_stages, dict(backbone), head_dim, head_layers)
@@ -67,9 +74,11 @@ class SARMLearner(struct.PyTreeNode):
             "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
         }
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob)
+                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models)
 
     def _forward(self, params, inputs, targets, rng, deterministic: bool):
+        if self.fuse_models and targets is not None:
+            return self._fused_forward(params, inputs, targets, rng, deterministic)
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
         logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
                                         rngs={"dropout": r_drop1})
@@ -79,6 +88,34 @@ class SARMLearner(struct.PyTreeNode):
         cond = jnp.where(use_gt, targets["stage"], predicted) if targets is not None else predicted
         tau = self.subtask_model.apply({"params": params["subtask"]}, inputs, cond, deterministic,
                                        rngs={"dropout": r_drop2})
+        return logits, tau
+
+    def _fused_forward(self, params, inputs, targets, rng, deterministic: bool):
+        """`_forward` of a training step with both backbones in one vmapped computation."""
+        r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
+        protocol = inputs["protocol"]
+        b = protocol.shape[0]
+        use_gt = jax.random.bernoulli(r_cond, self.gt_stage_prob, (b, 1))
+        cond = targets["stage"]
+        if self.gt_stage_prob < 1.0:
+            logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
+                                            rngs={"dropout": r_drop1})
+            cond = jnp.where(use_gt, cond, jax.lax.stop_gradient(jnp.argmax(logits, -1)))
+        cond_embed = self.subtask_model.apply({"params": params["subtask"]}, protocol, cond,
+                                              method=SubtaskModel.condition)
+        backbones = jax.tree.map(lambda a, c: jnp.stack([a, c]), params["stage"]["backbone"],
+                                 params["subtask"]["backbone"])
+
+        def encode(p, slot_condition, key):
+            return self.stage_model.apply({"params": {"backbone": p}}, inputs, slot_condition, deterministic,
+                                          rngs={"dropout": key}, method=StageModel.encode)
+
+        # The stage model's slot condition is zero: adding it changes nothing.
+        fused = jax.vmap(encode)(backbones, jnp.stack([jnp.zeros_like(cond_embed), cond_embed]),
+                                 jnp.stack([r_drop1, r_drop2]))
+        logits = self.stage_model.apply({"params": params["stage"]}, fused[0], protocol, method=StageModel.readout)
+        tau = self.subtask_model.apply({"params": params["subtask"]}, fused[1], protocol,
+                                       method=SubtaskModel.readout)
         return logits, tau
 
     def loss(self, params, batch, rng, deterministic: bool = False):

@@ -142,3 +142,26 @@ def test_conv_encoder_on_pixels():
     assert "ConvFrameEncoder_0" in params["params"]["backbone"]
     out = model.apply(params, batch, np.zeros((B, W), np.int32))
     assert out.shape == (B, W)
+
+
+@pytest.mark.parametrize("gt_prob", [0.5, 1.0])
+def test_fused_backbones_give_the_same_step_as_separate_models(gt_prob):
+    """The vmapped two-backbone step is the same computation: loss, gradients, dropout masks."""
+    batch = make_batch()
+    kw = dict(head_dim=16, gt_stage_prob=gt_prob)
+    args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
+            dict(BACKBONE, dropout=0.2), make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
+    plain = SARMLearner.create(*args, **kw)
+    fused = SARMLearner.create(*args, fuse_models=True, **kw)
+    rng = jax.random.PRNGKey(3)
+    (l1, i1), g1 = jax.value_and_grad(plain.loss, has_aux=True)(plain.params, batch, rng)
+    (l2, i2), g2 = jax.value_and_grad(fused.loss, has_aux=True)(fused.params, batch, rng)
+    assert float(l1) > 0 and float(l1) == pytest.approx(float(l2), rel=1e-5)
+    assert float(i1["stage_accuracy"]) == float(i2["stage_accuracy"])
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    # Dropout is live: another key gives another loss.
+    assert float(fused.loss(fused.params, batch, jax.random.PRNGKey(4))[0]) != pytest.approx(float(l2), rel=1e-6)
+    # The fused step is only used for training; prediction is the sequential inference path.
+    np.testing.assert_array_equal(np.asarray(plain.predict(batch)["progress"]),
+                                  np.asarray(fused.predict(batch)["progress"]))
