@@ -46,6 +46,12 @@ def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> n
     return out
 
 
+@jax.jit
+def _predict_progress(learner, inputs):
+    # Module-level, so repeated labelling calls in one process reuse the compiled function.
+    return learner.predict(inputs)["progress"]
+
+
 def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
                   batch_size: int = 1024, smoothing_window: int = 0) -> Path:
     cfg = model.config
@@ -66,13 +72,12 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     episode_of = np.repeat(np.arange(len(metas)), lengths)
     frame_of = np.arange(offsets[-1]) - offsets[episode_of]
-    predict = jax.jit(lambda l, x: l.predict(x)["progress"])
     heads = model.protocols if model.kind == "sarm" else ("progress",)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
     n = int(offsets[-1])
     t0 = time.perf_counter()
     for h, head in enumerate(heads):
-        out = predict_frames(model, learner, inputs_fn, episode_of, frame_of, np.full(n, h), predict, batch_size)
+        out = predict_frames(model, learner, inputs_fn, episode_of, frame_of, np.full(n, h), _predict_progress, batch_size)
         key = f"progress_{head}" if model.kind == "sarm" else "progress"
         arrays[key] = out
         if smoothing_window > 1:
@@ -86,7 +91,8 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
         "model": model.kind, "protocols": {p: list(v) for p, v in model.protocol_names.items()},
         "heads": list(heads), "frames": n, "episodes": len(metas), "batch_size": batch_size,
         "smoothing_window": smoothing_window, "seconds": seconds,
-        "frames_per_second_per_head": n * len(heads) / max(seconds, 1e-9) / len(heads),
+        "frames_per_second": n / max(seconds, 1e-9),  # dataset frames, every head labelled
+        "frames_per_second_per_head": n * len(heads) / max(seconds, 1e-9),
     })
     print(f"labelled {n} frames of {len(metas)} episodes x {len(heads)} head(s) in {seconds:.1f}s -> {path}")
     return path

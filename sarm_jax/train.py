@@ -173,13 +173,20 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
                           "its task is not in the model's text table")
     n = episode.size
     out = np.zeros(n, np.float32)
-    for a in range(0, n, batch_size):
-        sel = np.pad(np.arange(a, min(n, a + batch_size)), (0, max(0, a + batch_size - n)), mode="edge")
-        idx, mask = full_window(frames[sel], np.zeros(batch_size, np.int64), spec)
-        batch = {"episode": episode[sel], "indices": idx, "mask": mask, "text_id": text_id[sel],
-                 "protocol": protocol[sel].astype(np.int32)}
-        k = min(batch_size, n - a)
-        out[a : a + k] = np.asarray(predict_fn(learner, inputs_fn(batch)))[:k, spec.observation_steps]
+    pending = None  # the batch in flight: its window inputs for the next batch are built meanwhile
+    for a in range(0, n + batch_size, batch_size):
+        result = None
+        if a < n:
+            sel = np.pad(np.arange(a, min(n, a + batch_size)), (0, max(0, a + batch_size - n)), mode="edge")
+            idx, mask = full_window(frames[sel], np.zeros(batch_size, np.int64), spec)
+            batch = {"episode": episode[sel], "indices": idx, "mask": mask, "text_id": text_id[sel],
+                     "protocol": protocol[sel].astype(np.int32)}
+            result = (a, predict_fn(learner, inputs_fn(batch)))
+        if pending is not None:
+            p, y = pending
+            k = min(batch_size, n - p)
+            out[p : p + k] = np.asarray(y)[:k, spec.observation_steps]
+        pending = result
     return out
 
 

@@ -289,14 +289,15 @@ def build_cache(
     commit_every: int = 16,
     text_batch_size: int = 64,
     progress: bool = True,
-    prefetch: int = 2,
+    prefetch: int = 4,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
     `dataset`: `EpisodeDataset`-like (`path`, `len`, `metadata(i)`, `episode(i)`).  Texts cached:
     the dataset's tasks, `wrong_instructions` (the sampler's perturbation pool) and `texts`.
     `commit_every`: encoder batches between progress commits (what an interruption can lose);
-    `prefetch`: episodes decoded ahead in a background thread.  `check_pixels` also hashes
+    `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
+    and zstd release the GIL, and one thread decodes slower than the GPU encodes).  `check_pixels` also hashes
     every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
     digests; under it an episode cached without a matching digest is re-encoded.
     The returned cache's `build_stats` holds encoded/reused frame counts and frames/s.
@@ -518,7 +519,7 @@ def build_cache(
         for i, j in reuse.items():
             if not check_pixels:
                 copy_from_old(i, j)
-        with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=prefetch) as pool:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
             futures = collections.deque(pool.submit(dataset.episode, i) for i in to_decode[:prefetch])
             for pos, i in enumerate(to_decode):
