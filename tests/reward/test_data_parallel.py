@@ -16,11 +16,12 @@ SCRIPT = textwrap.dedent('''
     from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
 
     batch = make_batch(b=4)
-    def run(devices):
+    def run(devices, fuse=False):
         mesh = parallel.make_mesh(devices)
         lrn = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES,
                                  pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]), BACKBONE,
-                                 make_optimizer(1e-3, 1e-3, 100, 5, 1.0), head_dim=16)
+                                 make_optimizer(1e-3, 1e-3, 100, 5, 1.0), head_dim=16,
+                                 fuse_models=fuse)
         lrn = parallel.replicate(lrn, mesh)
         step = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
         norms = []
@@ -39,6 +40,12 @@ SCRIPT = textwrap.dedent('''
     # near-zero gradient entries into parameter differences of a fraction of the lr (1e-3).
     np.testing.assert_allclose(n1, n2, rtol=1e-5)
     assert abs(l1 - l2) < 1e-5 and diff < 2e-4
+    # The fused (vmapped two-backbone) step, sharded over both devices, is the same step too.
+    p3, l3, _, n3 = run(jax.devices(), fuse=True)
+    diff3 = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p3)))
+    print("fused_max_param_diff", diff3)
+    np.testing.assert_allclose(n1, n3, rtol=1e-5)
+    assert abs(l1 - l3) < 1e-5 and diff3 < 2e-4
 ''')
 
 
@@ -48,4 +55,4 @@ def test_two_devices_equal_one():
     r = subprocess.run([sys.executable, "-c", SCRIPT.format(tests=tests)], env=env, capture_output=True,
                        text=True, timeout=600, cwd=Path(__file__).resolve().parents[2])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "max_param_diff" in r.stdout
+    assert "max_param_diff" in r.stdout and "fused_max_param_diff" in r.stdout
