@@ -17,6 +17,8 @@ rollout classification (rho, per-class counts), and writes plots, metrics and ch
 Variants (after ':'):
   unload   the long-horizon unload task instead of cube-lift
   demo     a small set and a short run, for the README's main job on a 2-core CPU
+  small    the default data with the demo's small model and short run (the default-size data
+           on a 2-core CPU: about 40 minutes for the Table-1 sweep)
   smoke    a handful of episodes, a tiny model, a few steps (tests)
   rewind   the ReWiND baseline on the same data
 """
@@ -44,7 +46,7 @@ def _eval_failures(task, per_class):
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, unload=False, demo=False, smoke=False, rewind=False, resolution=64)
+    arg = parse_arg(arg, unload=False, demo=False, small=False, smoke=False, rewind=False, resolution=64)
     task = "unload" if arg.unload else "cube_lift"
     n_sparse, n_dense, per_class = 500, 200, 12
     if arg.demo:
@@ -86,7 +88,7 @@ def get_config(arg=None):
         "generate": _sim(task, 3 * per_class, {"expert": 1}, ("sparse", "dense"),
                          failures=_eval_failures(task, per_class), resolution=resolution, env=env, seed=2),
     })
-    if arg.demo:
+    if arg.demo or arg.small:
         c.model.d_model, c.model.num_layers, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 128, 2, 4, 256, 128
         c.model.dropout = 0.0
         c.encoder.image_size = 32
