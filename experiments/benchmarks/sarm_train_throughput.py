@@ -8,6 +8,11 @@ Paper size by default: two models of 8 layers x 768 (about 59M parameters each),
 Inputs are random: the step's cost does not depend on their values.  Prints one line per
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
+Measured (one NVIDIA H100 80GB HBM3, device tool, jax 0.11; `--batch=64 --steps=60 --fuse=1,0`):
+  batch 64, bf16, dropout 0.1, gt_prob 0.75: fused 5,728 samples/s (11.17 ms/step),
+  separate models 4,810 (13.31 ms/step) in the same process.  Earlier session, separate models:
+  5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (another H100).  The 10,000 target is not met.
+
 `--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
 device's busy fraction, kernels per step and the costliest kernel families; `--dropout` and
 `--prng` take comma-separated lists, run as separate configurations in one process.
