@@ -82,25 +82,29 @@ class SARMLearner(struct.PyTreeNode):
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
         logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
                                         rngs={"dropout": r_drop1})
-        predicted = jax.lax.stop_gradient(jnp.argmax(logits, -1))
-        b = logits.shape[0]
-        use_gt = jax.random.bernoulli(r_cond, self.gt_stage_prob, (b, 1))
-        cond = jnp.where(use_gt, targets["stage"], predicted) if targets is not None else predicted
+        cond = self._conditioning_stage(logits, targets, r_cond)
         tau = self.subtask_model.apply({"params": params["subtask"]}, inputs, cond, deterministic,
                                        rngs={"dropout": r_drop2})
         return logits, tau
+
+    def _conditioning_stage(self, logits, targets, r_cond):
+        """The stage the subtask model sees: the truth with probability gt_stage_prob per sample in
+        training, else the stage model's stop-gradient prediction (always, at inference)."""
+        predicted = jax.lax.stop_gradient(jnp.argmax(logits, -1))
+        if targets is None:
+            return predicted
+        use_gt = jax.random.bernoulli(r_cond, self.gt_stage_prob, (logits.shape[0], 1))
+        return jnp.where(use_gt, targets["stage"], predicted)
 
     def _fused_forward(self, params, inputs, targets, rng, deterministic: bool):
         """`_forward` of a training step with both backbones in one vmapped computation."""
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
         protocol = inputs["protocol"]
-        b = protocol.shape[0]
-        use_gt = jax.random.bernoulli(r_cond, self.gt_stage_prob, (b, 1))
         cond = targets["stage"]
         if self.gt_stage_prob < 1.0:
             logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
                                             rngs={"dropout": r_drop1})
-            cond = jnp.where(use_gt, cond, jax.lax.stop_gradient(jnp.argmax(logits, -1)))
+            cond = self._conditioning_stage(logits, targets, r_cond)
         cond_embed = self.subtask_model.apply({"params": params["subtask"]}, protocol, cond,
                                               method=SubtaskModel.condition)
         backbones = jax.tree.map(lambda a, c: jnp.stack([a, c]), params["stage"]["backbone"],
