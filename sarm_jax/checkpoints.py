@@ -4,6 +4,9 @@ Only the pytree part of a learner (a `flax.struct.PyTreeNode`: step, params, opt
 PRNG key, priors) is saved; the static part (model definitions, optimizer) comes from the
 config, so restoring needs a freshly created learner as the template.  JSON metadata that
 people and the labelling job read (protocols, priors, texts, config) is saved beside it.
+
+Learners that store their parameters as one flat vector (`models/flat_params.py`) are saved
+per tensor, so a checkpoint written on a GPU (flat) restores on the CPU (per tensor) and back.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from sarm_jax.fileio import atomic_write_json
+from sarm_jax.models.flat_params import as_layout, as_tree_layout
 
 METADATA = "model_metadata.json"
 
@@ -34,15 +38,16 @@ class Checkpointer:
         return self._manager.latest_step()
 
     def save(self, step: int, state: Any) -> None:
-        self._manager.save(int(step), args=ocp.args.StandardSave(state), force=True)
+        self._manager.save(int(step), args=ocp.args.StandardSave(as_tree_layout(state)), force=True)
         self._manager.wait_until_finished()
 
     def restore(self, template: Any, step: int | None = None) -> Any:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-        return self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, as_tree_layout(template))
+        restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        return as_layout(restored, getattr(template, "layout", None))
 
     def save_metadata(self, metadata: dict) -> None:
         atomic_write_json(self.directory / METADATA, metadata)

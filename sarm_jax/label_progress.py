@@ -3,7 +3,8 @@
 For each protocol head of the model (SARM: sparse and dense; ReWiND: its one head) and every
 frame t of every episode, the window ending at t (episode start + N frames at gap G, no rewind,
 the episode's own task text) is evaluated and the progress at the current-frame slot kept.
-Frames of all episodes are packed into large fixed-size batches of one jitted function, and
+Frames of all episodes are packed into large fixed-size batches of one jitted function that
+labels every head at once, and
 per-frame inputs are gathered from a frame store (built once), so nothing is decoded or encoded
 twice.  Output, beside the dataset unless `output` is given:
 
@@ -47,9 +48,9 @@ def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> n
 
 
 @jax.jit
-def _predict_progress(learner, inputs):
+def _predict_heads(learner, inputs):
     # Module-level, so repeated labelling calls in one process reuse the compiled function.
-    return learner.predict(inputs)["progress"]
+    return learner.predict_heads(inputs)
 
 
 def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
@@ -76,8 +77,12 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
     n = int(offsets[-1])
     t0 = time.perf_counter()
+    # Every head in one pass: each window is gathered once and the stage backbone, which no
+    # head changes, runs once (SARMLearner.predict_heads).
+    every_head = predict_frames(model, learner, inputs_fn, episode_of, frame_of, np.zeros(n), _predict_heads,
+                                batch_size)
     for h, head in enumerate(heads):
-        out = predict_frames(model, learner, inputs_fn, episode_of, frame_of, np.full(n, h), _predict_progress, batch_size)
+        out = every_head[h]
         key = f"progress_{head}" if model.kind == "sarm" else "progress"
         arrays[key] = out
         if smoothing_window > 1:

@@ -49,8 +49,10 @@ def compute_dtype(name: str):
     return jnp.dtype(name)
 
 
-def fuse_models(value) -> bool:
-    """`model.fuse_models`: "auto" fuses on GPUs, where a small-batch step is latency-bound."""
+def gpu_default(value, field: str) -> bool:
+    """A boolean model option whose "auto" means on GPUs, where a small-batch step is
+    latency-bound: `model.fuse_models` (both backbones in one vmapped computation) and
+    `model.flat_params` (parameters and AdamW moments as one vector; slower on the CPU)."""
     if isinstance(value, bool):
         return value
     text = str(value).lower()
@@ -58,7 +60,7 @@ def fuse_models(value) -> bool:
         return jax.default_backend() == "gpu"
     if text in ("true", "false"):
         return text == "true"
-    raise ConfigError(f"model.fuse_models must be 'auto', True or False, got {value!r}")
+    raise ConfigError(f"model.{field} must be 'auto', True or False, got {value!r}")
 
 
 def backbone_config(config, text_vocab: int) -> dict:
@@ -98,14 +100,16 @@ class RewardModel:
                             int(t.warmup_fraction * total_steps), t.grad_clip_norm)
         backbone = backbone_config(self.config, len(self.texts))
         key = jax.random.PRNGKey(self.config.seed)
+        flat = gpu_default(self.config.model.get("flat_params", "auto"), "flat_params")
         if self.kind == "rewind":
             from sarm_jax.models.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, self.config.model.head_dim,
-                                        self.config.model.head_layers)
+                                        self.config.model.head_layers, flat_params=flat)
         return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx,
                                   self.config.model.head_dim, self.config.model.head_layers,
                                   self.config.model.stage_conditioning_gt_prob,
-                                  fuse_models(self.config.model.get("fuse_models", "auto")))
+                                  gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models"),
+                                  flat_params=flat)
 
     def metadata(self, example: dict, total_steps: int) -> dict:
         return {
@@ -163,7 +167,8 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
 
     Each frame's window (episode start + N frames, no rewind slots: empty slots are masked and
     change nothing, so they are left out) with the episode's own task text; fixed-size padded
-    batches, so one compile serves every call.
+    batches, so one compile serves every call.  Returns [n]; a `predict_fn` that returns every
+    head at once ([H, B, W], `learner.predict_heads`) gives [H, n], and `protocol` is then unused.
     """
     spec = dataclasses.replace(model.spec, max_rewind=0)
     episode, frames, protocol = (np.asarray(x, np.int64) for x in (episode, frames, protocol))
@@ -172,7 +177,7 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
         raise ConfigError(f"episode {inputs_fn.episodes[int(episode[np.argmax(text_id < 0)])].episode_id!r}: "
                           "its task is not in the model's text table")
     n = episode.size
-    out = np.zeros(n, np.float32)
+    out = np.zeros(0, np.float32) if n == 0 else None
     pending = None  # the batch in flight: its window inputs for the next batch are built meanwhile
     for a in range(0, n + batch_size, batch_size):
         result = None
@@ -185,7 +190,10 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
         if pending is not None:
             p, y = pending
             k = min(batch_size, n - p)
-            out[p : p + k] = np.asarray(y)[:k, spec.observation_steps]
+            y = np.asarray(y)[..., :k, spec.observation_steps]
+            if out is None:
+                out = np.zeros(y.shape[:-1] + (n,), np.float32)
+            out[..., p : p + k] = y
         pending = result
     return out
 

@@ -44,7 +44,7 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
-def run_config(args, mesh, rng, attention, fuse, prng, dropout, b):
+def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, gt_prob, b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
     backbone = dict(d_model=768, num_layers=args.layers, num_heads=12, mlp_dim=3072, dropout=dropout, dtype=dtype,
@@ -52,8 +52,10 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, b):
     batch = random_batch(rng, b)
     learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
                                  pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
-                                 make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=bool(args.flat_optimizer)),
-                                 gt_stage_prob=args.gt_prob, fuse_models=bool(fuse))
+                                 make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=layout == "tree_flatopt",
+                                                mu_dtype=None if mu_dtype == "float32" else mu_dtype),
+                                 gt_stage_prob=gt_prob, fuse_models=bool(fuse),
+                                 flat_params=layout == "flat")
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch, over k different batches
@@ -81,11 +83,11 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, b):
     dt = time.perf_counter() - t0
     n = calls * k * b
     print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
-          f"compile {compile_s:.1f}s, params/model {count_params(learner.params['stage']) / 1e6:.1f}M, "
-          f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {args.gt_prob}, "
-          f"attention {attention})", flush=True)
+          f"compile {compile_s:.1f}s, params/model {count_params(learner.param_tree()['stage']) / 1e6:.1f}M, "
+          f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {gt_prob}, "
+          f"attention {attention}, params {layout}, mu_dtype {mu_dtype})", flush=True)
     if args.profile:
-        logdir = os.path.join(args.profile, f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}")
+        logdir = os.path.join(args.profile, f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_g{gt_prob}")
         with jax.profiler.trace(logdir, create_perfetto_trace=True):
             for _ in range(args.profile_steps):
                 learner, info = step(learner, data)
@@ -102,20 +104,25 @@ def main():
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
-    ap.add_argument("--flat_optimizer", type=int, default=1)
+    ap.add_argument("--layout", default="flat",
+                    help="parameter storage list: flat (one vector, the default of training), tree (per tensor), "
+                         "tree_flatopt (per tensor, optax.flatten around AdamW)")
+    ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
     ap.add_argument("--attention", default="xla", help="xla or cudnn (list)")
-    ap.add_argument("--gt_prob", type=float, default=0.75, help="stage_conditioning_gt_prob (1: no stage pre-pass)")
+    ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
     ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
     ap.add_argument("--profile_steps", type=int, default=5)
     args = ap.parse_args()
     mesh = parallel.make_mesh()
-    print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers} flat_optimizer={args.flat_optimizer}")
+    print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
     rng = np.random.default_rng(0)
     grid = itertools.product(args.attention.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
-                             [float(x) for x in args.dropout.split(",")], [int(x) for x in args.batch.split(",")])
+                             [float(x) for x in args.dropout.split(",")], args.layout.split(","),
+                             args.mu_dtype.split(","), [float(x) for x in args.gt_prob.split(",")],
+                             [int(x) for x in args.batch.split(",")])
     for config in grid:
         try:
             run_config(args, mesh, rng, *config)

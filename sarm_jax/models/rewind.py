@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from sarm_jax.models.flat_params import FlatLayout, param_tree
 from sarm_jax.models.sarm import Backbone, MLPHead
 from sarm_jax.models.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
 
@@ -37,18 +38,26 @@ class ReWiNDLearner(struct.PyTreeNode):
     rng: jax.Array
     model: ReWiNDModel = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
+    layout: FlatLayout | None = struct.field(pytree_node=False, default=None)
 
     @classmethod
-    def create(cls, rng, example_inputs, backbone: dict, tx, head_dim: int = 512, head_layers: int = 2):
+    def create(cls, rng, example_inputs, backbone: dict, tx, head_dim: int = 512, head_layers: int = 2,
+               flat_params: bool = True):
         model = ReWiNDModel(dict(backbone), head_dim, head_layers)
         r_init, rng = jax.random.split(rng)
         inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}
         params = model.init(r_init, inputs)["params"]
-        return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx)
+        layout = FlatLayout.of(params) if flat_params else None
+        if layout is not None:
+            params = layout.ravel(params)
+        return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx, layout)
+
+    def param_tree(self, params=None):
+        return param_tree(self.params if params is None else params, self.layout)
 
     def loss(self, params, batch, rng, deterministic: bool = False):
         inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
-        y = self.model.apply({"params": params}, inputs, deterministic, rngs={"dropout": rng})
+        y = self.model.apply({"params": self.param_tree(params)}, inputs, deterministic, rngs={"dropout": rng})
         mse = masked_mean((y - batch["progress"]) ** 2, batch["mask"])
         return mse, {"loss": mse, "progress_mse": mse}
 
@@ -57,7 +66,11 @@ class ReWiNDLearner(struct.PyTreeNode):
 
     def predict(self, inputs) -> dict:
         inputs = {k: inputs[k] for k in INPUT_KEYS if k in inputs}
-        return {"progress": self.model.apply({"params": self.params}, inputs, True)}
+        return {"progress": self.model.apply({"params": self.param_tree()}, inputs, True)}
+
+    def predict_heads(self, inputs) -> jax.Array:
+        """Progress per slot of the one head, [1, B, W] (the SARMLearner.predict_heads shape)."""
+        return self.predict(inputs)["progress"][None]
 
     def evaluate(self, batch) -> dict:
         _, info = self.loss(self.params, batch, jax.random.PRNGKey(0), deterministic=True)

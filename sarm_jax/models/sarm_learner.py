@@ -10,6 +10,9 @@ the same arithmetic in half as many, twice as large kernels, which is what a sma
 a GPU is bound by.  The stage prediction that conditions the subtask model is then computed by
 an extra stage forward pass with the same dropout key (so it equals the fused pass's logits);
 it is skipped when `gt_stage_prob` is 1.
+
+Parameters are stored as one flat vector by default (`flat_params`, see `flat_params.py`);
+`param_tree()` gives the {"stage": ..., "subtask": ...} pytree.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from sarm_jax.models.flat_params import FlatLayout, param_tree
 from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
@@ -29,16 +33,19 @@ TARGET_KEYS = ("stage", "tau", "progress")
 
 
 def make_optimizer(learning_rate: float, weight_decay: float, total_steps: int,
-                   warmup_steps: int, grad_clip_norm: float, flat: bool = False) -> optax.GradientTransformation:
+                   warmup_steps: int, grad_clip_norm: float, flat: bool = False,
+                   mu_dtype=None) -> optax.GradientTransformation:
     """AdamW with linear warmup, cosine decay and global-norm clipping.
 
     `flat` runs the update on one concatenated vector: a few large kernels instead of a few per
     parameter tensor, which matters when the step is latency-bound (small batches on a GPU).
+    `mu_dtype` (e.g. bfloat16) stores the first moment at lower precision: less optimizer
+    memory traffic per step.
     """
     schedule = optax.warmup_cosine_decay_schedule(
         0.0, learning_rate, max(1, warmup_steps), max(warmup_steps + 1, total_steps), end_value=learning_rate * 0.01
     )
-    tx = optax.chain(optax.clip_by_global_norm(grad_clip_norm), optax.adamw(schedule, weight_decay=weight_decay))
+    tx = optax.chain(optax.clip_by_global_norm(grad_clip_norm), optax.adamw(schedule, weight_decay=weight_decay, mu_dtype=mu_dtype))
     return optax.flatten(tx) if flat else tx
 
 
@@ -49,7 +56,7 @@ def masked_mean(x, mask):
 
 class SARMLearner(struct.PyTreeNode):
     step: jax.Array
-    params: Any  # {"stage": ..., "subtask": ...}
+    params: Any  # flat vector (layout set) or the pytree {"stage": ..., "subtask": ...}
     opt_state: Any
     rng: jax.Array
     priors: jax.Array  # [P, k_max] alpha_bar per protocol, zero-padded
@@ -58,11 +65,13 @@ class SARMLearner(struct.PyTreeNode):
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
     fuse_models: bool = struct.field(pytree_node=False, default=False)
+    layout: FlatLayout | None = struct.field(pytree_node=False, default=None)
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
-               gt_stage_prob: float = 0.75, fuse_models: bool = False) -> "SARMLearner":
+               gt_stage_prob: float = 0.75, fuse_models: bool = False,
+               flat_params: bool = True) -> "SARMLearner":
         num_stages = tuple(int(k) for k in num_stages)
         stage_model = StageModel(num_stages, dict(backbone), head_dim, head_layers)
         subtask_model = SubtaskModel(num_stages, dict(backbone), head_dim, head_layers)
@@ -73,8 +82,15 @@ class SARMLearner(struct.PyTreeNode):
             "stage": stage_model.init(r_stage, inputs)["params"],
             "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
         }
+        layout = FlatLayout.of(params) if flat_params else None
+        if layout is not None:
+            params = layout.ravel(params)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models)
+                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout)
+
+    def param_tree(self, params=None):
+        """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: this learner's)."""
+        return param_tree(self.params if params is None else params, self.layout)
 
     def _forward(self, params, inputs, targets, rng, deterministic: bool):
         if self.fuse_models and targets is not None:
@@ -107,7 +123,10 @@ class SARMLearner(struct.PyTreeNode):
             cond = self._conditioning_stage(logits, targets, r_cond)
         cond_embed = self.subtask_model.apply({"params": params["subtask"]}, protocol, cond,
                                               method=SubtaskModel.condition)
-        backbones = jax.tree.map(lambda a, c: jnp.stack([a, c]), params["stage"]["backbone"],
+        # Cast before stacking: the stack then moves half the bytes, and the cast is the one the
+        # layers would do anyway (flax promotes parameters to the compute dtype).
+        dt = jnp.dtype(self.stage_model.backbone.get("dtype", jnp.float32))
+        backbones = jax.tree.map(lambda a, c: jnp.stack([a.astype(dt), c.astype(dt)]), params["stage"]["backbone"],
                                  params["subtask"]["backbone"])
 
         def encode(p, slot_condition, key):
@@ -123,8 +142,9 @@ class SARMLearner(struct.PyTreeNode):
         return logits, tau
 
     def loss(self, params, batch, rng, deterministic: bool = False):
+        """Loss of stored `params` (flat when the learner has a layout)."""
         inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
-        logits, tau = self._forward(params, inputs, batch, rng, deterministic)
+        logits, tau = self._forward(self.param_tree(params), inputs, batch, rng, deterministic)
         mask = batch["mask"]
         ce = optax.softmax_cross_entropy_with_integer_labels(logits, batch["stage"])
         se = (tau - batch["tau"]) ** 2
@@ -145,10 +165,31 @@ class SARMLearner(struct.PyTreeNode):
     def predict(self, inputs) -> dict:
         """Stage, tau and progress per slot, conditioned on the predicted stage (inference)."""
         inputs = {k: inputs[k] for k in INPUT_KEYS if k in inputs}
-        logits, tau = self._forward(self.params, inputs, None, jax.random.PRNGKey(0), True)
+        logits, tau = self._forward(self.param_tree(), inputs, None, jax.random.PRNGKey(0), True)
         stage, progress = predict_progress(logits, tau, self.priors, inputs["protocol"])
         probs = jax.nn.softmax(logits, -1)
         return {"stage": stage, "stage_probs": probs, "tau": tau, "progress": progress}
+
+    def predict_heads(self, inputs) -> jax.Array:
+        """Progress per slot under every protocol head, [P, B, W] (`inputs["protocol"]` is ignored).
+
+        The stage backbone does not depend on the protocol (only its readout does), so it runs
+        once; the subtask model, conditioned on a protocol's stage embedding, runs once per head
+        as one batch of P x B windows.  Equal to `predict` with each protocol in turn."""
+        inputs = {k: inputs[k] for k in INPUT_KEYS if k in inputs and k != "protocol"}
+        params = self.param_tree()
+        b = inputs["mask"].shape[0]
+        heads = self.priors.shape[0]
+        protocol = jnp.repeat(jnp.arange(heads, dtype=jnp.int32), b)
+        fused = self.stage_model.apply({"params": params["stage"]}, inputs, None, True, method=StageModel.encode)
+        logits = self.stage_model.apply({"params": params["stage"]}, jnp.tile(fused, (heads, 1, 1)), protocol,
+                                        method=StageModel.readout)
+        tiled = jax.tree.map(lambda x: jnp.tile(x, (heads,) + (1,) * (x.ndim - 1)), inputs)
+        tiled["protocol"] = protocol
+        stage = jnp.argmax(logits, -1)
+        tau = self.subtask_model.apply({"params": params["subtask"]}, tiled, stage, True)
+        _, progress = predict_progress(logits, tau, self.priors, protocol)
+        return progress.reshape((heads, b) + progress.shape[1:])
 
     def evaluate(self, batch) -> dict:
         _, info = self.loss(self.params, batch, jax.random.PRNGKey(0), deterministic=True)
@@ -158,7 +199,10 @@ class SARMLearner(struct.PyTreeNode):
 
 
 def gradient_step(learner, batch):
-    """One optimizer step of a learner with `loss(params, batch, rng)`; dropout keys from (rng, step)."""
+    """One optimizer step of a learner with `loss(params, batch, rng)`; dropout keys from (rng, step).
+
+    Works on the stored parameters as they are: with a flat layout the gradient, the optimizer
+    state and the update are single vectors."""
     rng = jax.random.fold_in(learner.rng, learner.step)
     grads, info = jax.grad(learner.loss, has_aux=True)(learner.params, batch, rng)
     updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)

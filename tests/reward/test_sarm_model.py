@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sarm_jax.models.sarm import StageModel, SubtaskModel
-from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
+from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 
 B, W, C, E, S = 4, 7, 1, 16, 5
 BACKBONE = dict(d_model=32, num_layers=2, num_heads=4, mlp_dim=64, dropout=0.0)
@@ -71,13 +71,13 @@ def test_only_slot_zero_is_positional(learner):
 
 def test_each_sample_routes_to_its_own_protocol_head(learner):
     batch = make_batch()
-    logits = np.asarray(learner.stage_model.apply({"params": learner.params["stage"]}, batch))
+    logits = np.asarray(learner.stage_model.apply({"params": learner.param_tree()["stage"]}, batch))
     assert logits.shape == (B, W, 5)
     assert (logits[batch["protocol"] == 0][..., 3:] < -1e8).all()  # sparse: 3 stages only
     assert (logits[batch["protocol"] == 1] > -1e8).all()
     # A sample's output does not depend on the other samples' protocols.
     flipped = dict(batch, protocol=np.array([0, 0, 1, 1], np.int32))
-    logits2 = np.asarray(learner.stage_model.apply({"params": learner.params["stage"]}, flipped))
+    logits2 = np.asarray(learner.stage_model.apply({"params": learner.param_tree()["stage"]}, flipped))
     np.testing.assert_allclose(logits2[0], logits[0], atol=1e-5)
     np.testing.assert_allclose(logits2[3], logits[3], atol=1e-5)
     assert not np.allclose(logits2[1][..., :3], logits[1][..., :3], atol=1e-3)  # now the sparse head
@@ -93,7 +93,7 @@ def test_each_sample_routes_to_its_own_protocol_head(learner):
 def test_subtask_model_is_conditioned_on_the_stage(learner):
     batch = make_batch()
     apply = lambda stage: np.asarray(learner.subtask_model.apply(  # noqa: E731
-        {"params": learner.params["subtask"]}, batch, stage))
+        {"params": learner.param_tree()["subtask"]}, batch, stage))
     assert not np.allclose(apply(np.zeros((B, W), np.int32)), apply(np.ones((B, W), np.int32)), atol=1e-4)
     out = apply(np.zeros((B, W), np.int32))
     assert (out >= 0).all() and (out <= 1).all()
@@ -103,10 +103,10 @@ def test_subtask_model_is_conditioned_on_the_stage(learner):
 def test_training_conditions_on_truth_or_prediction(learner, gt_prob):
     batch = make_batch()
     lrn = learner.replace(gt_stage_prob=gt_prob)
-    _, tau = lrn._forward(lrn.params, batch, batch, jax.random.PRNGKey(3), True)
-    logits = lrn.stage_model.apply({"params": lrn.params["stage"]}, batch)
+    _, tau = lrn._forward(lrn.param_tree(), batch, batch, jax.random.PRNGKey(3), True)
+    logits = lrn.stage_model.apply({"params": lrn.param_tree()["stage"]}, batch)
     cond = batch["stage"] if gt_prob == 1.0 else np.asarray(jnp.argmax(logits, -1))
-    expect = lrn.subtask_model.apply({"params": lrn.params["subtask"]}, batch, cond)
+    expect = lrn.subtask_model.apply({"params": lrn.param_tree()["subtask"]}, batch, cond)
     np.testing.assert_allclose(np.asarray(tau), np.asarray(expect), atol=1e-6)
 
 
@@ -165,3 +165,56 @@ def test_fused_backbones_give_the_same_step_as_separate_models(gt_prob):
     # The fused step is only used for training; prediction is the sequential inference path.
     np.testing.assert_array_equal(np.asarray(plain.predict(batch)["progress"]),
                                   np.asarray(fused.predict(batch)["progress"]))
+
+
+def test_flat_parameter_storage_is_the_same_training_as_the_pytree():
+    """Flat storage (default) changes where the parameters live, not the step: same loss, same
+    gradients and the same parameters after a few AdamW steps as the per-tensor layout."""
+    batch = make_batch()
+    args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
+            dict(BACKBONE, dropout=0.1), make_optimizer(1e-3, 1e-3, 100, 2, 1.0))
+    flat = SARMLearner.create(*args, head_dim=16, fuse_models=True)
+    tree = SARMLearner.create(*args, head_dim=16, fuse_models=True, flat_params=False)
+    assert flat.params.ndim == 1 and flat.params.size == count_params(tree.params)
+    jax.tree.map(np.testing.assert_array_equal, flat.param_tree(), tree.params)
+    rng = jax.random.PRNGKey(5)
+    g_flat = jax.grad(lambda p: flat.loss(p, batch, rng)[0])(flat.params)
+    g_tree = jax.grad(lambda p: tree.loss(p, batch, rng)[0])(tree.params)
+    assert g_flat.shape == flat.params.shape
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8), flat.param_tree(g_flat), g_tree)
+    step = jax.jit(lambda l, b: l.update(b))
+    for _ in range(3):
+        flat, i_flat = step(flat, batch)
+        tree, i_tree = step(tree, batch)
+    assert float(i_flat["grad_norm"]) == pytest.approx(float(i_tree["grad_norm"]), rel=1e-5)
+    # Adam's normalisation turns float noise in near-zero gradient entries into parameter
+    # differences of a fraction of the lr (1e-3), as in the 2-device test.
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4), flat.param_tree(), tree.params)
+    assert tree.param_tree() is tree.params
+
+
+def test_flat_layout_rejects_mismatched_trees_and_vectors():
+    from sarm_jax.models.flat_params import FlatLayout
+    tree = {"a": np.ones((2, 3), np.float32), "b": {"c": np.arange(4, dtype=np.float32)}}
+    layout = FlatLayout.of(tree)
+    flat = layout.ravel(tree)
+    assert flat.shape == (10,) and layout == FlatLayout.of(tree) and hash(layout) == hash(FlatLayout.of(tree))
+    back = layout.unravel(flat)
+    np.testing.assert_array_equal(back["b"]["c"], tree["b"]["c"])
+    assert back["a"].shape == (2, 3)
+    with pytest.raises(ValueError, match=r"expected \(10,\)"):
+        layout.unravel(flat[:9])
+    with pytest.raises(ValueError, match="does not match the flat layout"):
+        layout.ravel({"a": tree["a"]})
+    with pytest.raises(ValueError, match="one dtype"):
+        FlatLayout.of({"a": np.ones(2, np.float32), "b": np.ones(2, np.int32)})
+
+
+def test_predict_heads_equals_predict_under_each_protocol(learner):
+    batch = make_batch()
+    both = np.asarray(learner.predict_heads(batch))
+    assert both.shape == (len(NUM_STAGES),) + batch["mask"].shape
+    for p in range(len(NUM_STAGES)):
+        one = learner.predict(dict(batch, protocol=np.full_like(batch["protocol"], p)))["progress"]
+        np.testing.assert_allclose(both[p], np.asarray(one), atol=1e-6)
+    assert not np.allclose(both[0], both[1])  # the heads differ, so the check above can fail

@@ -59,6 +59,29 @@ def test_resume_gives_the_uninterrupted_result(data_dir, tmp_path):
     assert (tmp_path / "full/loss_curves.png").stat().st_size > 0
 
 
+def test_checkpoints_are_per_tensor_whichever_layout_trained(data_dir, tmp_path):
+    """A run trained with flat parameters (the GPU default) writes a per-tensor checkpoint that
+    a per-tensor run (the CPU default) resumes, and ends where an all-per-tensor run ends."""
+    full = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3)
+    full.model.flat_params = "false"
+    train_and_evaluate(full, str(tmp_path / "full"))
+    cut = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3, halt_after_steps=3)
+    cut.model.flat_params = "true"
+    train_and_evaluate(cut, str(tmp_path / "cut"))
+    step, saved = params_of(tmp_path / "cut")
+    assert step == 3 and set(saved["params"]) == {"stage", "subtask"}
+    assert all(np.ndim(x) > 0 for x in jax.tree.leaves(saved["opt_state"]) if np.size(x) > 1)
+    resume = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3)
+    resume.model.flat_params = "false"
+    train_and_evaluate(resume, str(tmp_path / "cut"))
+    (_, a), (_, b) = params_of(tmp_path / "full"), params_of(tmp_path / "cut")
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    # Same arithmetic up to float summation order, which Adam's normalisation amplifies in
+    # near-zero gradient entries to a fraction of the learning rate.
+    for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=3e-4)
+
+
 def test_fits_the_data_far_below_the_constant_predictor(data_dir, tmp_path):
     c = tiny_config(data_dir, max_steps=300, learning_rate=3e-3, log_every_steps=50,
                     checkpoint_every_steps=1000, eval_every_steps=1000)
@@ -115,6 +138,10 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     y = predict_episode(model, learner, inputs_fn, data.holdout.index(ep), ep.num_frames, 1,
                         jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
     np.testing.assert_allclose(z["progress_dense"][z["offsets"][i]:z["offsets"][i + 1]], y, atol=1e-5)
+    y_sparse = predict_episode(model, learner, inputs_fn, data.holdout.index(ep), ep.num_frames, 0,
+                               jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
+    np.testing.assert_allclose(z["progress_sparse"][z["offsets"][i]:z["offsets"][i + 1]], y_sparse, atol=1e-5)
+    assert not np.allclose(y, y_sparse)
     np.testing.assert_allclose(z["progress_dense_smoothed"], smooth_progress(z["progress_dense"], z["offsets"], 5),
                                atol=1e-6)
     assert json.loads((tmp_path / "labels/sarm.json").read_text())["frames"] == n
