@@ -47,7 +47,8 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
 def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, gt_prob, b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
-    backbone = dict(d_model=768, num_layers=args.layers, num_heads=12, mlp_dim=3072, dropout=dropout, dtype=dtype,
+    backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=max(1, args.d_model // 64),
+                    mlp_dim=4 * args.d_model, dropout=dropout, dtype=dtype,
                     attention=attention)
     batch = random_batch(rng, b)
     learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
@@ -97,10 +98,11 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
     return n / dt
 
 
-def main():
+def main(argv=None) -> list[float]:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", default="64,256,1024")
     ap.add_argument("--layers", type=int, default=8)
+    ap.add_argument("--d_model", type=int, default=768, help="width (heads of 64, MLP 4x); 768 is the paper's")
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
@@ -115,7 +117,7 @@ def main():
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
     ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
     ap.add_argument("--profile_steps", type=int, default=5)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     mesh = parallel.make_mesh()
     print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
     rng = np.random.default_rng(0)
@@ -123,11 +125,14 @@ def main():
                              [float(x) for x in args.dropout.split(",")], args.layout.split(","),
                              args.mu_dtype.split(","), [float(x) for x in args.gt_prob.split(",")],
                              [int(x) for x in args.batch.split(",")])
+    rates = []
     for config in grid:
         try:
-            run_config(args, mesh, rng, *config)
+            rates.append(run_config(args, mesh, rng, *config))
         except Exception as e:  # one failing configuration (e.g. a cuDNN shape) must not end the sweep
             print(f"{config}: failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            rates.append(float("nan"))
+    return rates
 
 
 if __name__ == "__main__":

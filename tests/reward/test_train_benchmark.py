@@ -1,0 +1,21 @@
+"""experiments/benchmarks/sarm_train_throughput.py runs every layout/option it offers (tiny sizes, CPU)."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_train_benchmark_runs_each_configuration(capsys):
+    spec = importlib.util.spec_from_file_location(
+        "sarm_train_throughput", REPO / "experiments" / "benchmarks" / "sarm_train_throughput.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32",
+                         "--layout=flat,tree_flatopt", "--mu_dtype=bfloat16", "--gt_prob=1", "--fuse=1"])
+    out = capsys.readouterr().out
+    assert len(rates) == 2 and all(math.isfinite(r) and r > 0 for r in rates), out
+    assert "failed" not in out
+    assert out.count("samples/s") == 2 and "params flat" in out and "params tree_flatopt" in out
+    assert "mu_dtype bfloat16" in out and "gt_prob 1.0" in out
