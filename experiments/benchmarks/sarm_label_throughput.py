@@ -57,6 +57,7 @@ import argparse
 import contextlib
 import io
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -368,8 +369,10 @@ def bench_dataset(args, budget: Budget) -> dict:
                 bs = r["build_stats"]
                 res.update(cache_build_s=bs["seconds"], cache_build_frames_per_s=bs["frames_per_s"])
                 print(f"    cache build_stats: {bs['encoded_frames']:,} frames encoded in {bs['seconds']:.2f} s ="
-                      f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing)",
-                      flush=True)
+                      f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing);"
+                      f" main thread waited {bs.get('decode_wait_s', float('nan')):.2f} s for decoded episodes"
+                      f" ({bs.get('prefetch', '?')} decode threads, {os.cpu_count()} CPUs) and spent"
+                      f" {bs.get('encode_s', float('nan')):.2f} s in encoder calls", flush=True)
             else:
                 print(f"    cache untouched by this call: {not r['cache_rebuilt']} (frames encoded: {r['encoded_frames']})",
                       flush=True)

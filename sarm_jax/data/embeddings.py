@@ -289,7 +289,7 @@ def build_cache(
     commit_every: int = 16,
     text_batch_size: int = 64,
     progress: bool = True,
-    prefetch: int = 4,
+    prefetch: int | None = None,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
@@ -297,11 +297,16 @@ def build_cache(
     the dataset's tasks, `wrong_instructions` (the sampler's perturbation pool) and `texts`.
     `commit_every`: encoder batches between progress commits (what an interruption can lose);
     `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
-    and zstd release the GIL, and one thread decodes slower than the GPU encodes).  `check_pixels` also hashes
+    and zstd release the GIL, and one thread decodes slower than the GPU encodes: about 2,400
+    raw 224x224 frames/s per thread, mostly zstd); default one per CPU core but one, 2 to 16.  `check_pixels` also hashes
     every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
     digests; under it an episode cached without a matching digest is re-encoded.
-    The returned cache's `build_stats` holds encoded/reused frame counts and frames/s.
+    The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
+    the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
+    threads are the limit) and `encode_s` (encoder calls and writing their results).
     """
+    if prefetch is None:
+        prefetch = min(16, max(2, (os.cpu_count() or 2) - 1))
     if min(batch_size, commit_every, prefetch) < 1:
         raise EmbeddingCacheError(
             f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
@@ -396,7 +401,7 @@ def build_cache(
         committed.clear()
 
     stats = {"encoded_frames": 0, "reused_frames": 0, "resumed_frames": 0, "encoded_episodes": 0,
-             "reused_episodes": 0}
+             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0, "prefetch": prefetch}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -457,11 +462,13 @@ def build_cache(
                     batch[pos:pos + len(chunk)] = chunk
                     pos += len(chunk)
                 batch[pos:] = 0  # padding: one compiled shape per camera
+            t_enc = time.perf_counter()
             out = encoder.encode_images(batch, normalize=normalize)
             in_flight.append((out[:take], shape_key[0], parts))
             # keep one batch in flight: decode/hash the next while the device works
             while len(in_flight) > 1:
                 retire(in_flight.pop(0))
+            stats["encode_s"] += time.perf_counter() - t_enc
             batches[0] += 1
             if batches[0] % commit_every == 0:
                 commit()
@@ -523,7 +530,9 @@ def build_cache(
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
             futures = collections.deque(pool.submit(dataset.episode, i) for i in to_decode[:prefetch])
             for pos, i in enumerate(to_decode):
+                t_wait = time.perf_counter()
                 episode = futures.popleft().result()
+                stats["decode_wait_s"] += time.perf_counter() - t_wait
                 if pos + prefetch < len(to_decode):
                     futures.append(pool.submit(dataset.episode, to_decode[pos + prefetch]))
                 m, n = metas[i], int(lengths[i])

@@ -39,7 +39,10 @@ class EncoderBlock(nn.Module):
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        attn = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], implementation=self.attention)
+        mask = key_mask[:, None, None, :]
+        if self.attention == "cudnn":  # cuDNN takes the mask as a bias of the full [T, T] shape
+            mask = jnp.broadcast_to(mask, (x.shape[0], 1, x.shape[1], x.shape[1]))
+        attn = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.attention)
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
