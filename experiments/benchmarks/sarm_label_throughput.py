@@ -45,6 +45,12 @@ Modes
   loop's own `seconds` from the label json written by label_dataset (both heads; it includes
   the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
   write, including the CLIP image function's trace/compile).
+Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
+--episodes=24 --frames=500 --budget-s=200`, every head in one pass, 4 decode threads):
+  cached: 30,569 dataset frames/s steady (both heads; target 20,000 met), 5,431 end-to-end;
+  the labelling loop alone 44,654.  encode: 3,715 steady (target 10,000 NOT met), 1,823
+  end-to-end; cache build 2,218 frames/s.  Decode threads now default to one per core; the
+  cache's build_stats say whether the main thread waited on decoding (not yet re-measured).
 Everything is written under `<workdir>/sarm_label_bench/` (default: a temporary directory) and
 removed at the end unless `--keep`.  `--budget-s` skips the phases that would start after that
 many seconds (they are listed), so a device call cannot overrun.

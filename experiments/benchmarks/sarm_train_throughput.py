@@ -8,10 +8,18 @@ Paper size by default: two models of 8 layers x 768 (about 59M parameters each),
 Inputs are random: the step's cost does not depend on their values.  Prints one line per
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
-Measured (one NVIDIA H100 80GB HBM3, device tool, jax 0.11; `--batch=64 --steps=60 --fuse=1,0`):
-  batch 64, bf16, dropout 0.1, gt_prob 0.75: fused 5,728 samples/s (11.17 ms/step),
-  separate models 4,810 (13.31 ms/step) in the same process.  Earlier session, separate models:
-  5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (another H100).  The 10,000 target is not met.
+Measured (one NVIDIA H100 80GB HBM3, device tool, jax 0.11.2; batch 64, bf16, dropout 0.1,
+gt_prob 0.75, fused backbones):
+  `--batch=64 --steps=60 --fuse=1 --layout=flat,tree_flatopt --profile=DIR`: flat parameters
+  6,921 samples/s (9.25 ms/step), per-tensor parameters with optax.flatten 5,756 (11.12 ms).
+  `--prng=rbg --mu_dtype=bfloat16`: 7,098 (9.02 ms).  The 10,000 target is not met.
+  Profile of the flat step: 904 kernels, device busy 98% (not launch-bound).  Per step: matrix
+  products 3.16 ms; AdamW one kernel of 1.09 ms (7 x 472 MB at ~3.0 TB/s); the gradient
+  concatenation into the flat vector 0.87 ms; stacking the two backbones' parameters 0.45 ms
+  and slicing their gradients apart 0.31 ms; other elementwise 1.4 ms, reductions 1.4 ms,
+  transposes 0.72 ms.
+  Earlier sessions (per-tensor + optax.flatten): fused 5,728, separate models 4,810 at batch
+  64; separate 5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (other H100s).
 
 `--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
 device's busy fraction, kernels per step and the costliest kernel families; `--dropout` and
