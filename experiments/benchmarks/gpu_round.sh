@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# One device-tool call that takes issue 5's pending GPU figures, most wanted first, each under
+# its own time limit, with every log written to $OUT as it goes (a call cut short still returns
+# what finished).  GPU machines are scarce: one call should bring back everything.
+#
+#   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
+#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|all]", carry=[".whl"])
+#
+# train (about 4 min): attention xla vs cudnn, the stage pre-pass (gt_prob 1 vs 0.75) and a
+# profile of the default step; label (about 2 min): labelling with and without the CLIP cache.
+set -uo pipefail
+what=${1:-all}
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
+  && export PYTHONPATH="$HOME/site:$PWD:${PYTHONPATH:-}" || exit 1
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-/tmp/gpu_round}
+mkdir -p "$OUT"
+{ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 -c "import jax; print(jax.__version__)"; } \
+  | tee "$OUT/machine.txt"
+
+step() {  # step NAME SECONDS command...
+  local name=$1 limit=$2
+  shift 2
+  echo "== $name (limit ${limit}s): $*"
+  timeout "$limit" "$@" 2>&1 | grep -v -i -E "warn|shards" | tee "$OUT/$name.log"
+}
+
+T=experiments/benchmarks/sarm_train_throughput.py
+if [[ $what == label || $what == all ]]; then
+  step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
+    --episodes=24 --frames=500 --budget-s=130
+fi
+if [[ $what == train || $what == all ]]; then
+  step train_attention 110 python3 $T --batch=64 --steps=60 --fuse=1 --attention=xla,cudnn
+  step train_prepass 110 python3 $T --batch=64 --steps=60 --fuse=1 --gt_prob=1,0.75 --prng=rbg --mu_dtype=bfloat16
+  step train_profile 90 python3 $T --batch=64 --steps=40 --fuse=1 --profile="$OUT/prof" --profile_steps=5
+  # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
+  for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
+    cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"
+  done
+  rm -rf "$OUT/prof"
+fi
+ls -la "$OUT"
