@@ -16,6 +16,7 @@ non-finite.  On CPU the run is deterministic for a seed, also across a kill and 
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import io
@@ -177,25 +178,28 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
         raise ConfigError(f"episode {inputs_fn.episodes[int(episode[np.argmax(text_id < 0)])].episode_id!r}: "
                           "its task is not in the model's text table")
     n = episode.size
-    out = np.zeros(0, np.float32) if n == 0 else None
-    pending = None  # the batch in flight: its window inputs for the next batch are built meanwhile
-    for a in range(0, n + batch_size, batch_size):
-        result = None
-        if a < n:
-            sel = np.pad(np.arange(a, min(n, a + batch_size)), (0, max(0, a + batch_size - n)), mode="edge")
-            idx, mask = full_window(frames[sel], np.zeros(batch_size, np.int64), spec)
-            batch = {"episode": episode[sel], "indices": idx, "mask": mask, "text_id": text_id[sel],
-                     "protocol": protocol[sel].astype(np.int32)}
-            result = (a, predict_fn(learner, inputs_fn(batch)))
-        if pending is not None:
-            p, y = pending
-            k = min(batch_size, n - p)
-            y = np.asarray(y)[..., :k, spec.observation_steps]
-            if out is None:
-                out = np.zeros(y.shape[:-1] + (n,), np.float32)
-            out[..., p : p + k] = y
-        pending = result
-    return out
+    out = [np.zeros(0, np.float32)]
+    in_flight = collections.deque()  # (start, device result): the next batch is built meanwhile
+
+    def retire():
+        p, y = in_flight.popleft()
+        k = min(batch_size, n - p)
+        y = np.asarray(y)[..., :k, spec.observation_steps]
+        if p == 0:
+            out[0] = np.zeros(y.shape[:-1] + (n,), np.float32)
+        out[0][..., p : p + k] = y
+
+    for a in range(0, n, batch_size):
+        sel = np.pad(np.arange(a, min(n, a + batch_size)), (0, max(0, a + batch_size - n)), mode="edge")
+        idx, mask = full_window(frames[sel], np.zeros(batch_size, np.int64), spec)
+        batch = {"episode": episode[sel], "indices": idx, "mask": mask, "text_id": text_id[sel],
+                 "protocol": protocol[sel].astype(np.int32)}
+        in_flight.append((a, predict_fn(learner, inputs_fn(batch))))
+        if len(in_flight) > 1:
+            retire()
+    while in_flight:
+        retire()
+    return out[0]
 
 
 def predict_episode(model: RewardModel, learner, inputs_fn: WindowInputs, episode: int, num_frames: int,
