@@ -178,16 +178,12 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
         raise ConfigError(f"episode {inputs_fn.episodes[int(episode[np.argmax(text_id < 0)])].episode_id!r}: "
                           "its task is not in the model's text table")
     n = episode.size
-    out = [np.zeros(0, np.float32)]
+    parts = []
     in_flight = collections.deque()  # (start, device result): the next batch is built meanwhile
 
     def retire():
         p, y = in_flight.popleft()
-        k = min(batch_size, n - p)
-        y = np.asarray(y)[..., :k, spec.observation_steps]
-        if p == 0:
-            out[0] = np.zeros(y.shape[:-1] + (n,), np.float32)
-        out[0][..., p : p + k] = y
+        parts.append(np.asarray(y)[..., : min(batch_size, n - p), spec.observation_steps])
 
     for a in range(0, n, batch_size):
         sel = np.pad(np.arange(a, min(n, a + batch_size)), (0, max(0, a + batch_size - n)), mode="edge")
@@ -199,7 +195,7 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
             retire()
     while in_flight:
         retire()
-    return out[0]
+    return np.concatenate(parts, axis=-1).astype(np.float32) if parts else np.zeros(0, np.float32)
 
 
 def predict_episode(model: RewardModel, learner, inputs_fn: WindowInputs, episode: int, num_frames: int,

@@ -54,6 +54,14 @@ class FlatLayout:
         return jax.tree.unflatten(self.treedef, [p.reshape(s) for p, s in zip(parts, self.shapes)])
 
 
+def store(params, flat: bool):
+    """(stored parameters, layout): `params` as one vector and its layout, or unchanged and None."""
+    if not flat:
+        return params, None
+    layout = FlatLayout.of(params)
+    return layout.ravel(params), layout
+
+
 def param_tree(params, layout: FlatLayout | None):
     """The parameter pytree of stored `params` (a flat vector when `layout` is set)."""
     return params if layout is None else layout.unravel(params)

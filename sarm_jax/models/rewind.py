@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, param_tree
+from sarm_jax.models.flat_params import FlatLayout, param_tree, store
 from sarm_jax.models.sarm import Backbone, MLPHead
 from sarm_jax.models.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
 
@@ -47,9 +47,7 @@ class ReWiNDLearner(struct.PyTreeNode):
         r_init, rng = jax.random.split(rng)
         inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}
         params = model.init(r_init, inputs)["params"]
-        layout = FlatLayout.of(params) if flat_params else None
-        if layout is not None:
-            params = layout.ravel(params)
+        params, layout = store(params, flat_params)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx, layout)
 
     def param_tree(self, params=None):

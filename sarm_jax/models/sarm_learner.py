@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, param_tree
+from sarm_jax.models.flat_params import FlatLayout, param_tree, store
 from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
@@ -82,9 +82,7 @@ class SARMLearner(struct.PyTreeNode):
             "stage": stage_model.init(r_stage, inputs)["params"],
             "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
         }
-        layout = FlatLayout.of(params) if flat_params else None
-        if layout is not None:
-            params = layout.ravel(params)
+        params, layout = store(params, flat_params)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
                    stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout)
 
