@@ -110,7 +110,7 @@ class RewardModel:
                                   self.config.model.head_dim, self.config.model.head_layers,
                                   self.config.model.stage_conditioning_gt_prob,
                                   gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models"),
-                                  flat_params=flat)
+                                  flat_params=flat, prepass=self.config.model.get("stage_prepass", "full"))
 
     def metadata(self, example: dict, total_steps: int) -> dict:
         return {

@@ -6,8 +6,8 @@
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|all]", carry=[".whl"])
 #
-# train (about 4 min): attention xla vs cudnn, the stage pre-pass (gt_prob 1 vs 0.75) and a
-# profile of the default step; label (about 2 min): labelling with and without the CLIP cache.
+# train (about 4.5 min): attention xla vs cudnn, paired vs plain flat layout, the stage pre-pass
+# (gt_prob 1, full vs subset) and a profile of the best combination; label (about 2 min): labelling with and without the CLIP cache.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -26,18 +26,21 @@ step() {  # step NAME SECONDS command...
 }
 
 T=experiments/benchmarks/sarm_train_throughput.py
-if [[ $what == label || $what == all ]]; then
-  step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=24 --frames=500 --budget-s=130
-fi
+B="--batch=64 --steps=60 --fuse=1"
 if [[ $what == train || $what == all ]]; then
-  step train_attention 110 python3 $T --batch=64 --steps=60 --fuse=1 --attention=xla,cudnn
-  step train_prepass 110 python3 $T --batch=64 --steps=60 --fuse=1 --gt_prob=1,0.75 --prng=rbg --mu_dtype=bfloat16
-  step train_profile 90 python3 $T --batch=64 --steps=40 --fuse=1 --profile="$OUT/prof" --profile_steps=5
+  step train_attention 110 python3 $T $B --attention=xla,cudnn
+  step train_layout 60 python3 $T $B --layout=flat_unpaired
+  step train_prepass 100 python3 $T $B --gt_prob=1,0.75 --prepass=subset
+  step train_best 100 python3 $T $B --attention=cudnn --prepass=subset --prng=rbg --mu_dtype=bfloat16 \
+    --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
     cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"
   done
   rm -rf "$OUT/prof"
+fi
+if [[ $what == label || $what == all ]]; then
+  step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
+    --episodes=24 --frames=500 --budget-s=130
 fi
 ls -la "$OUT"

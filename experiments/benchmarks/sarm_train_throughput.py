@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel, profiling
+from sarm_jax.models.flat_params import FlatLayout, as_layout, as_tree_layout
 from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 
 
@@ -52,7 +53,7 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
-def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, gt_prob, b):
+def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, gt_prob, prepass, b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=max(1, args.d_model // 64),
@@ -64,7 +65,9 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
                                  make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=layout == "tree_flatopt",
                                                 mu_dtype=None if mu_dtype == "float32" else mu_dtype),
                                  gt_stage_prob=gt_prob, fuse_models=bool(fuse),
-                                 flat_params=layout == "flat")
+                                 flat_params=layout in ("flat", "flat_unpaired"), prepass=prepass)
+    if layout == "flat_unpaired":  # the flat vector in plain tree order (fused steps stack per step)
+        learner = as_layout(as_tree_layout(learner), FlatLayout.of(learner.param_tree()))
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch, over k different batches
@@ -94,9 +97,10 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
     print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
           f"compile {compile_s:.1f}s, params/model {count_params(learner.param_tree()['stage']) / 1e6:.1f}M, "
           f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {gt_prob}, "
-          f"attention {attention}, params {layout}, mu_dtype {mu_dtype})", flush=True)
+          f"attention {attention}, params {layout}, mu_dtype {mu_dtype}, prepass {prepass})", flush=True)
     if args.profile:
-        logdir = os.path.join(args.profile, f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_g{gt_prob}")
+        logdir = os.path.join(args.profile,
+                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_g{gt_prob}_{prepass}")
         with jax.profiler.trace(logdir, create_perfetto_trace=True):
             for _ in range(args.profile_steps):
                 learner, info = step(learner, data)
@@ -115,14 +119,17 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
     ap.add_argument("--layout", default="flat",
-                    help="parameter storage list: flat (one vector, the default of training), tree (per tensor), "
-                         "tree_flatopt (per tensor, optax.flatten around AdamW)")
+                    help="parameter storage list: flat (one vector, the default of training; fused: the two "
+                         "backbones' tensors side by side), flat_unpaired (one vector in tree order), tree (per "
+                         "tensor), tree_flatopt (per tensor, optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
     ap.add_argument("--attention", default="xla", help="xla or cudnn (list)")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
+    ap.add_argument("--prepass", default="full", help="stage pre-pass list: full (whole batch), subset (only the "
+                                                      "rows conditioned on the prediction, inference mode)")
     ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
     ap.add_argument("--profile_steps", type=int, default=5)
     args = ap.parse_args(argv)
@@ -132,6 +139,7 @@ def main(argv=None) -> list[float]:
     grid = itertools.product(args.attention.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
                              [float(x) for x in args.dropout.split(",")], args.layout.split(","),
                              args.mu_dtype.split(","), [float(x) for x in args.gt_prob.split(",")],
+                             args.prepass.split(","),
                              [int(x) for x in args.batch.split(",")])
     rates = []
     for config in grid:

@@ -25,10 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, param_tree, store
+from sarm_jax.models.flat_params import FlatLayout, PairedLayout, param_tree, store
 from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
+PREPASS_MODES = ("full", "subset")
 TARGET_KEYS = ("stage", "tau", "progress")
 
 
@@ -65,13 +66,16 @@ class SARMLearner(struct.PyTreeNode):
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
     fuse_models: bool = struct.field(pytree_node=False, default=False)
-    layout: FlatLayout | None = struct.field(pytree_node=False, default=None)
+    layout: FlatLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
+    prepass: str = struct.field(pytree_node=False, default="full")
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
                gt_stage_prob: float = 0.75, fuse_models: bool = False,
-               flat_params: bool = True) -> "SARMLearner":
+               flat_params: bool = True, prepass: str = "full") -> "SARMLearner":
+        if prepass not in PREPASS_MODES:
+            raise ValueError(f"unknown stage pre-pass {prepass!r}; expected one of {PREPASS_MODES}")
         num_stages = tuple(int(k) for k in num_stages)
         stage_model = StageModel(num_stages, dict(backbone), head_dim, head_layers)
         subtask_model = SubtaskModel(num_stages, dict(backbone), head_dim, head_layers)
@@ -82,50 +86,77 @@ class SARMLearner(struct.PyTreeNode):
             "stage": stage_model.init(r_stage, inputs)["params"],
             "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
         }
-        params, layout = store(params, flat_params)
+        # Fused steps read both backbones as one stacked tree: store their tensors side by side.
+        params, layout = store(params, flat_params, (("stage", "subtask"), "backbone") if fuse_models else None)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout)
+                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass)
 
     def param_tree(self, params=None):
         """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: this learner's)."""
         return param_tree(self.params if params is None else params, self.layout)
 
     def _forward(self, params, inputs, targets, rng, deterministic: bool):
-        if self.fuse_models and targets is not None:
-            return self._fused_forward(params, inputs, targets, rng, deterministic)
+        """(stage logits, tau) of the per-model parameter tree, the two models in sequence."""
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
         logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
                                         rngs={"dropout": r_drop1})
-        cond = self._conditioning_stage(logits, targets, r_cond)
+        cond = jax.lax.stop_gradient(jnp.argmax(logits, -1))
+        if targets is not None:
+            cond = jnp.where(self._uses_prediction(logits.shape[0], r_cond)[:, None], cond, targets["stage"])
         tau = self.subtask_model.apply({"params": params["subtask"]}, inputs, cond, deterministic,
                                        rngs={"dropout": r_drop2})
         return logits, tau
 
-    def _conditioning_stage(self, logits, targets, r_cond):
-        """The stage the subtask model sees: the truth with probability gt_stage_prob per sample in
-        training, else the stage model's stop-gradient prediction (always, at inference)."""
-        predicted = jax.lax.stop_gradient(jnp.argmax(logits, -1))
-        if targets is None:
-            return predicted
-        use_gt = jax.random.bernoulli(r_cond, self.gt_stage_prob, (logits.shape[0], 1))
-        return jnp.where(use_gt, targets["stage"], predicted)
+    def _prediction_rows(self, b: int, r_cond):
+        """The rows conditioned on the predicted stage in the subset mode: exactly
+        round((1 - gt_stage_prob) * b) of them, a random choice per step."""
+        n = int(round((1.0 - self.gt_stage_prob) * b))
+        return jax.random.permutation(r_cond, b)[:n]
+
+    def _uses_prediction(self, b: int, r_cond) -> jax.Array:
+        """[b] bool: which samples the subtask model sees the predicted stage for (in training)."""
+        if self.prepass == "subset":
+            return jnp.zeros((b,), bool).at[self._prediction_rows(b, r_cond)].set(True)
+        return ~jax.random.bernoulli(r_cond, self.gt_stage_prob, (b,))
+
+    def _fused_views(self, params):
+        """(per-model parameters without the backbones, both backbones stacked [2, ...] in the
+        compute dtype) of stored `params`."""
+        dt = jnp.dtype(self.stage_model.backbone.get("dtype", jnp.float32))
+        if isinstance(self.layout, PairedLayout):
+            rest, pair = self.layout.unravel_pair(params)
+        else:
+            tree = self.param_tree(params)
+            rest = {n: {k: v for k, v in tree[n].items() if k != "backbone"} for n in ("stage", "subtask")}
+            pair = jax.tree.map(lambda a, c: jnp.stack([a, c]), tree["stage"]["backbone"], tree["subtask"]["backbone"])
+        # The cast is the one the layers would do anyway (flax promotes parameters to the compute
+        # dtype); done once here, on the stacked tensors.
+        return rest, jax.tree.map(lambda x: x.astype(dt), pair)
 
     def _fused_forward(self, params, inputs, targets, rng, deterministic: bool):
-        """`_forward` of a training step with both backbones in one vmapped computation."""
+        """The training forward of stored `params` with both backbones in one vmapped computation.
+
+        The stage prediction that conditions the subtask model needs a stage forward pass before
+        it.  `prepass="full"`: over the whole batch with the fused pass's dropout key, so it
+        equals the separate models' step.  `prepass="subset"`: in inference mode, over only the
+        rows that use it (a fixed count per batch, see `_prediction_rows`)."""
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
+        rest, backbones = self._fused_views(params)
+        stage_params = {**rest["stage"], "backbone": jax.tree.map(lambda x: x[0], backbones)}
         protocol = inputs["protocol"]
-        cond = targets["stage"]
-        if self.gt_stage_prob < 1.0:
-            logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
-                                            rngs={"dropout": r_drop1})
-            cond = self._conditioning_stage(logits, targets, r_cond)
-        cond_embed = self.subtask_model.apply({"params": params["subtask"]}, protocol, cond,
+        cond = jnp.asarray(targets["stage"])
+        if self.gt_stage_prob < 1.0 and self.prepass == "subset":
+            rows = self._prediction_rows(protocol.shape[0], r_cond)
+            if rows.shape[0]:
+                sub = jax.tree.map(lambda x: x[rows], inputs)
+                predicted = jnp.argmax(self.stage_model.apply({"params": stage_params}, sub, True), -1)
+                cond = cond.at[rows].set(jax.lax.stop_gradient(predicted))
+        elif self.gt_stage_prob < 1.0:
+            logits = self.stage_model.apply({"params": stage_params}, inputs, deterministic, rngs={"dropout": r_drop1})
+            use_pred = self._uses_prediction(protocol.shape[0], r_cond)
+            cond = jnp.where(use_pred[:, None], jax.lax.stop_gradient(jnp.argmax(logits, -1)), cond)
+        cond_embed = self.subtask_model.apply({"params": rest["subtask"]}, protocol, cond,
                                               method=SubtaskModel.condition)
-        # Cast before stacking: the stack then moves half the bytes, and the cast is the one the
-        # layers would do anyway (flax promotes parameters to the compute dtype).
-        dt = jnp.dtype(self.stage_model.backbone.get("dtype", jnp.float32))
-        backbones = jax.tree.map(lambda a, c: jnp.stack([a.astype(dt), c.astype(dt)]), params["stage"]["backbone"],
-                                 params["subtask"]["backbone"])
 
         def encode(p, slot_condition, key):
             return self.stage_model.apply({"params": {"backbone": p}}, inputs, slot_condition, deterministic,
@@ -134,15 +165,18 @@ class SARMLearner(struct.PyTreeNode):
         # The stage model's slot condition is zero: adding it changes nothing.
         fused = jax.vmap(encode)(backbones, jnp.stack([jnp.zeros_like(cond_embed), cond_embed]),
                                  jnp.stack([r_drop1, r_drop2]))
-        logits = self.stage_model.apply({"params": params["stage"]}, fused[0], protocol, method=StageModel.readout)
-        tau = self.subtask_model.apply({"params": params["subtask"]}, fused[1], protocol,
+        logits = self.stage_model.apply({"params": rest["stage"]}, fused[0], protocol, method=StageModel.readout)
+        tau = self.subtask_model.apply({"params": rest["subtask"]}, fused[1], protocol,
                                        method=SubtaskModel.readout)
         return logits, tau
 
     def loss(self, params, batch, rng, deterministic: bool = False):
         """Loss of stored `params` (flat when the learner has a layout)."""
         inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
-        logits, tau = self._forward(self.param_tree(params), inputs, batch, rng, deterministic)
+        if self.fuse_models:
+            logits, tau = self._fused_forward(params, inputs, batch, rng, deterministic)
+        else:
+            logits, tau = self._forward(self.param_tree(params), inputs, batch, rng, deterministic)
         mask = batch["mask"]
         ce = optax.softmax_cross_entropy_with_integer_labels(logits, batch["stage"])
         se = (tau - batch["tau"]) ** 2

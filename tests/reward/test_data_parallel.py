@@ -30,7 +30,8 @@ SCRIPT = textwrap.dedent('''
             norms.append(float(info["grad_norm"]))
         shardings = {{v.sharding.spec == jax.sharding.PartitionSpec("data")
                       for v in parallel.shard_batch(batch, mesh).values()}}
-        return jax.device_get(lrn.params), float(info["loss"]), shardings, np.array(norms)
+        # Per-model tree: the fused learner's flat vector orders the tensors differently.
+        return jax.device_get(lrn.param_tree()), float(info["loss"]), shardings, np.array(norms)
     p1, l1, _, n1 = run(jax.devices()[:1])
     p2, l2, s2, n2 = run(jax.devices())
     assert s2 == {{True}}, s2

@@ -158,13 +158,62 @@ def test_fused_backbones_give_the_same_step_as_separate_models(gt_prob):
     (l2, i2), g2 = jax.value_and_grad(fused.loss, has_aux=True)(fused.params, batch, rng)
     assert float(l1) > 0 and float(l1) == pytest.approx(float(l2), rel=1e-5)
     assert float(i1["stage_accuracy"]) == float(i2["stage_accuracy"])
-    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    # The two vectors order the tensors differently (the fused one pairs the backbones).
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+                 plain.param_tree(g1), fused.param_tree(g2))
     # Dropout is live: another key gives another loss.
     assert float(fused.loss(fused.params, batch, jax.random.PRNGKey(4))[0]) != pytest.approx(float(l2), rel=1e-6)
     # The fused step is only used for training; prediction is the sequential inference path.
     np.testing.assert_array_equal(np.asarray(plain.predict(batch)["progress"]),
                                   np.asarray(fused.predict(batch)["progress"]))
+
+
+def test_subset_prepass_conditions_a_fixed_count_and_matches_separate_models():
+    """prepass="subset": exactly round((1 - p) * B) rows see the predicted stage, the fused step
+    predicts them in inference mode, so without dropout it is the separate models' step."""
+    batch = make_batch()
+    args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
+            BACKBONE, make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
+    plain = SARMLearner.create(*args, head_dim=16, gt_stage_prob=0.5, prepass="subset")
+    fused = SARMLearner.create(*args, head_dim=16, gt_stage_prob=0.5, prepass="subset", fuse_models=True)
+    counts = {int(plain._uses_prediction(8, jax.random.PRNGKey(k)).sum()) for k in range(5)}
+    assert counts == {4}
+    rows = {tuple(np.sort(np.asarray(plain._prediction_rows(8, jax.random.PRNGKey(k))))) for k in range(5)}
+    assert len(rows) > 1  # a new choice of rows per key
+    for k in range(3):
+        rng = jax.random.PRNGKey(k)
+        (l1, _), g1 = jax.value_and_grad(plain.loss, has_aux=True)(plain.params, batch, rng)
+        (l2, _), g2 = jax.value_and_grad(fused.loss, has_aux=True)(fused.params, batch, rng)
+        assert float(l1) == pytest.approx(float(l2), rel=1e-5)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+                     plain.param_tree(g1), fused.param_tree(g2))
+    with pytest.raises(ValueError, match="unknown stage pre-pass 'half'"):
+        SARMLearner.create(*args, prepass="half")
+
+
+def test_paired_layout_stores_both_backbones_side_by_side():
+    """The fused learner's flat vector holds each backbone tensor of the two models as one
+    [2, ...] block, and reads back as the ordinary per-model tree."""
+    from sarm_jax.models.flat_params import PairedLayout
+    batch = make_batch()
+    args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
+            BACKBONE, make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
+    fused = SARMLearner.create(*args, head_dim=16, fuse_models=True)
+    tree = SARMLearner.create(*args, head_dim=16, flat_params=False)
+    assert isinstance(fused.layout, PairedLayout)
+    jax.tree.map(np.testing.assert_array_equal, fused.param_tree(), tree.params)
+    rest, pair = fused.layout.unravel_pair(fused.params)
+    assert "backbone" not in rest["stage"] and "stage_embed" in rest["subtask"]
+    q = pair["block0"]["qkv"]["kernel"]
+    np.testing.assert_array_equal(q[1], tree.params["subtask"]["backbone"]["block0"]["qkv"]["kernel"])
+    # Contiguous: the stacked tensor is one slice of the vector.
+    start = int(np.flatnonzero(np.asarray(fused.params) == np.asarray(q).ravel()[0])[0])
+    np.testing.assert_array_equal(np.asarray(fused.params)[start:start + q.size], np.asarray(q).ravel())
+    np.testing.assert_array_equal(fused.layout.ravel(tree.params), fused.params)
+    with pytest.raises(ValueError, match="does not match the flat layout"):
+        fused.layout.ravel(tree.params["stage"])
+    with pytest.raises(ValueError, match="differ in structure"):
+        PairedLayout.of({"a": {"k": {"x": np.ones(2)}}, "b": {"k": {"y": np.ones(2)}}}, ("a", "b"), "k")
 
 
 def test_flat_parameter_storage_is_the_same_training_as_the_pytree():

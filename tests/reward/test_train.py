@@ -60,13 +60,14 @@ def test_resume_gives_the_uninterrupted_result(data_dir, tmp_path):
 
 
 def test_checkpoints_are_per_tensor_whichever_layout_trained(data_dir, tmp_path):
-    """A run trained with flat parameters (the GPU default) writes a per-tensor checkpoint that
+    """A run trained with fused, flat parameters (the GPU default) writes a per-tensor checkpoint that
     a per-tensor run (the CPU default) resumes, and ends where an all-per-tensor run ends."""
     full = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3)
     full.model.flat_params = "false"
     train_and_evaluate(full, str(tmp_path / "full"))
     cut = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3, halt_after_steps=3)
     cut.model.flat_params = "true"
+    cut.model.fuse_models = "true"  # the paired flat layout: both backbones' tensors side by side
     train_and_evaluate(cut, str(tmp_path / "cut"))
     step, saved = params_of(tmp_path / "cut")
     assert step == 3 and set(saved["params"]) == {"stage", "subtask"}
