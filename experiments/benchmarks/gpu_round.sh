@@ -6,7 +6,7 @@
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|all]", carry=[".whl"])
 #
-# train (about 4.5 min): attention xla vs cudnn, paired vs plain flat layout, the stage pre-pass
+# train (about 5 min): attention xla vs cudnn, paired vs plain flat layout vs paired tree, the stage pre-pass
 # (gt_prob 1, full vs subset) and a profile of the best combination; label (about 2 min): labelling with and without the CLIP cache.
 set -uo pipefail
 what=${1:-all}
@@ -29,7 +29,7 @@ T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 if [[ $what == train || $what == all ]]; then
   step train_attention 110 python3 $T $B --attention=xla,cudnn
-  step train_layout 60 python3 $T $B --layout=flat_unpaired
+  step train_layout 100 python3 $T $B --layout=flat_unpaired,paired_tree
   step train_prepass 100 python3 $T $B --gt_prob=1,0.75 --prepass=subset
   step train_best 100 python3 $T $B --attention=cudnn --prepass=subset --prng=rbg --mu_dtype=bfloat16 \
     --profile="$OUT/prof" --profile_steps=5

@@ -36,7 +36,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel, profiling
-from sarm_jax.models.flat_params import FlatLayout, as_layout, as_tree_layout
 from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 
 
@@ -65,9 +64,8 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
                                  make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=layout == "tree_flatopt",
                                                 mu_dtype=None if mu_dtype == "float32" else mu_dtype),
                                  gt_stage_prob=gt_prob, fuse_models=bool(fuse),
-                                 flat_params=layout in ("flat", "flat_unpaired"), prepass=prepass)
-    if layout == "flat_unpaired":  # the flat vector in plain tree order (fused steps stack per step)
-        learner = as_layout(as_tree_layout(learner), FlatLayout.of(learner.param_tree()))
+                                 flat_params=layout in ("flat", "flat_unpaired"), prepass=prepass,
+                                 pair_backbones=bool(fuse) and layout in ("flat", "paired_tree"))
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch, over k different batches
@@ -120,8 +118,9 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--steps_per_call", type=int, default=1)
     ap.add_argument("--layout", default="flat",
                     help="parameter storage list: flat (one vector, the default of training; fused: the two "
-                         "backbones' tensors side by side), flat_unpaired (one vector in tree order), tree (per "
-                         "tensor), tree_flatopt (per tensor, optax.flatten around AdamW)")
+                         "backbones stacked tensor by tensor), flat_unpaired (one vector in tree order), "
+                         "paired_tree (per tensor, the backbones stacked), tree (per tensor), tree_flatopt (per "
+                         "tensor, optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")

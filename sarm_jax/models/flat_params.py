@@ -8,7 +8,10 @@ per step besides the gradient itself: the model reads its tensors as slices of t
 (`jnp.split`, whose transpose is a single concatenate of the gradients), and XLA fuses each
 slice into the cast to the compute dtype that happens anyway.
 
-`FlatLayout` is hashable and equal for equal parameter structures, so learners created twice
+`PairedLayout` keeps two sub-models of one design stacked tensor by tensor, for steps that
+run both as one vmapped computation (see `SARMLearner.fuse_models`).
+
+Layouts are hashable and equal for equal parameter structures, so learners created twice
 with the same model share compiled functions.
 """
 
@@ -46,6 +49,10 @@ class FlatLayout:
             raise ValueError(f"parameter tree does not match the flat layout: got {treedef}, expected {self.treedef}")
         return jnp.concatenate([jnp.ravel(jnp.asarray(x, self.dtype)) for x in leaves])
 
+    def is_stored(self, x) -> bool:
+        """Whether `x` (a leaf of the optimizer state, say) is a vector of this layout."""
+        return hasattr(x, "shape") and tuple(x.shape) == (self.size,) and str(x.dtype) == self.dtype
+
     def unravel(self, flat: jax.Array):
         if flat.shape != (self.size,):
             raise ValueError(f"flat parameter vector of shape {flat.shape}, expected ({self.size},)")
@@ -56,23 +63,27 @@ class FlatLayout:
 
 @dataclasses.dataclass(frozen=True)
 class PairedLayout:
-    """A flat layout of {a: A, b: B} in which A[key] and B[key] (two sub-models of one design,
-    e.g. the stage and subtask backbones) are stored side by side, tensor by tensor.
+    """Storage of {a: A, b: B} in which A[key] and B[key] (two sub-models of one design, e.g. the
+    stage and subtask backbones) are kept stacked, tensor by tensor, as one [2, ...] tree.
 
-    A step that runs both sub-models as one vmapped computation reads each stacked [2, ...]
-    tensor as one contiguous slice of the vector, and its gradient lands there as it is: no
-    per-step stacking of the parameters, no slicing of their gradients apart.  `ravel` and
-    `unravel` take and give the ordinary {a: A, b: B} tree, so checkpoints and the per-tensor
-    code paths see no difference."""
+    A step that runs both sub-models as one vmapped computation then reads each stacked tensor
+    as it is stored, and its gradient lands there as it is: no per-step stacking of the
+    parameters, no slicing of their gradients apart.  Stored as one flat vector (`inner`, the
+    default on GPUs) or as the stacked pytree itself (`inner` None: per-tensor optimizer).
+    `ravel` and `unravel` take and give the ordinary {a: A, b: B} tree, so checkpoints and the
+    per-tensor code paths see no difference."""
 
-    inner: FlatLayout  # of {"pair": A[key] and B[key] stacked, a: A without key, b: B without key}
     treedef: Any  # of the ordinary tree
+    paired_treedef: Any  # of {"pair": A[key] and B[key] stacked, a: A without key, b: B without key}
     names: tuple[str, str]
     key: str
+    inner: FlatLayout | None = None
 
     @classmethod
-    def of(cls, tree, names: tuple[str, str], key: str) -> "PairedLayout":
-        return cls(FlatLayout.of(cls._pair(tree, names, key)), jax.tree.structure(tree), tuple(names), key)
+    def of(cls, tree, names: tuple[str, str], key: str, flat: bool = True) -> "PairedLayout":
+        paired = cls._pair(tree, names, key)
+        return cls(jax.tree.structure(tree), jax.tree.structure(paired), tuple(names), key,
+                   FlatLayout.of(paired) if flat else None)
 
     @staticmethod
     def _pair(tree, names, key):
@@ -84,47 +95,46 @@ class PairedLayout:
         return {"pair": jax.tree.map(lambda x, y: jnp.stack([jnp.asarray(x), jnp.asarray(y)]), pa, pb),
                 names[0]: a, names[1]: b}
 
-    @property
-    def size(self) -> int:
-        return self.inner.size
-
-    @property
-    def dtype(self) -> str:
-        return self.inner.dtype
-
-    def ravel(self, tree) -> jax.Array:
+    def ravel(self, tree):
+        """The stored form (flat vector or stacked tree) of the ordinary tree."""
         if jax.tree.structure(tree) != self.treedef:
             raise ValueError(f"parameter tree does not match the flat layout: got {jax.tree.structure(tree)}, "
                              f"expected {self.treedef}")
-        return self.inner.ravel(self._pair(tree, self.names, self.key))
+        paired = self._pair(tree, self.names, self.key)
+        return paired if self.inner is None else self.inner.ravel(paired)
 
-    def unravel_pair(self, flat: jax.Array):
+    def unravel_pair(self, stored):
         """(the ordinary tree without `key` in either sub-model, the stacked [2, ...] `key` tree)."""
-        paired = self.inner.unravel(flat)
+        paired = stored if self.inner is None else self.inner.unravel(stored)
         return {n: paired[n] for n in self.names}, paired["pair"]
 
-    def unravel(self, flat: jax.Array):
-        rest, pair = self.unravel_pair(flat)
+    def unravel(self, stored):
+        rest, pair = self.unravel_pair(stored)
         return {n: {**rest[n], self.key: jax.tree.map(lambda x: x[i], pair)} for i, n in enumerate(self.names)}
+
+    def is_stored(self, x) -> bool:
+        if self.inner is not None:
+            return self.inner.is_stored(x)
+        return jax.tree.structure(x) == self.paired_treedef
 
 
 def store(params, flat: bool, pair: tuple[tuple[str, str], str] | None = None):
     """(stored parameters, layout): `params` as one vector and its layout, or unchanged and None.
 
-    `pair` = ((a, b), key) stores params[a][key] and params[b][key] side by side (`PairedLayout`)."""
-    if not flat:
+    `pair` = ((a, b), key) keeps params[a][key] and params[b][key] stacked (`PairedLayout`), as
+    one vector (`flat`) or as a pytree."""
+    if pair is not None:
+        layout = PairedLayout.of(params, *pair, flat=flat)
+    elif flat:
+        layout = FlatLayout.of(params)
+    else:
         return params, None
-    layout = FlatLayout.of(params) if pair is None else PairedLayout.of(params, *pair)
     return layout.ravel(params), layout
 
 
 def param_tree(params, layout: FlatLayout | PairedLayout | None):
     """The parameter pytree of stored `params` (a flat vector when `layout` is set)."""
     return params if layout is None else layout.unravel(params)
-
-
-def _is_flat(x, layout) -> bool:
-    return hasattr(x, "shape") and tuple(x.shape) == (layout.size,) and str(x.dtype) == layout.dtype
 
 
 def as_tree_layout(learner):
@@ -135,7 +145,8 @@ def as_tree_layout(learner):
     layout = getattr(learner, "layout", None)
     if layout is None:
         return learner
-    opt_state = jax.tree.map(lambda x: layout.unravel(x) if _is_flat(x, layout) else x, learner.opt_state)
+    opt_state = jax.tree.map(lambda x: layout.unravel(x) if layout.is_stored(x) else x, learner.opt_state,
+                             is_leaf=layout.is_stored)
     return learner.replace(params=layout.unravel(learner.params), opt_state=opt_state, layout=None)
 
 

@@ -73,7 +73,11 @@ class SARMLearner(struct.PyTreeNode):
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
                gt_stage_prob: float = 0.75, fuse_models: bool = False,
-               flat_params: bool = True, prepass: str = "full") -> "SARMLearner":
+               flat_params: bool = True, prepass: str = "full",
+               pair_backbones: bool | None = None) -> "SARMLearner":
+        """`pair_backbones` (default: `fuse_models`) stores the two backbones stacked, tensor by
+        tensor, as the fused step reads them (`PairedLayout`); else the fused step stacks them
+        per step."""
         if prepass not in PREPASS_MODES:
             raise ValueError(f"unknown stage pre-pass {prepass!r}; expected one of {PREPASS_MODES}")
         num_stages = tuple(int(k) for k in num_stages)
@@ -87,7 +91,8 @@ class SARMLearner(struct.PyTreeNode):
             "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
         }
         # Fused steps read both backbones as one stacked tree: store their tensors side by side.
-        params, layout = store(params, flat_params, (("stage", "subtask"), "backbone") if fuse_models else None)
+        pair = fuse_models if pair_backbones is None else pair_backbones
+        params, layout = store(params, flat_params, (("stage", "subtask"), "backbone") if pair else None)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
                    stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass)
 

@@ -191,14 +191,16 @@ def test_subset_prepass_conditions_a_fixed_count_and_matches_separate_models():
         SARMLearner.create(*args, prepass="half")
 
 
-def test_paired_layout_stores_both_backbones_side_by_side():
-    """The fused learner's flat vector holds each backbone tensor of the two models as one
-    [2, ...] block, and reads back as the ordinary per-model tree."""
-    from sarm_jax.models.flat_params import PairedLayout
+@pytest.mark.parametrize("flat", [True, False])
+def test_paired_layout_stores_both_backbones_stacked(flat):
+    """The fused learner keeps each backbone tensor of the two models as one [2, ...] block (in
+    one vector, or as a stacked pytree), reads back as the ordinary per-model tree, trains as the
+    unpaired storage does, and converts to and from the per-tensor checkpoint layout."""
+    from sarm_jax.models.flat_params import PairedLayout, as_layout, as_tree_layout
     batch = make_batch()
     args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
             BACKBONE, make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
-    fused = SARMLearner.create(*args, head_dim=16, fuse_models=True)
+    fused = SARMLearner.create(*args, head_dim=16, fuse_models=True, flat_params=flat)
     tree = SARMLearner.create(*args, head_dim=16, flat_params=False)
     assert isinstance(fused.layout, PairedLayout)
     jax.tree.map(np.testing.assert_array_equal, fused.param_tree(), tree.params)
@@ -206,10 +208,24 @@ def test_paired_layout_stores_both_backbones_side_by_side():
     assert "backbone" not in rest["stage"] and "stage_embed" in rest["subtask"]
     q = pair["block0"]["qkv"]["kernel"]
     np.testing.assert_array_equal(q[1], tree.params["subtask"]["backbone"]["block0"]["qkv"]["kernel"])
-    # Contiguous: the stacked tensor is one slice of the vector.
-    start = int(np.flatnonzero(np.asarray(fused.params) == np.asarray(q).ravel()[0])[0])
-    np.testing.assert_array_equal(np.asarray(fused.params)[start:start + q.size], np.asarray(q).ravel())
-    np.testing.assert_array_equal(fused.layout.ravel(tree.params), fused.params)
+    if flat:  # contiguous: the stacked tensor is one slice of the vector
+        start = int(np.flatnonzero(np.asarray(fused.params) == np.asarray(q).ravel()[0])[0])
+        np.testing.assert_array_equal(np.asarray(fused.params)[start:start + q.size], np.asarray(q).ravel())
+    else:
+        assert fused.params["pair"]["block0"]["qkv"]["kernel"].shape == (2,) + q.shape[1:]
+    jax.tree.map(np.testing.assert_array_equal, fused.layout.ravel(tree.params), fused.params)
+    step = jax.jit(lambda l, b: l.update(b))
+    plain = SARMLearner.create(*args, head_dim=16, fuse_models=True, flat_params=flat, pair_backbones=False)
+    for _ in range(2):
+        fused, i1 = step(fused, batch)
+        plain, i2 = step(plain, batch)
+    assert float(i1["loss"]) == pytest.approx(float(i2["loss"]), rel=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), fused.param_tree(), plain.param_tree())
+    per_tensor = as_tree_layout(fused)
+    assert per_tensor.layout is None
+    assert jax.tree.structure(per_tensor.opt_state[1][0].mu) == jax.tree.structure(tree.params)
+    back = as_layout(per_tensor, fused.layout)
+    jax.tree.map(np.testing.assert_array_equal, back.opt_state, fused.opt_state)
     with pytest.raises(ValueError, match="does not match the flat layout"):
         fused.layout.ravel(tree.params["stage"])
     with pytest.raises(ValueError, match="differ in structure"):
@@ -223,7 +239,7 @@ def test_flat_parameter_storage_is_the_same_training_as_the_pytree():
     args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
             dict(BACKBONE, dropout=0.1), make_optimizer(1e-3, 1e-3, 100, 2, 1.0))
     flat = SARMLearner.create(*args, head_dim=16, fuse_models=True)
-    tree = SARMLearner.create(*args, head_dim=16, fuse_models=True, flat_params=False)
+    tree = SARMLearner.create(*args, head_dim=16, fuse_models=True, flat_params=False, pair_backbones=False)
     assert flat.params.ndim == 1 and flat.params.size == count_params(tree.params)
     jax.tree.map(np.testing.assert_array_equal, flat.param_tree(), tree.params)
     rng = jax.random.PRNGKey(5)
