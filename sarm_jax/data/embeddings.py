@@ -35,6 +35,7 @@ from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from sarm_jax.data.allocator import retained_heap
 from sarm_jax.data.sampling import DEFAULT_WRONG_INSTRUCTIONS
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 
@@ -297,8 +298,9 @@ def build_cache(
     the dataset's tasks, `wrong_instructions` (the sampler's perturbation pool) and `texts`.
     `commit_every`: encoder batches between progress commits (what an interruption can lose);
     `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
-    and zstd release the GIL, and one thread decodes slower than the GPU encodes: about 2,400
-    raw 224x224 frames/s per thread, mostly zstd); default one per CPU core but one, 2 to 16.  `check_pixels` also hashes
+    release the GIL and records are indexed, not parsed, so threads decode in parallel; one
+    thread decodes about 3,000 raw 224x224 frames/s on a 2-core CPU, slower than the GPU
+    encodes); default one per CPU core but one, 2 to 16.  `check_pixels` also hashes
     every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
     digests; under it an episode cached without a matching digest is re-encoded.
     The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
@@ -526,7 +528,8 @@ def build_cache(
         for i, j in reuse.items():
             if not check_pixels:
                 copy_from_old(i, j)
-        with concurrent.futures.ThreadPoolExecutor(max_workers=prefetch) as pool:
+        # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
+        with retained_heap(), concurrent.futures.ThreadPoolExecutor(max_workers=prefetch) as pool:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
             futures = collections.deque(pool.submit(dataset.episode, i) for i in to_decode[:prefetch])
             for pos, i in enumerate(to_decode):

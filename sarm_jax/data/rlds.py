@@ -56,6 +56,7 @@ from sarm_jax.data.annotations import (
     temporal_proportions,
     validate_trajectories,
 )
+from sarm_jax.data import example_wire
 from sarm_jax.data.episode import PROTOCOLS, Episode, EpisodeError
 
 FORMAT = "sarm_jax.rlds"
@@ -242,25 +243,32 @@ def _serialize(episode: Episode, schema: Schema, features) -> bytes:
         raise DatasetError(f"episode {episode.episode_id!r}: cannot serialize ({e})") from e
 
 
-def _feature(example, key: str, where: str):
-    try:
-        return example.features.feature[key]
-    except KeyError:
-        raise DatasetError(f"{where}: the record has no feature {key!r}") from None
+_LIST_NAMES = {example_wire.BYTES_LIST: "bytes list", example_wire.FLOAT_LIST: "float list",
+               example_wire.INT64_LIST: "int64 list"}
 
 
 def _deserialize(raw: bytes, schema: Schema, meta: Mapping, where: str) -> Episode:
-    """Whole-array decoding of one RLDS record (TFDS's numpy path decodes step by step)."""
-    from tensorflow_datasets.proto import tf_example_pb2
+    """Whole-array decoding of one RLDS record (TFDS's numpy path decodes step by step).
 
+    The record is indexed, not parsed (`example_wire`): raw frames come back as a read-only
+    strided view into the record, without a copy and without holding the GIL, so episodes
+    decode in parallel threads."""
     try:
-        ex = tf_example_pb2.Example.FromString(raw)
-    except Exception as e:
+        features = example_wire.index_features(raw)
+    except example_wire.WireError as e:
         raise DatasetError(f"{where}: the record is not a tf.Example ({e})") from None
     t = int(meta["num_frames"])
 
+    def feature(key, kind):
+        got = features.get(key)
+        if got is None:
+            raise DatasetError(f"{where}: the record has no feature {key!r}")
+        if got[0] != kind:
+            raise DatasetError(f"{where}: feature {key!r} is not a {_LIST_NAMES[kind]}")
+        return got[1], got[2]
+
     def floats(key, shape):
-        v = np.asarray(_feature(ex, key, where).float_list.value, np.float32)
+        v = example_wire.float_values(raw, *feature(key, example_wire.FLOAT_LIST))
         if v.size != math.prod(shape):
             raise DatasetError(f"{where}: feature {key!r} has {v.size} values, expected shape {shape}")
         return v.reshape(shape)
@@ -268,20 +276,23 @@ def _deserialize(raw: bytes, schema: Schema, meta: Mapping, where: str) -> Episo
     images = {}
     for cam in schema.cameras:
         h, w = schema.image_shapes[cam]
-        values = _feature(ex, f"steps/observation/image_{cam}", where).bytes_list.value
+        span = feature(f"steps/observation/image_{cam}", example_wire.BYTES_LIST)
+        values = example_wire.bytes_spans(raw, *span)
         if len(values) != t:
             raise DatasetError(f"{where}: camera {cam!r} has {len(values)} frames, the index says {t}")
         if schema.image_format == "raw":
-            buf = b"".join(values)
-            if len(buf) != t * h * w * 3:
-                raise DatasetError(f"{where}: camera {cam!r} holds {len(buf)} bytes, expected {t}x{h}x{w}x3")
-            images[cam] = np.frombuffer(buf, np.uint8).reshape(t, h, w, 3)
+            frames = example_wire.fixed_size_values(raw, *span, h * w * 3)
+            if frames is None:
+                got = sum(b - a for a, b in values)
+                raise DatasetError(f"{where}: camera {cam!r} holds {got} bytes in frames of unequal size,"
+                                   f" expected {t} frames of {h}x{w}x3")
+            images[cam] = frames.reshape(t, h, w, 3)
         else:
             from PIL import Image
 
             out = np.empty((t, h, w, 3), np.uint8)
-            for i, b in enumerate(values):
-                with Image.open(io.BytesIO(b)) as im:
+            for i, (a, b) in enumerate(values):
+                with Image.open(io.BytesIO(raw[a:b])) as im:
                     out[i] = np.asarray(im.convert("RGB"))
             images[cam] = out
     return Episode(

@@ -301,3 +301,34 @@ def test_streaming_memory_does_not_grow_with_episodes_read(tmp_path):
     tracemalloc.stop()
     assert grown_py < 256 * 1024, grown_py
     assert grown_rss < 6 * 2**20, grown_rss
+
+
+def test_damaged_record_contents_name_the_feature(tmp_path):
+    """Records that frame correctly but hold the wrong contents: each error names the episode and
+    the feature, and says what was expected."""
+    from tensorflow_datasets.proto import tf_example_pb2
+
+    path = write_dataset([make_episode(0)], tmp_path / "ds", name="toy")
+    ds = EpisodeDataset.open(path, quiet=True)
+    m = ds._episodes[0]
+    raw = ds._sources[m["split"]][m["split_index"]]
+    ep = ds.episode(0)
+    assert not ep.images["top"].flags.writeable  # a view into the record
+    meta = dict(m, annotations={}, mistakes=[], tags={})
+    ex = tf_example_pb2.Example.FromString(raw)
+    frames = ex.features.feature["steps/observation/image_top"].bytes_list.value
+    frames[1] = frames[1][:-3]  # one short frame
+    with pytest.raises(DatasetError, match=r"ep000.*camera 'top' holds \d+ bytes in frames of unequal size, "
+                                           r"expected 10 frames of \d+x\d+x3"):
+        rlds._deserialize(ex.SerializeToString(), ds.schema, meta, "ep000")
+    ex = tf_example_pb2.Example.FromString(raw)
+    del ex.features.feature["steps/action"]
+    with pytest.raises(DatasetError, match="ep000: the record has no feature 'steps/action'"):
+        rlds._deserialize(ex.SerializeToString(), ds.schema, meta, "ep000")
+    ex = tf_example_pb2.Example.FromString(raw)
+    ex.features.feature["steps/timestamp"].ClearField("float_list")
+    ex.features.feature["steps/timestamp"].bytes_list.value.append(b"x")
+    with pytest.raises(DatasetError, match="feature 'steps/timestamp' is not a float list"):
+        rlds._deserialize(ex.SerializeToString(), ds.schema, meta, "ep000")
+    with pytest.raises(DatasetError, match="ep000: the record is not a tf.Example"):
+        rlds._deserialize(raw[:-5], ds.schema, meta, "ep000")
