@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 from PIL import Image
 
+from sarm_jax.data.allocator import retained_heap
 from sarm_jax.fileio import atomic_write_json
 
 INDEX = "index.json"
@@ -91,12 +92,13 @@ class FrameStore:
             if progress:
                 from tqdm import tqdm
                 iterator = tqdm(iterator, desc=f"frame store {directory.name}", unit="episode")
-            for i in iterator:
-                ep = dataset.episode(i)
-                a, n = offsets[i], lengths[i]
-                state[a : a + n] = ep.joint_state
-                for c in cameras:
-                    pix[c][a : a + n] = _resize(ep.images[c], image_size)
+            with retained_heap():  # one record's decode buffers are reused by the next (allocator.py)
+                for i in iterator:
+                    ep = dataset.episode(i)
+                    a, n = offsets[i], lengths[i]
+                    state[a : a + n] = ep.joint_state
+                    for c in cameras:
+                        pix[c][a : a + n] = _resize(ep.images[c], image_size)
             state.flush()
             for p in pix.values():
                 p.flush()
