@@ -101,7 +101,7 @@ def get_config(arg=None):
     c.model.stage_conditioning_gt_prob = 0.75  # subtask model sees the true stage this often in training
     c.model.fuse_models = "auto"  # both backbones in one vmapped step (on GPUs; same arithmetic)
     c.model.flat_params = "auto"  # parameters and AdamW moments as one vector (on GPUs; same arithmetic)
-    c.model.stage_prepass = "full"  # subset: predict only the rows conditioned on the prediction (fused)
+    c.model.stage_prepass = "subset"  # a fixed count per batch sees the predicted stage; "full": Bernoulli
 
     c.train = ml_collections.ConfigDict()
     c.train.optimizer = "adamw"  # [paper]

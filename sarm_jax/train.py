@@ -50,15 +50,16 @@ def compute_dtype(name: str):
     return jnp.dtype(name)
 
 
-def gpu_default(value, field: str) -> bool:
-    """A boolean model option whose "auto" means on GPUs, where a small-batch step is
-    latency-bound: `model.fuse_models` (both backbones in one vmapped computation) and
-    `model.flat_params` (parameters and AdamW moments as one vector; slower on the CPU)."""
+def gpu_default(value, field: str, auto: bool | None = None) -> bool:
+    """A boolean model option whose "auto" means on GPUs (or `auto` when given), where a
+    small-batch step is latency-bound: `model.fuse_models` (both backbones in one vmapped
+    computation) and `model.flat_params` (parameters and AdamW moments as one vector; slower
+    on the CPU, and on GPUs than the fused models' paired per-tensor storage)."""
     if isinstance(value, bool):
         return value
     text = str(value).lower()
     if text == "auto":
-        return jax.default_backend() == "gpu"
+        return jax.default_backend() == "gpu" if auto is None else auto
     if text in ("true", "false"):
         return text == "true"
     raise ConfigError(f"model.{field} must be 'auto', True or False, got {value!r}")
@@ -101,7 +102,12 @@ class RewardModel:
                             int(t.warmup_fraction * total_steps), t.grad_clip_norm)
         backbone = backbone_config(self.config, len(self.texts))
         key = jax.random.PRNGKey(self.config.seed)
-        flat = gpu_default(self.config.model.get("flat_params", "auto"), "flat_params")
+        fuse = gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models")
+        on_gpu = jax.default_backend() == "gpu"
+        # Fused SARM backbones are stored stacked tensor by tensor (PairedLayout); on an H100 that
+        # per-tensor storage beat the flat vector (7,669 vs 7,475 samples/s at the paper's size).
+        flat = gpu_default(self.config.model.get("flat_params", "auto"), "flat_params",
+                           auto=on_gpu and (self.kind == "rewind" or not fuse))
         if self.kind == "rewind":
             from sarm_jax.models.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, self.config.model.head_dim,
@@ -109,8 +115,7 @@ class RewardModel:
         return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx,
                                   self.config.model.head_dim, self.config.model.head_layers,
                                   self.config.model.stage_conditioning_gt_prob,
-                                  gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models"),
-                                  flat_params=flat, prepass=self.config.model.get("stage_prepass", "full"))
+                                  fuse, flat_params=flat, prepass=self.config.model.get("stage_prepass", "subset"))
 
     def metadata(self, example: dict, total_steps: int) -> dict:
         return {

@@ -6,8 +6,9 @@
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|all]", carry=[".whl"])
 #
-# train (about 5 min): attention xla vs cudnn, paired vs plain flat layout vs paired tree, the stage pre-pass
-# (gt_prob 1, full vs subset) and a profile of the best combination; label (about 2 min): labelling with and without the CLIP cache.
+# train (about 4 min): the training default's step (paired per-tensor storage, subset pre-pass)
+# vs the flat vector, with and without rbg dropout keys + bf16 first moment, and a profile;
+# label (about 2.5 min): labelling with and without the CLIP cache.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -28,11 +29,11 @@ step() {  # step NAME SECONDS command...
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 if [[ $what == train || $what == all ]]; then
-  step train_attention 110 python3 $T $B --attention=xla,cudnn
-  step train_layout 100 python3 $T $B --layout=flat_unpaired,paired_tree
-  step train_prepass 100 python3 $T $B --gt_prob=1,0.75 --prepass=subset
-  step train_best 100 python3 $T $B --attention=cudnn --prepass=subset --prng=rbg --mu_dtype=bfloat16 \
-    --profile="$OUT/prof" --profile_steps=5
+  # The training default (paired per-tensor storage, subset pre-pass), the flat vector, and both
+  # with rbg dropout keys + a bf16 first moment (not defaults: global PRNG setting, numerics).
+  step train_default 100 python3 $T $B --layout=paired_tree,flat
+  step train_options 100 python3 $T $B --layout=paired_tree,flat --prng=rbg --mu_dtype=bfloat16
+  step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
     cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"

@@ -46,11 +46,14 @@ Modes
   the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
   write, including the CLIP image function's trace/compile).
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
---episodes=24 --frames=500 --budget-s=200`, every head in one pass, 4 decode threads):
-  cached: 30,569 dataset frames/s steady (both heads; target 20,000 met), 5,431 end-to-end;
-  the labelling loop alone 44,654.  encode: 3,715 steady (target 10,000 NOT met), 1,823
-  end-to-end; cache build 2,218 frames/s.  Decode threads now default to one per core; the
-  cache's build_stats say whether the main thread waited on decoding (not yet re-measured).
+--episodes=24 --frames=500 --budget-s=130`, every head in one pass), session 4 (records indexed
+instead of parsed, decode buffers kept in the heap, 15 decode threads):
+  encode: 5,233 dataset frames/s steady (target 10,000 NOT met), 1,939 end-to-end; cache build
+  2,528 frames/s including tracing, the main thread waited 1.22 s of it for decoded episodes
+  and spent 1.09 s in encoder calls.  cached: 56,653 steady (target 20,000 met; from a 0.2 s
+  wall-clock difference, so imprecise), 4,938 end-to-end; the labelling loop alone 44,712.
+  Session 3 (protobuf parsing, 4 decode threads): encode 3,715 steady, cache build 2,218;
+  cached 30,569 steady.
 Everything is written under `<workdir>/sarm_label_bench/` (default: a temporary directory) and
 removed at the end unless `--keep`.  `--budget-s` skips the phases that would start after that
 many seconds (they are listed), so a device call cannot overrun.

@@ -8,16 +8,21 @@ Paper size by default: two models of 8 layers x 768 (about 59M parameters each),
 Inputs are random: the step's cost does not depend on their values.  Prints one line per
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
-Measured (one NVIDIA H100 80GB HBM3, device tool, jax 0.11.2; batch 64, bf16, dropout 0.1,
-gt_prob 0.75, fused backbones):
-  `--batch=64 --steps=60 --fuse=1 --layout=flat,tree_flatopt --profile=DIR`: flat parameters
-  6,921 samples/s (9.25 ms/step), per-tensor parameters with optax.flatten 5,756 (11.12 ms).
-  `--prng=rbg --mu_dtype=bfloat16`: 7,098 (9.02 ms).  The 10,000 target is not met.
-  Profile of the flat step: 904 kernels, device busy 98% (not launch-bound).  Per step: matrix
-  products 3.16 ms; AdamW one kernel of 1.09 ms (7 x 472 MB at ~3.0 TB/s); the gradient
-  concatenation into the flat vector 0.87 ms; stacking the two backbones' parameters 0.45 ms
-  and slicing their gradients apart 0.31 ms; other elementwise 1.4 ms, reductions 1.4 ms,
-  transposes 0.72 ms.
+Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, device tool, jax 0.11.2; batch 64, bf16,
+dropout 0.1, gt_prob 0.75, fused backbones, 60 steps; session 4, `experiments/benchmarks/gpu_round.sh`
+and the commands below):
+  storage (prepass full): paired_tree 7,669 samples/s (8.35 ms/step), flat 7,475 (8.56 ms; the
+  backbones stacked in the vector), flat_unpaired 6,937 (9.23 ms; session 3's default).
+  stage pre-pass (flat): gt_prob 1 (no pre-pass) 8,510 (7.52 ms); subset 7,863 (8.14 ms); full
+  7,475 (8.56 ms).
+  attention: cudnn (sequence padded to 64) 7,086 (9.03 ms) vs xla 8,308 (7.70 ms), both
+  `--layout=paired_tree --prepass=subset --prng=rbg --mu_dtype=bfloat16`: XLA's stays default.
+  `--layout=paired_tree,flat --prepass=subset --prng=rbg --mu_dtype=bfloat16`: 8,305 (7.71 ms)
+  and 8,025 (7.97 ms).  The 10,000 target is not met.
+  Profiles (`--profile`, same options): paired_tree 1,094 kernels/step, device busy 84% of the
+  profiled step (7.66 of 9.14 ms); flat 784 kernels, busy 98%, of which the gradient concatenate
+  0.56 ms, slices of the vector 0.39 ms and the AdamW kernel 0.94 ms.
+  Session 3 (flat_unpaired, prepass full): 6,921; `--prng=rbg --mu_dtype=bfloat16` 7,098.
   Earlier sessions (per-tensor + optax.flatten): fused 5,728, separate models 4,810 at batch
   64; separate 5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (other H100s).
 
@@ -116,18 +121,18 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
-    ap.add_argument("--layout", default="flat",
-                    help="parameter storage list: flat (one vector, the default of training; fused: the two "
-                         "backbones stacked tensor by tensor), flat_unpaired (one vector in tree order), "
-                         "paired_tree (per tensor, the backbones stacked), tree (per tensor), tree_flatopt (per "
-                         "tensor, optax.flatten around AdamW)")
+    ap.add_argument("--layout", default="paired_tree",
+                    help="parameter storage list: paired_tree (per tensor, the two backbones stacked: the "
+                         "training default of fused models), flat (one vector; fused: the backbones stacked), "
+                         "flat_unpaired (one vector in tree order), tree (per tensor), tree_flatopt (per tensor, "
+                         "optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
     ap.add_argument("--attention", default="xla", help="xla or cudnn (list)")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
-    ap.add_argument("--prepass", default="full", help="stage pre-pass list: full (whole batch), subset (only the "
+    ap.add_argument("--prepass", default="subset", help="stage pre-pass list: full (whole batch), subset (only the "
                                                       "rows conditioned on the prediction, inference mode)")
     ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
     ap.add_argument("--profile_steps", type=int, default=5)

@@ -531,13 +531,13 @@ def build_cache(
         # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
         with retained_heap(), concurrent.futures.ThreadPoolExecutor(max_workers=prefetch) as pool:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
-            futures = collections.deque(pool.submit(dataset.episode, i) for i in to_decode[:prefetch])
+            futures = collections.deque(pool.submit(_decode_contiguous, dataset, i) for i in to_decode[:prefetch])
             for pos, i in enumerate(to_decode):
                 t_wait = time.perf_counter()
                 episode = futures.popleft().result()
                 stats["decode_wait_s"] += time.perf_counter() - t_wait
                 if pos + prefetch < len(to_decode):
-                    futures.append(pool.submit(dataset.episode, to_decode[pos + prefetch]))
+                    futures.append(pool.submit(_decode_contiguous, dataset, to_decode[pos + prefetch]))
                 m, n = metas[i], int(lengths[i])
                 if episode.episode_id != m["episode_id"] or episode.num_frames != n:
                     raise EmbeddingCacheError(
@@ -596,6 +596,15 @@ def build_cache(
     if trash.exists():
         shutil.rmtree(trash)
     return EmbeddingCache.open(final)
+
+
+def _decode_contiguous(dataset, i: int):
+    """Episode i with contiguous frames.  Datasets may return frames as strided views into their
+    records; the copy an encoder's input conversion would then make on the main thread is made
+    here, in the decode thread (numpy releases the GIL for it)."""
+    episode = dataset.episode(i)
+    episode.images = {c: np.ascontiguousarray(v) for c, v in episode.images.items()}
+    return episode
 
 
 def _encode_texts(encoder: FrameEncoder, texts: Sequence[str], normalize: bool, batch: int) -> np.ndarray:

@@ -39,10 +39,18 @@ class EncoderBlock(nn.Module):
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        mask = key_mask[:, None, None, :]
-        if self.attention == "cudnn":  # cuDNN takes the mask as a bias of the full [T, T] shape
-            mask = jnp.broadcast_to(mask, (x.shape[0], 1, x.shape[1], x.shape[1]))
-        attn = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.attention)
+        t = x.shape[1]
+        if self.attention == "cudnn":
+            # cuDNN's fused training kernels take sequence lengths in multiples of 64 and the mask
+            # as a bias of the full [heads, T, T] shape (its vmap rule, for fused backbones, needs
+            # the heads too): pad queries, keys (masked) and values, drop the padded query rows.
+            tp = -(-t // 64) * 64
+            q, k, v = (jnp.pad(a, ((0, 0), (0, tp - t), (0, 0), (0, 0))) for a in (q, k, v))
+            key_mask = jnp.pad(key_mask, ((0, 0), (0, tp - t)))
+            mask = jnp.broadcast_to(key_mask[:, None, None, :], (x.shape[0], self.num_heads, tp, tp))
+        else:
+            mask = key_mask[:, None, None, :]
+        attn = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.attention)[:, :t]
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)

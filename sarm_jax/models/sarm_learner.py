@@ -2,16 +2,19 @@
 
 Loss (paper Appendix): cross-entropy of the stage model plus MSE of the subtask model's tau,
 both averaged over valid slots only, so padding and absent rewind slots change nothing.  The
-subtask model is conditioned on the ground-truth stage with probability `gt_stage_prob` per
-sample, otherwise on the stage model's (stop-gradient) prediction, as at inference.
+subtask model is conditioned on the ground-truth stage with probability `gt_stage_prob`,
+otherwise on the stage model's (stop-gradient) prediction, as at inference.  `prepass`:
+"subset" (default) draws exactly round((1 - gt_stage_prob) * B) samples of each batch to see
+the prediction; "full" draws each sample independently (Bernoulli).
 
 `fuse_models` runs the two backbones of a training step as one batched (vmapped) computation:
 the same arithmetic in half as many, twice as large kernels, which is what a small-batch step on
-a GPU is bound by.  The stage prediction that conditions the subtask model is then computed by
-an extra stage forward pass with the same dropout key (so it equals the fused pass's logits);
-it is skipped when `gt_stage_prob` is 1.
+a GPU is bound by.  The conditioning prediction then needs a stage forward pass before the fused
+one: "subset" runs it in inference mode on the drawn samples only; "full" over the whole batch
+with the fused pass's dropout key, so it equals the separate models' step exactly.  The fused
+learner stores both backbones stacked tensor by tensor (`PairedLayout`), as the step reads them.
 
-Parameters are stored as one flat vector by default (`flat_params`, see `flat_params.py`);
+Parameters are stored as one flat vector (`flat_params`, see `flat_params.py`) or per tensor;
 `param_tree()` gives the {"stage": ..., "subtask": ...} pytree.
 """
 
@@ -67,13 +70,13 @@ class SARMLearner(struct.PyTreeNode):
     gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
     fuse_models: bool = struct.field(pytree_node=False, default=False)
     layout: FlatLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
-    prepass: str = struct.field(pytree_node=False, default="full")
+    prepass: str = struct.field(pytree_node=False, default="subset")
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
                gt_stage_prob: float = 0.75, fuse_models: bool = False,
-               flat_params: bool = True, prepass: str = "full",
+               flat_params: bool = True, prepass: str = "subset",
                pair_backbones: bool | None = None) -> "SARMLearner":
         """`pair_backbones` (default: `fuse_models`) stores the two backbones stacked, tensor by
         tensor, as the fused step reads them (`PairedLayout`); else the fused step stacks them

@@ -148,7 +148,7 @@ def test_conv_encoder_on_pixels():
 def test_fused_backbones_give_the_same_step_as_separate_models(gt_prob):
     """The vmapped two-backbone step is the same computation: loss, gradients, dropout masks."""
     batch = make_batch()
-    kw = dict(head_dim=16, gt_stage_prob=gt_prob)
+    kw = dict(head_dim=16, gt_stage_prob=gt_prob, prepass="full")
     args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
             dict(BACKBONE, dropout=0.2), make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
     plain = SARMLearner.create(*args, **kw)
