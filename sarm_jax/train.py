@@ -50,8 +50,8 @@ def compute_dtype(name: str):
     return jnp.dtype(name)
 
 
-def gpu_default(value, field: str, auto: bool | None = None) -> bool:
-    """A boolean model option whose "auto" means on GPUs (or `auto` when given), where a
+def gpu_default(value, field: str, auto: bool = True) -> bool:
+    """A boolean model option whose "auto" means on GPUs (and where `auto` holds), where a
     small-batch step is latency-bound: `model.fuse_models` (both backbones in one vmapped
     computation) and `model.flat_params` (parameters and AdamW moments as one vector; slower
     on the CPU, and on GPUs than the fused models' paired per-tensor storage)."""
@@ -59,7 +59,7 @@ def gpu_default(value, field: str, auto: bool | None = None) -> bool:
         return value
     text = str(value).lower()
     if text == "auto":
-        return jax.default_backend() == "gpu" if auto is None else auto
+        return jax.default_backend() == "gpu" and auto
     if text in ("true", "false"):
         return text == "true"
     raise ConfigError(f"model.{field} must be 'auto', True or False, got {value!r}")
@@ -103,11 +103,10 @@ class RewardModel:
         backbone = backbone_config(self.config, len(self.texts))
         key = jax.random.PRNGKey(self.config.seed)
         fuse = gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models")
-        on_gpu = jax.default_backend() == "gpu"
         # Fused SARM backbones are stored stacked tensor by tensor (PairedLayout); on an H100 that
         # per-tensor storage beat the flat vector (7,669 vs 7,475 samples/s at the paper's size).
         flat = gpu_default(self.config.model.get("flat_params", "auto"), "flat_params",
-                           auto=on_gpu and (self.kind == "rewind" or not fuse))
+                           auto=self.kind == "rewind" or not fuse)
         if self.kind == "rewind":
             from sarm_jax.models.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, self.config.model.head_dim,

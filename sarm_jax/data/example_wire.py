@@ -95,10 +95,10 @@ def bytes_spans(raw: bytes, start: int, end: int) -> list[tuple[int, int]]:
     return [span for field, wire, span in _fields(raw, start, end) if field == 1 and wire == _LEN]
 
 
-def fixed_size_values(raw: bytes, start: int, end: int, size: int) -> np.ndarray | None:
-    """The BytesList values as one read-only uint8 [count, size] view into `raw`, or None when
-    they are not all `size` bytes at one stride (the caller then reports what it expected)."""
-    spans = bytes_spans(raw, start, end)
+def fixed_size_values(raw: bytes, spans: list[tuple[int, int]], size: int) -> np.ndarray | None:
+    """The BytesList values at `spans` (from `bytes_spans`) as one read-only uint8 [count, size]
+    view into `raw`, or None when they are not all `size` bytes at one stride (the caller then
+    reports what it expected)."""
     if not spans or any(b - a != size for a, b in spans):
         return None
     stride = spans[1][0] - spans[0][0] if len(spans) > 1 else size

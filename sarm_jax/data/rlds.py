@@ -276,16 +276,16 @@ def _deserialize(raw: bytes, schema: Schema, meta: Mapping, where: str) -> Episo
     images = {}
     for cam in schema.cameras:
         h, w = schema.image_shapes[cam]
-        span = feature(f"steps/observation/image_{cam}", example_wire.BYTES_LIST)
-        values = example_wire.bytes_spans(raw, *span)
+        values = example_wire.bytes_spans(raw, *feature(f"steps/observation/image_{cam}", example_wire.BYTES_LIST))
         if len(values) != t:
             raise DatasetError(f"{where}: camera {cam!r} has {len(values)} frames, the index says {t}")
         if schema.image_format == "raw":
-            frames = example_wire.fixed_size_values(raw, *span, h * w * 3)
+            frames = example_wire.fixed_size_values(raw, values, h * w * 3)
             if frames is None:
-                got = sum(b - a for a, b in values)
-                raise DatasetError(f"{where}: camera {cam!r} holds {got} bytes in frames of unequal size,"
-                                   f" expected {t} frames of {h}x{w}x3")
+                sizes = {b - a for a, b in values}
+                layout = "frames of unequal size" if len(sizes) > 1 else f"frames of {min(sizes)} bytes"
+                raise DatasetError(f"{where}: camera {cam!r} holds {sum(b - a for a, b in values)} bytes in"
+                                   f" {layout}, expected {t} frames of {h}x{w}x3")
             images[cam] = frames.reshape(t, h, w, 3)
         else:
             from PIL import Image

@@ -108,12 +108,18 @@ class SARMLearner(struct.PyTreeNode):
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
         logits = self.stage_model.apply({"params": params["stage"]}, inputs, deterministic,
                                         rngs={"dropout": r_drop1})
-        cond = jax.lax.stop_gradient(jnp.argmax(logits, -1))
-        if targets is not None:
-            cond = jnp.where(self._uses_prediction(logits.shape[0], r_cond)[:, None], cond, targets["stage"])
+        cond = self._conditioning_stage(logits, targets, r_cond)
         tau = self.subtask_model.apply({"params": params["subtask"]}, inputs, cond, deterministic,
                                        rngs={"dropout": r_drop2})
         return logits, tau
+
+    def _conditioning_stage(self, logits, targets, r_cond):
+        """The stage the subtask model sees: the stage model's stop-gradient prediction (always at
+        inference), in training the truth for the samples `_uses_prediction` does not draw."""
+        predicted = jax.lax.stop_gradient(jnp.argmax(logits, -1))
+        if targets is None:
+            return predicted
+        return jnp.where(self._uses_prediction(logits.shape[0], r_cond)[:, None], predicted, targets["stage"])
 
     def _prediction_rows(self, b: int, r_cond):
         """The rows conditioned on the predicted stage in the subset mode: exactly
@@ -161,8 +167,7 @@ class SARMLearner(struct.PyTreeNode):
                 cond = cond.at[rows].set(jax.lax.stop_gradient(predicted))
         elif self.gt_stage_prob < 1.0:
             logits = self.stage_model.apply({"params": stage_params}, inputs, deterministic, rngs={"dropout": r_drop1})
-            use_pred = self._uses_prediction(protocol.shape[0], r_cond)
-            cond = jnp.where(use_pred[:, None], jax.lax.stop_gradient(jnp.argmax(logits, -1)), cond)
+            cond = self._conditioning_stage(logits, targets, r_cond)
         cond_embed = self.subtask_model.apply({"params": rest["subtask"]}, protocol, cond,
                                               method=SubtaskModel.condition)
 

@@ -24,7 +24,7 @@ def test_index_matches_the_protobuf_parser_and_frames_are_views():
     assert set(feats) == {"img", "vals", "ids"}
     assert feats["img"][0] == example_wire.BYTES_LIST and feats["vals"][0] == example_wire.FLOAT_LIST
     assert feats["ids"][0] == example_wire.INT64_LIST
-    view = example_wire.fixed_size_values(raw, *feats["img"][1:], 4 * 5 * 3)
+    view = example_wire.fixed_size_values(raw, example_wire.bytes_spans(raw, *feats["img"][1:]), 4 * 5 * 3)
     np.testing.assert_array_equal(view.reshape(frames.shape), frames)
     assert not view.flags.writeable and not view.flags.owndata  # a view into the record, no copy
     np.testing.assert_array_equal(example_wire.float_values(raw, *feats["vals"][1:]), floats)
@@ -47,7 +47,7 @@ def test_unpacked_floats_and_frames_of_unequal_size():
     np.testing.assert_array_equal(example_wire.float_values(unpacked, *feats["vals"][1:]), floats)
     ragged = _example([np.zeros(6, np.uint8), np.zeros(5, np.uint8)], [])
     f = example_wire.index_features(ragged)["img"]
-    assert example_wire.fixed_size_values(ragged, *f[1:], 6) is None
+    assert example_wire.fixed_size_values(ragged, example_wire.bytes_spans(ragged, *f[1:]), 6) is None
     assert [b - a for a, b in example_wire.bytes_spans(ragged, *f[1:])] == [6, 5]
 
 

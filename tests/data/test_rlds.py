@@ -322,6 +322,13 @@ def test_damaged_record_contents_name_the_feature(tmp_path):
                                            r"expected 10 frames of \d+x\d+x3"):
         rlds._deserialize(ex.SerializeToString(), ds.schema, meta, "ep000")
     ex = tf_example_pb2.Example.FromString(raw)
+    frames = ex.features.feature["steps/observation/image_top"].bytes_list.value
+    for k in range(len(frames)):
+        frames[k] = frames[k][:-3]  # every frame short by the same amount
+    with pytest.raises(DatasetError, match=r"ep000.*camera 'top' holds \d+ bytes in frames of \d+ bytes, "
+                                           r"expected 10 frames of \d+x\d+x3"):
+        rlds._deserialize(ex.SerializeToString(), ds.schema, meta, "ep000")
+    ex = tf_example_pb2.Example.FromString(raw)
     del ex.features.feature["steps/action"]
     with pytest.raises(DatasetError, match="ep000: the record has no feature 'steps/action'"):
         rlds._deserialize(ex.SerializeToString(), ds.schema, meta, "ep000")
