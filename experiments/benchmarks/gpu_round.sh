@@ -4,11 +4,12 @@
 # what finished).  GPU machines are scarce: one call should bring back everything.
 #
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
-#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|all]", carry=[".whl"])
+#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|all]", carry=[".whl"])
 #
 # train (about 4 min): the training default's step (paired per-tensor storage, subset pre-pass)
-# vs the flat vector, with and without rbg dropout keys + bf16 first moment, and a profile;
-# label (about 2.5 min): labelling with and without the CLIP cache.
+# vs the flat vector, then a bf16 first moment alone and with rbg dropout keys;
+# label (about 4 min): labelling with and without the CLIP cache, then a main-thread cProfile;
+# profile (about 1 min, not in all): a device trace of the training step.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -32,7 +33,10 @@ if [[ $what == train || $what == all ]]; then
   # The training default (paired per-tensor storage, subset pre-pass), the flat vector, and both
   # with rbg dropout keys + a bf16 first moment (not defaults: global PRNG setting, numerics).
   step train_default 100 python3 $T $B --layout=paired_tree,flat
-  step train_options 100 python3 $T $B --layout=paired_tree,flat --prng=rbg --mu_dtype=bfloat16
+  step train_mu 80 python3 $T $B --mu_dtype=bfloat16
+  step train_options 80 python3 $T $B --prng=rbg --mu_dtype=bfloat16
+fi
+if [[ $what == profile ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
@@ -43,5 +47,7 @@ fi
 if [[ $what == label || $what == all ]]; then
   step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
     --episodes=24 --frames=500 --budget-s=130
+  step label_cprofile 100 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
+    --episodes=12 --frames=500 --budget-s=85 --cprofile="$OUT/label_cprofile.txt"
 fi
 ls -la "$OUT"

@@ -63,10 +63,12 @@ many seconds (they are listed), so a device call cannot overrun.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import contextlib
 import io
 import json
 import os
+import pstats
 import shutil
 import sys
 import tempfile
@@ -223,8 +225,12 @@ def make_reward_model(args, clip_dir: Path):
 # Timed calls
 
 
-def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool) -> dict:
-    """Wall clock of one `label_dataset` call, plus what it recorded (label json, cache stats)."""
+def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool, cprofile: str = "") -> dict:
+    """Wall clock of one `label_dataset` call, plus what it recorded (label json, cache stats).
+
+    `cprofile`: write the main thread's cProfile of the call there (top functions by own and by
+    cumulative time); the decode threads are not profiled, their cost shows as waits.
+    """
     from sarm_jax.data.embeddings import EmbeddingCache, default_cache_root
     from sarm_jax.label_progress import label_dataset
 
@@ -232,9 +238,20 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
     before = {p: p.stat().st_mtime_ns for p in root.glob("*/index.json")} if root.exists() else {}
     out = io.StringIO()
     with contextlib.redirect_stdout(out) if not verbose else contextlib.nullcontext():
+        prof = cProfile.Profile() if cprofile else None
         t0 = time.perf_counter()
+        if prof is not None:
+            prof.enable()
         path = label_dataset(model, learner, dataset, name=name, batch_size=batch)
+        if prof is not None:
+            prof.disable()
         wall = time.perf_counter() - t0
+    if prof is not None:
+        text = io.StringIO()
+        for order in ("tottime", "cumulative"):
+            pstats.Stats(prof, stream=text).sort_stats(order).print_stats(40)
+        Path(cprofile).write_text(text.getvalue())
+        print(f"    cProfile of {name} ({wall:.2f} s, profiled) written to {cprofile}", flush=True)
     info = json.loads(path.with_suffix(".json").read_text())
     indexes = sorted(root.glob("*/index.json"))
     if len(indexes) != 1:
@@ -341,7 +358,8 @@ def bench_dataset(args, budget: Budget) -> dict:
                     continue
                 if drop_cache:
                     shutil.rmtree(default_cache_root(ds))
-                runs[tag] = timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)
+                runs[tag] = timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose,
+                                        args.cprofile if tag == "encode" else "")
         heads = len(model.protocols)
         res["heads"] = heads
         if "cold" in runs:
@@ -476,6 +494,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--budget-s", dest="budget_s", type=float, default=0.0, help="0: no limit")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--verbose", action="store_true", help="show label_dataset's own output")
+    ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
+                    " encode call to this file (its wall clock then includes the profiler's overhead)")
     args = ap.parse_args(argv)
     if args.source == "dataset" and args.episodes <= args.warmup_episodes:
         raise SystemExit(f"--episodes ({args.episodes}) must exceed --warmup-episodes ({args.warmup_episodes})")
