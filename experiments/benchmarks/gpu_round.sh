@@ -32,7 +32,7 @@ B="--batch=64 --steps=60 --fuse=1"
 if [[ $what == train || $what == all ]]; then
   # The training default (paired per-tensor storage, subset pre-pass), the flat vector, and both
   # with rbg dropout keys + a bf16 first moment (not defaults: global PRNG setting, numerics).
-  step train_default 100 python3 $T $B --layout=paired_tree,flat
+  step train_default 150 python3 $T $B --layout=paired_tree,packed,flat
   step train_mu 80 python3 $T $B --mu_dtype=bfloat16
   step train_options 80 python3 $T $B --prng=rbg --mu_dtype=bfloat16
 fi
@@ -47,7 +47,7 @@ fi
 if [[ $what == label || $what == all ]]; then
   step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
     --episodes=24 --frames=500 --budget-s=130
-  step label_cprofile 100 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=12 --frames=500 --budget-s=85 --cprofile="$OUT/label_cprofile.txt"
+  step label_cprofile 90 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
+    --episodes=12 --frames=500 --budget-s=75 --cprofile="$OUT/label_cprofile.txt"
 fi
 ls -la "$OUT"

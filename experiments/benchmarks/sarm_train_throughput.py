@@ -69,8 +69,8 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
                                  make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=layout == "tree_flatopt",
                                                 mu_dtype=None if mu_dtype == "float32" else mu_dtype),
                                  gt_stage_prob=gt_prob, fuse_models=bool(fuse),
-                                 flat_params=layout in ("flat", "flat_unpaired"), prepass=prepass,
-                                 pair_backbones=bool(fuse) and layout in ("flat", "paired_tree"))
+                                 flat_params="packed" if layout == "packed" else layout in ("flat", "flat_unpaired"),
+                                 prepass=prepass, pair_backbones=bool(fuse) and layout in ("flat", "paired_tree", "packed"))
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch, over k different batches
@@ -123,7 +123,8 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--steps_per_call", type=int, default=1)
     ap.add_argument("--layout", default="paired_tree",
                     help="parameter storage list: paired_tree (per tensor, the two backbones stacked: the "
-                         "training default of fused models), flat (one vector; fused: the backbones stacked), "
+                         "training default of fused models), packed (paired_tree with the tensors below 2^20 "
+                         "elements in one vector), flat (one vector; fused: the backbones stacked), "
                          "flat_unpaired (one vector in tree order), tree (per tensor), tree_flatopt (per tensor, "
                          "optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")

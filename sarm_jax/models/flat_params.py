@@ -8,6 +8,11 @@ per step besides the gradient itself: the model reads its tensors as slices of t
 (`jnp.split`, whose transpose is a single concatenate of the gradients), and XLA fuses each
 slice into the cast to the compute dtype that happens anyway.
 
+`PackedLayout` is the middle way: only the small tensors (biases, norms, embeddings, heads;
+most of the tensors, a few percent of the parameters) share one vector, so their optimizer
+work becomes one kernel, while the large matrices stay separate tensors that need no
+concatenate of their gradients and no slicing.
+
 `PairedLayout` keeps two sub-models of one design stacked tensor by tensor, for steps that
 run both as one vmapped computation (see `SARMLearner.fuse_models`).
 
@@ -61,6 +66,60 @@ class FlatLayout:
         return jax.tree.unflatten(self.treedef, [p.reshape(s) for p, s in zip(parts, self.shapes)])
 
 
+PACK_BELOW = 1 << 20  # elements: PackedLayout's default bound for a "small" tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class PackedLayout:
+    """Stored as {"large": (tensors of `threshold` elements or more, unchanged), "small": one
+    vector of the rest}, in tree order.  The vector has the small tensors' one dtype."""
+
+    treedef: Any
+    shapes: tuple[tuple[int, ...], ...]
+    small: tuple[bool, ...]  # per leaf: packed into the vector
+    dtype: str  # of the vector
+
+    @classmethod
+    def of(cls, tree, threshold: int = PACK_BELOW) -> "PackedLayout":
+        leaves, treedef = jax.tree.flatten(tree)
+        shapes = tuple(tuple(int(d) for d in np.shape(x)) for x in leaves)
+        small = tuple(int(np.prod(s)) < threshold for s in shapes)
+        dtypes = sorted({str(jnp.asarray(x).dtype) for x, s in zip(leaves, small) if s})
+        if len(dtypes) > 1:
+            raise ValueError(f"packed small parameters need one dtype, got {dtypes}")
+        return cls(treedef, shapes, small, dtypes[0] if dtypes else "float32")
+
+    @property
+    def small_size(self) -> int:
+        return int(sum(int(np.prod(s)) for s, p in zip(self.shapes, self.small) if p))
+
+    def ravel(self, tree) -> dict:
+        leaves, treedef = jax.tree.flatten(tree)
+        if treedef != self.treedef:
+            raise ValueError(f"parameter tree does not match the packed layout: got {treedef}, expected {self.treedef}")
+        small = [jnp.ravel(jnp.asarray(x, self.dtype)) for x, p in zip(leaves, self.small) if p]
+        return {"large": tuple(jnp.asarray(x) for x, p in zip(leaves, self.small) if not p),
+                "small": jnp.concatenate(small) if small else jnp.zeros((0,), self.dtype)}
+
+    def is_stored(self, x) -> bool:
+        if not (isinstance(x, dict) and set(x) == {"large", "small"} and isinstance(x["large"], tuple)):
+            return False
+        large = [s for s, p in zip(self.shapes, self.small) if not p]
+        return (len(x["large"]) == len(large) and hasattr(x["small"], "shape")
+                and tuple(x["small"].shape) == (self.small_size,)
+                and all(hasattr(a, "shape") and tuple(a.shape) == s for a, s in zip(x["large"], large)))
+
+    def unravel(self, stored):
+        if not self.is_stored(stored):
+            raise ValueError("stored parameters do not match the packed layout: expected {'large': "
+                             f"{sum(not p for p in self.small)} tensors, 'small': ({self.small_size},)}}")
+        sizes = [int(np.prod(s)) for s, p in zip(self.shapes, self.small) if p]
+        parts = iter(jnp.split(stored["small"], np.cumsum(sizes)[:-1]) if sizes else [])
+        large = iter(stored["large"])
+        leaves = [next(parts).reshape(s) if p else next(large) for s, p in zip(self.shapes, self.small)]
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
 @dataclasses.dataclass(frozen=True)
 class PairedLayout:
     """Storage of {a: A, b: B} in which A[key] and B[key] (two sub-models of one design, e.g. the
@@ -69,7 +128,8 @@ class PairedLayout:
     A step that runs both sub-models as one vmapped computation then reads each stacked tensor
     as it is stored, and its gradient lands there as it is: no per-step stacking of the
     parameters, no slicing of their gradients apart.  Stored as one flat vector (`inner`, the
-    default on GPUs) or as the stacked pytree itself (`inner` None: per-tensor optimizer).
+    default on GPUs), packed (`PackedLayout`: small tensors in one vector) or as the stacked
+    pytree itself (`inner` None: per-tensor optimizer).
     `ravel` and `unravel` take and give the ordinary {a: A, b: B} tree, so checkpoints and the
     per-tensor code paths see no difference."""
 
@@ -77,13 +137,12 @@ class PairedLayout:
     paired_treedef: Any  # of {"pair": A[key] and B[key] stacked, a: A without key, b: B without key}
     names: tuple[str, str]
     key: str
-    inner: FlatLayout | None = None
+    inner: FlatLayout | PackedLayout | None = None
 
     @classmethod
-    def of(cls, tree, names: tuple[str, str], key: str, flat: bool = True) -> "PairedLayout":
+    def of(cls, tree, names: tuple[str, str], key: str, flat: bool | str = True) -> "PairedLayout":
         paired = cls._pair(tree, names, key)
-        return cls(jax.tree.structure(tree), jax.tree.structure(paired), tuple(names), key,
-                   FlatLayout.of(paired) if flat else None)
+        return cls(jax.tree.structure(tree), jax.tree.structure(paired), tuple(names), key, _inner_layout(paired, flat))
 
     @staticmethod
     def _pair(tree, names, key):
@@ -118,21 +177,31 @@ class PairedLayout:
         return jax.tree.structure(x) == self.paired_treedef
 
 
-def store(params, flat: bool, pair: tuple[tuple[str, str], str] | None = None):
-    """(stored parameters, layout): `params` as one vector and its layout, or unchanged and None.
+STORAGE = (True, False, "packed")  # values of `store`'s `flat`
 
-    `pair` = ((a, b), key) keeps params[a][key] and params[b][key] stacked (`PairedLayout`), as
-    one vector (`flat`) or as a pytree."""
-    if pair is not None:
-        layout = PairedLayout.of(params, *pair, flat=flat)
-    elif flat:
-        layout = FlatLayout.of(params)
-    else:
+
+def _inner_layout(tree, flat: bool | str) -> FlatLayout | PackedLayout | None:
+    if flat not in STORAGE:
+        raise ValueError(f"parameter storage flat={flat!r}; expected True (one vector), False (per tensor) or"
+                         " 'packed' (small tensors in one vector)")
+    if flat == "packed":
+        return PackedLayout.of(tree)
+    return FlatLayout.of(tree) if flat else None
+
+
+def store(params, flat: bool | str, pair: tuple[tuple[str, str], str] | None = None):
+    """(stored parameters, layout): `params` as one vector (`flat` True), with its small tensors
+    in one vector (`flat` "packed", `PackedLayout`), or unchanged (False; layout None).
+
+    `pair` = ((a, b), key) keeps params[a][key] and params[b][key] stacked (`PairedLayout`), in
+    any of those three forms."""
+    layout = PairedLayout.of(params, *pair, flat=flat) if pair is not None else _inner_layout(params, flat)
+    if layout is None:
         return params, None
     return layout.ravel(params), layout
 
 
-def param_tree(params, layout: FlatLayout | PairedLayout | None):
+def param_tree(params, layout: FlatLayout | PackedLayout | PairedLayout | None):
     """The parameter pytree of stored `params` (a flat vector when `layout` is set)."""
     return params if layout is None else layout.unravel(params)
 
@@ -150,7 +219,7 @@ def as_tree_layout(learner):
     return learner.replace(params=layout.unravel(learner.params), opt_state=opt_state, layout=None)
 
 
-def as_layout(learner, layout: FlatLayout | PairedLayout | None):
+def as_layout(learner, layout: FlatLayout | PackedLayout | PairedLayout | None):
     """A per-tensor `learner` (as `as_tree_layout` gives) stored in `layout` (None: unchanged)."""
     if layout is None:
         return learner

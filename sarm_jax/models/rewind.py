@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, param_tree, store
+from sarm_jax.models.flat_params import FlatLayout, PackedLayout, param_tree, store
 from sarm_jax.models.sarm import Backbone, MLPHead
 from sarm_jax.models.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
 
@@ -38,11 +38,11 @@ class ReWiNDLearner(struct.PyTreeNode):
     rng: jax.Array
     model: ReWiNDModel = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
-    layout: FlatLayout | None = struct.field(pytree_node=False, default=None)
+    layout: FlatLayout | PackedLayout | None = struct.field(pytree_node=False, default=None)
 
     @classmethod
     def create(cls, rng, example_inputs, backbone: dict, tx, head_dim: int = 512, head_layers: int = 2,
-               flat_params: bool = True):
+               flat_params: bool | str = True):
         model = ReWiNDModel(dict(backbone), head_dim, head_layers)
         r_init, rng = jax.random.split(rng)
         inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}

@@ -14,8 +14,8 @@ one: "subset" runs it in inference mode on the drawn samples only; "full" over t
 with the fused pass's dropout key, so it equals the separate models' step exactly.  The fused
 learner stores both backbones stacked tensor by tensor (`PairedLayout`), as the step reads them.
 
-Parameters are stored as one flat vector (`flat_params`, see `flat_params.py`) or per tensor;
-`param_tree()` gives the {"stage": ..., "subtask": ...} pytree.
+Parameters are stored as one flat vector (`flat_params` True, see `flat_params.py`), per tensor
+(False) or per tensor with the small ones in one vector ("packed"); `param_tree()` gives the {"stage": ..., "subtask": ...} pytree.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, PairedLayout, param_tree, store
+from sarm_jax.models.flat_params import FlatLayout, PackedLayout, PairedLayout, param_tree, store
 from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
@@ -69,14 +69,14 @@ class SARMLearner(struct.PyTreeNode):
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
     fuse_models: bool = struct.field(pytree_node=False, default=False)
-    layout: FlatLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
+    layout: FlatLayout | PackedLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
     prepass: str = struct.field(pytree_node=False, default="subset")
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
                gt_stage_prob: float = 0.75, fuse_models: bool = False,
-               flat_params: bool = True, prepass: str = "subset",
+               flat_params: bool | str = True, prepass: str = "subset",
                pair_backbones: bool | None = None) -> "SARMLearner":
         """`pair_backbones` (default: `fuse_models`) stores the two backbones stacked, tensor by
         tensor, as the fused step reads them (`PairedLayout`); else the fused step stacks them
