@@ -65,6 +65,17 @@ def gpu_default(value, field: str, auto: bool = True) -> bool:
     raise ConfigError(f"model.{field} must be 'auto', True or False, got {value!r}")
 
 
+def param_storage(value, auto: bool) -> bool | str:
+    """`model.flat_params`: True (one vector), False (per tensor), "packed" (per tensor, the small
+    tensors in one vector) or "auto" (one vector on GPUs where `auto` holds)."""
+    if str(value).lower() == "packed":
+        return "packed"
+    try:
+        return gpu_default(value, "flat_params", auto=auto)
+    except ConfigError:
+        raise ConfigError(f"model.flat_params must be 'auto', True, False or 'packed', got {value!r}") from None
+
+
 def backbone_config(config, text_vocab: int) -> dict:
     m = config.model
     return dict(
@@ -105,8 +116,7 @@ class RewardModel:
         fuse = gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models")
         # Fused SARM backbones are stored stacked tensor by tensor (PairedLayout); on an H100 that
         # per-tensor storage beat the flat vector (7,669 vs 7,475 samples/s at the paper's size).
-        flat = gpu_default(self.config.model.get("flat_params", "auto"), "flat_params",
-                           auto=self.kind == "rewind" or not fuse)
+        flat = param_storage(self.config.model.get("flat_params", "auto"), auto=self.kind == "rewind" or not fuse)
         if self.kind == "rewind":
             from sarm_jax.models.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, self.config.model.head_dim,

@@ -191,10 +191,10 @@ def test_subset_prepass_conditions_a_fixed_count_and_matches_separate_models():
         SARMLearner.create(*args, prepass="half")
 
 
-@pytest.mark.parametrize("flat", [True, False])
+@pytest.mark.parametrize("flat", [True, False, "packed"])
 def test_paired_layout_stores_both_backbones_stacked(flat):
     """The fused learner keeps each backbone tensor of the two models as one [2, ...] block (in
-    one vector, or as a stacked pytree), reads back as the ordinary per-model tree, trains as the
+    one vector, as a stacked pytree, or packed), reads back as the ordinary per-model tree, trains as the
     unpaired storage does, and converts to and from the per-tensor checkpoint layout."""
     from sarm_jax.models.flat_params import PairedLayout, as_layout, as_tree_layout
     batch = make_batch()
@@ -208,9 +208,11 @@ def test_paired_layout_stores_both_backbones_stacked(flat):
     assert "backbone" not in rest["stage"] and "stage_embed" in rest["subtask"]
     q = pair["block0"]["qkv"]["kernel"]
     np.testing.assert_array_equal(q[1], tree.params["subtask"]["backbone"]["block0"]["qkv"]["kernel"])
-    if flat:  # contiguous: the stacked tensor is one slice of the vector
+    if flat is True:  # contiguous: the stacked tensor is one slice of the vector
         start = int(np.flatnonzero(np.asarray(fused.params) == np.asarray(q).ravel()[0])[0])
         np.testing.assert_array_equal(np.asarray(fused.params)[start:start + q.size], np.asarray(q).ravel())
+    elif flat == "packed":  # every tensor of this tiny model is small: all in the vector
+        assert fused.params["large"] == () and fused.params["small"].size == count_params(tree.params)
     else:
         assert fused.params["pair"]["block0"]["qkv"]["kernel"].shape == (2,) + q.shape[1:]
     jax.tree.map(np.testing.assert_array_equal, fused.layout.ravel(tree.params), fused.params)
@@ -256,6 +258,36 @@ def test_flat_parameter_storage_is_the_same_training_as_the_pytree():
     # differences of a fraction of the lr (1e-3), as in the 2-device test.
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-4), flat.param_tree(), tree.params)
     assert tree.param_tree() is tree.params
+
+
+def test_packed_layout_keeps_large_tensors_and_packs_the_rest():
+    """Tensors at or above the threshold stay as they are, in tree order; the others share one
+    vector; round trips are exact, optimizer-state leaves are recognised by stored structure, and
+    mismatched inputs are refused with the layout's expectation."""
+    from sarm_jax.models.flat_params import PackedLayout, store
+    tree = {"a": np.arange(12, dtype=np.float32).reshape(3, 4), "b": {"bias": np.ones(3, np.float32),
+            "w": np.full((2, 5), 2.0, np.float32)}, "c": np.array([7.0, 8.0], np.float32)}
+    layout = PackedLayout.of(tree, threshold=10)
+    stored = layout.ravel(tree)
+    assert [x.shape for x in stored["large"]] == [(3, 4), (2, 5)]
+    np.testing.assert_array_equal(stored["small"], [1, 1, 1, 7, 8])
+    back = layout.unravel(stored)
+    jax.tree.map(np.testing.assert_array_equal, back, tree)
+    assert layout.is_stored(stored) and layout.is_stored(jax.tree.map(jnp.zeros_like, stored))
+    assert not layout.is_stored(tree) and not layout.is_stored({"large": stored["large"], "small": np.ones(4)})
+    assert layout == PackedLayout.of(tree, threshold=10) and hash(layout) == hash(PackedLayout.of(tree, threshold=10))
+    with pytest.raises(ValueError, match=r"'small': \(5,\)"):
+        layout.unravel({"large": stored["large"], "small": np.ones(4)})
+    with pytest.raises(ValueError, match="does not match the packed layout"):
+        layout.ravel({"a": tree["a"]})
+    with pytest.raises(ValueError, match="small parameters need one dtype"):
+        PackedLayout.of({"a": np.ones(2, np.float32), "b": np.ones(2, np.int32)})
+    with pytest.raises(ValueError, match="expected True .one vector., False .per tensor. or 'packed'"):
+        store(tree, "half")
+    # jit-able both ways (the training step unravels inside jit and the gradient comes back packed).
+    g = jax.jit(jax.grad(lambda s: sum(jnp.sum(x ** 2) for x in jax.tree.leaves(layout.unravel(s)))))(stored)
+    assert layout.is_stored(g)
+    np.testing.assert_array_equal(g["small"], 2 * stored["small"])
 
 
 def test_flat_layout_rejects_mismatched_trees_and_vectors():

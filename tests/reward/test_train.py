@@ -156,3 +156,13 @@ def test_smoothing_stays_inside_episodes():
     np.testing.assert_allclose(out, [0, 0, 0, 1, 1, 1])
     out = smooth_progress(np.arange(4, dtype=np.float32), np.array([0, 4]), 3)
     np.testing.assert_allclose(out, [0.5, 1, 2, 2.5])
+
+
+def test_param_storage_reads_the_config_field():
+    from sarm_jax.configlib import ConfigError
+    from sarm_jax.train import param_storage
+    assert param_storage("packed", auto=True) == "packed" and param_storage("PACKED", auto=False) == "packed"
+    assert param_storage("true", auto=False) is True and param_storage(False, auto=True) is False
+    assert param_storage("auto", auto=True) is (jax.default_backend() == "gpu")
+    with pytest.raises(ConfigError, match="model.flat_params must be 'auto', True, False or 'packed', got 'half'"):
+        param_storage("half", auto=True)
