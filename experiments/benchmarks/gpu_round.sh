@@ -30,11 +30,9 @@ step() {  # step NAME SECONDS command...
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 if [[ $what == train || $what == all ]]; then
-  # The training default (paired per-tensor storage, subset pre-pass), the flat vector, and both
-  # with rbg dropout keys + a bf16 first moment (not defaults: global PRNG setting, numerics).
+  # The training default (paired per-tensor storage, subset pre-pass) vs packed small tensors
+  # and the flat vector.
   step train_default 150 python3 $T $B --layout=paired_tree,packed,flat
-  step train_mu 80 python3 $T $B --mu_dtype=bfloat16
-  step train_options 80 python3 $T $B --prng=rbg --mu_dtype=bfloat16
 fi
 if [[ $what == profile ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
@@ -49,5 +47,11 @@ if [[ $what == label || $what == all ]]; then
     --episodes=24 --frames=500 --budget-s=130
   step label_cprofile 90 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
     --episodes=12 --frames=500 --budget-s=75 --cprofile="$OUT/label_cprofile.txt"
+fi
+if [[ $what == train || $what == all ]]; then
+  # A bf16 first moment alone, then with rbg dropout keys (not defaults: numerics, a global
+  # PRNG setting).
+  step train_mu 80 python3 $T $B --mu_dtype=bfloat16
+  step train_options 80 python3 $T $B --prng=rbg --mu_dtype=bfloat16
 fi
 ls -la "$OUT"
