@@ -46,7 +46,7 @@ if [[ $what == label || $what == all ]]; then
   step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
     --episodes=24 --frames=500 --budget-s=130
   step label_cprofile 90 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=12 --frames=500 --budget-s=75 --cprofile="$OUT/label_cprofile.txt"
+    --episodes=12 --frames=500 --budget-s=75 --decode-threads=1,4,15 --cprofile="$OUT/label_cprofile.txt"
 fi
 if [[ $what == train || $what == all ]]; then
   # A bf16 first moment alone, then with rbg dropout keys (not defaults: numerics, a global

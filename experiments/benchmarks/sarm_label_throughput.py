@@ -266,6 +266,30 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
     }
 
 
+def decode_only(dataset: Path, thread_counts: list[int]) -> dict:
+    """Frames/s of decoding every episode (array_record read, zstd, contiguous frames), as the
+    cache build's decode pool does it, with each thread count: how far the decode threads
+    scale on this host."""
+    import concurrent.futures
+
+    from sarm_jax.data.allocator import retained_heap
+    from sarm_jax.data.embeddings import _decode_contiguous
+    from sarm_jax.data.rlds import EpisodeDataset
+
+    ds = EpisodeDataset.open(dataset, quiet=True)
+    frames = sum(int(ds.metadata(i)["num_frames"]) for i in range(len(ds)))
+    res = {}
+    for n in thread_counts:
+        t0 = time.perf_counter()
+        with retained_heap(), concurrent.futures.ThreadPoolExecutor(n) as pool:
+            for _ in pool.map(lambda i: _decode_contiguous(ds, i), range(len(ds))):
+                pass
+        rate = frames / (time.perf_counter() - t0)
+        res[f"decode_{n}_threads_frames_per_s"] = rate
+        print(f"decode only, {n:2d} threads: {rate:9,.0f} frames/s ({len(ds)} episodes, {frames:,} frames)", flush=True)
+    return res
+
+
 class Budget:
     def __init__(self, seconds: float):
         self.start, self.seconds, self.skipped = time.perf_counter(), seconds, []
@@ -347,6 +371,8 @@ def bench_dataset(args, budget: Budget) -> dict:
                   f" in {time.perf_counter() - t0:.1f} s, plus a warm-up dataset of {n_warm} frames", flush=True)
         else:
             budget.skipped.append(f"the main dataset (writing it would take ~{projected:.0f} s)")
+        if main is not None and args.decode_threads:
+            res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x]))
         cc_dir = work / "jax_cache" if args.compile_cache else None
         with persistent_compile_cache(cc_dir):
             runs = {}
@@ -494,6 +520,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--budget-s", dest="budget_s", type=float, default=0.0, help="0: no limit")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--verbose", action="store_true", help="show label_dataset's own output")
+    ap.add_argument("--decode-threads", dest="decode_threads", default="",
+                    help="dataset: first time decoding the main dataset alone with these thread counts (1,4,15)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
                     " encode call to this file (its wall clock then includes the profiler's overhead)")
     args = ap.parse_args(argv)
