@@ -33,7 +33,8 @@ def _positive(x) -> bool:
 
 def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
     res = _script().main(["--source=dataset", "--clip=tiny", *TINY_MODEL, f"--episodes={EPISODES}",
-                          f"--frames={FRAMES}", "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--keep"])
+                          f"--frames={FRAMES}", "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--keep",
+                          "--decode-threads=1,2", f"--cprofile={tmp_path / 'encode.prof.txt'}"])
     n = EPISODES * FRAMES
     assert res["frames"] == n and res["heads"] == 2 and res["skipped"] == []
     for case in ("encode", "cached"):
@@ -43,6 +44,10 @@ def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
         assert 0 < res[f"{case}_label_loop_s"] <= res[f"{case}_wall_s"]
         if f"{case}_steady_frames_per_s" in res:  # two-point rate; absent only if timing noise inverts it
             assert _positive(res[f"{case}_steady_frames_per_s"])
+    assert _positive(res["decode_1_threads_frames_per_s"]) and _positive(res["decode_2_threads_frames_per_s"])
+    profile = (tmp_path / "encode.prof.txt").read_text()
+    assert "Ordered by: internal time" in profile and "Ordered by: cumulative time" in profile
+    assert "build_cache" in profile  # the encode call, not the cached one, was profiled
     out = capsys.readouterr().out
     assert "(a) encode end-to-end:" in out and "(b) cached end-to-end:" in out and "device: cpu" in out
 
