@@ -100,7 +100,7 @@ def get_config(arg=None):
     c.model.dropout = 0.1
     c.model.stage_conditioning_gt_prob = 0.75  # subtask model sees the true stage this often in training
     c.model.fuse_models = "auto"  # both backbones in one vmapped step (on GPUs; same arithmetic)
-    c.model.flat_params = "auto"  # parameters and AdamW moments as one vector (on GPUs; same arithmetic)
+    c.model.flat_params = "auto"  # GPUs: fused SARM per tensor with the small tensors packed, else one vector
     c.model.stage_prepass = "subset"  # a fixed count per batch sees the predicted stage; "full": Bernoulli
 
     c.train = ml_collections.ConfigDict()
@@ -111,6 +111,7 @@ def get_config(arg=None):
     c.train.epochs = 2  # [paper]
     c.train.warmup_fraction = 0.05
     c.train.grad_clip_norm = 1.0
+    c.train.adam_mu_dtype = "float32"  # "bfloat16": AdamW's first moment at half precision (~2% faster on GPUs)
     c.train.eval_every_steps = 500
     c.train.checkpoint_every_steps = 1000
     c.train.max_steps = -1  # -1: `epochs` decides

@@ -50,30 +50,45 @@ def compute_dtype(name: str):
     return jnp.dtype(name)
 
 
-def gpu_default(value, field: str, auto: bool = True) -> bool:
-    """A boolean model option whose "auto" means on GPUs (and where `auto` holds), where a
-    small-batch step is latency-bound: `model.fuse_models` (both backbones in one vmapped
-    computation) and `model.flat_params` (parameters and AdamW moments as one vector; slower
-    on the CPU, and on GPUs than the fused models' paired per-tensor storage)."""
+def gpu_default(value, field: str) -> bool:
+    """A boolean model option whose "auto" means on GPUs, where a small-batch step is
+    latency-bound: `model.fuse_models` (both backbones in one vmapped
+    computation) and `model.flat_params` (see `param_storage`)."""
     if isinstance(value, bool):
         return value
     text = str(value).lower()
     if text == "auto":
-        return jax.default_backend() == "gpu" and auto
+        return jax.default_backend() == "gpu"
     if text in ("true", "false"):
         return text == "true"
     raise ConfigError(f"model.{field} must be 'auto', True or False, got {value!r}")
 
 
-def param_storage(value, auto: bool) -> bool | str:
+def param_storage(value, fused_sarm: bool) -> bool | str:
     """`model.flat_params`: True (one vector), False (per tensor), "packed" (per tensor, the small
-    tensors in one vector) or "auto" (one vector on GPUs where `auto` holds)."""
-    if str(value).lower() == "packed":
+    tensors in one vector) or "auto": on GPUs "packed" for fused SARM models (whose backbones are
+    stored stacked, `PairedLayout`) and one vector otherwise; per tensor on the CPU.
+
+    On an H100 at the paper's size (batch 64, fused): packed 8,398 samples/s, paired per-tensor
+    8,161, paired flat vector 7,871 (`experiments/benchmarks/sarm_train_throughput.py`)."""
+    text = str(value).lower()
+    if text == "packed":
         return "packed"
+    if text == "auto" and fused_sarm:
+        return "packed" if jax.default_backend() == "gpu" else False
     try:
-        return gpu_default(value, "flat_params", auto=auto)
+        return gpu_default(value, "flat_params")
     except ConfigError:
         raise ConfigError(f"model.flat_params must be 'auto', True, False or 'packed', got {value!r}") from None
+
+
+def adam_mu_dtype(name: str):
+    """`train.adam_mu_dtype`: float32 (default) or bfloat16, AdamW's first moment stored at half
+    precision (less optimizer memory traffic; on an H100 at the paper's size 8,338 vs 8,161
+    samples/s, paired per-tensor storage)."""
+    if str(name) not in ("float32", "bfloat16"):
+        raise ConfigError(f"train.adam_mu_dtype must be 'float32' or 'bfloat16', got {name!r}")
+    return None if str(name) == "float32" else jnp.bfloat16
 
 
 def backbone_config(config, text_vocab: int) -> dict:
@@ -110,13 +125,12 @@ class RewardModel:
     def create_learner(self, example: dict, total_steps: int):
         t = self.config.train
         tx = make_optimizer(t.learning_rate, t.weight_decay, total_steps,
-                            int(t.warmup_fraction * total_steps), t.grad_clip_norm)
+                            int(t.warmup_fraction * total_steps), t.grad_clip_norm,
+                            mu_dtype=adam_mu_dtype(t.get("adam_mu_dtype", "float32")))
         backbone = backbone_config(self.config, len(self.texts))
         key = jax.random.PRNGKey(self.config.seed)
         fuse = gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models")
-        # Fused SARM backbones are stored stacked tensor by tensor (PairedLayout); on an H100 that
-        # per-tensor storage beat the flat vector (7,669 vs 7,475 samples/s at the paper's size).
-        flat = param_storage(self.config.model.get("flat_params", "auto"), auto=self.kind == "rewind" or not fuse)
+        flat = param_storage(self.config.model.get("flat_params", "auto"), fused_sarm=self.kind != "rewind" and fuse)
         if self.kind == "rewind":
             from sarm_jax.models.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, self.config.model.head_dim,

@@ -55,8 +55,9 @@ class FlatLayout:
         return jnp.concatenate([jnp.ravel(jnp.asarray(x, self.dtype)) for x in leaves])
 
     def is_stored(self, x) -> bool:
-        """Whether `x` (a leaf of the optimizer state, say) is a vector of this layout."""
-        return hasattr(x, "shape") and tuple(x.shape) == (self.size,) and str(x.dtype) == self.dtype
+        """Whether `x` (a leaf of the optimizer state, say) is a vector of this layout, in any
+        dtype (Adam's first moment may be stored in bfloat16)."""
+        return hasattr(x, "shape") and tuple(x.shape) == (self.size,)
 
     def unravel(self, flat: jax.Array):
         if flat.shape != (self.size,):

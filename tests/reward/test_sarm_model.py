@@ -290,6 +290,26 @@ def test_packed_layout_keeps_large_tensors_and_packs_the_rest():
     np.testing.assert_array_equal(g["small"], 2 * stored["small"])
 
 
+@pytest.mark.parametrize("flat", [True, "packed"])
+def test_bfloat16_first_moment_converts_to_the_checkpoint_layout(flat):
+    """A bf16 Adam first moment (train.adam_mu_dtype) is still recognised as stored parameters:
+    the per-tensor (checkpoint) form keeps its dtype, and converting back restores the state."""
+    from sarm_jax.models.flat_params import as_layout, as_tree_layout
+    batch = make_batch()
+    priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
+    tx = make_optimizer(1e-3, 1e-3, 100, 5, 1.0, mu_dtype=jnp.bfloat16)
+    learner = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors, BACKBONE, tx, head_dim=16,
+                                 fuse_models=True, flat_params=flat)
+    learner, _ = jax.jit(lambda l, b: l.update(b))(learner, batch)
+    per_tensor = as_tree_layout(learner)
+    adam = per_tensor.opt_state[1][0]
+    assert jax.tree.structure(adam.mu) == jax.tree.structure(per_tensor.params)
+    assert {x.dtype for x in jax.tree.leaves(adam.mu)} == {jnp.dtype(jnp.bfloat16)}
+    assert {x.dtype for x in jax.tree.leaves(adam.nu)} == {jnp.dtype(jnp.float32)}
+    back = as_layout(per_tensor, learner.layout)
+    jax.tree.map(np.testing.assert_array_equal, back.opt_state, learner.opt_state)
+
+
 def test_flat_layout_rejects_mismatched_trees_and_vectors():
     from sarm_jax.models.flat_params import FlatLayout
     tree = {"a": np.ones((2, 3), np.float32), "b": {"c": np.arange(4, dtype=np.float32)}}

@@ -161,8 +161,14 @@ def test_smoothing_stays_inside_episodes():
 def test_param_storage_reads_the_config_field():
     from sarm_jax.configlib import ConfigError
     from sarm_jax.train import param_storage
-    assert param_storage("packed", auto=True) == "packed" and param_storage("PACKED", auto=False) == "packed"
-    assert param_storage("true", auto=False) is True and param_storage(False, auto=True) is False
-    assert param_storage("auto", auto=True) is (jax.default_backend() == "gpu")
+    gpu = jax.default_backend() == "gpu"
+    assert param_storage("packed", fused_sarm=False) == "packed" and param_storage("PACKED", fused_sarm=True) == "packed"
+    assert param_storage("true", fused_sarm=True) is True and param_storage(False, fused_sarm=True) is False
+    assert param_storage("auto", fused_sarm=True) == ("packed" if gpu else False)
+    assert param_storage("auto", fused_sarm=False) is gpu
     with pytest.raises(ConfigError, match="model.flat_params must be 'auto', True, False or 'packed', got 'half'"):
-        param_storage("half", auto=True)
+        param_storage("half", fused_sarm=True)
+    from sarm_jax.train import adam_mu_dtype
+    assert adam_mu_dtype("float32") is None and adam_mu_dtype("bfloat16") == jax.numpy.bfloat16
+    with pytest.raises(ConfigError, match="train.adam_mu_dtype must be 'float32' or 'bfloat16', got 'fp8'"):
+        adam_mu_dtype("fp8")
