@@ -6,10 +6,10 @@
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|all]", carry=[".whl"])
 #
-# train (about 4 min): the training default's step (paired per-tensor storage, subset pre-pass)
-# vs the flat vector, then a bf16 first moment alone and with rbg dropout keys;
-# label (about 4 min): labelling with and without the CLIP cache, then a main-thread cProfile;
-# profile (about 1 min, not in all): a device trace of the training step.
+# train (about 4 min): the training default's step (packed storage, subset pre-pass) vs paired
+# per-tensor storage, then with a bf16 first moment, then a device trace of the default;
+# label (about 5 min): labelling with and without the CLIP cache, then decoding alone per
+# thread count and a main-thread cProfile of the cache build.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -30,28 +30,25 @@ step() {  # step NAME SECONDS command...
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 if [[ $what == train || $what == all ]]; then
-  # The training default (paired per-tensor storage, subset pre-pass) vs packed small tensors
-  # and the flat vector.
-  step train_default 150 python3 $T $B --layout=paired_tree,packed,flat
+  # The training default (packed storage, subset pre-pass) vs paired per-tensor storage.
+  step train_default 120 python3 $T $B --layout=packed,paired_tree
 fi
-if [[ $what == profile ]]; then
+if [[ $what == label || $what == all ]]; then
+  step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
+    --episodes=24 --frames=500 --budget-s=130
+  step label_cprofile 130 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
+    --episodes=12 --frames=500 --budget-s=115 --decode-threads=1,4,15 --cprofile="$OUT/label_cprofile.txt"
+fi
+if [[ $what == train || $what == all ]]; then
+  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics), then a trace.
+  step train_mu 80 python3 $T $B --mu_dtype=bfloat16
+fi
+if [[ $what == profile || $what == train || $what == all ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
     cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"
   done
   rm -rf "$OUT/prof"
-fi
-if [[ $what == label || $what == all ]]; then
-  step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=24 --frames=500 --budget-s=130
-  step label_cprofile 90 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=12 --frames=500 --budget-s=75 --decode-threads=1,4,15 --cprofile="$OUT/label_cprofile.txt"
-fi
-if [[ $what == train || $what == all ]]; then
-  # A bf16 first moment alone, then with rbg dropout keys (not defaults: numerics, a global
-  # PRNG setting).
-  step train_mu 80 python3 $T $B --mu_dtype=bfloat16
-  step train_options 80 python3 $T $B --prng=rbg --mu_dtype=bfloat16
 fi
 ls -la "$OUT"

@@ -45,13 +45,21 @@ Modes
   loop's own `seconds` from the label json written by label_dataset (both heads; it includes
   the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
   write, including the CLIP image function's trace/compile).
+  Each cached call runs `--cached-repeats` times and the fastest counts.  `--decode-threads`
+  first times decoding alone with each thread count; `--cprofile` writes the main thread's
+  profile of the encode call.
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
---episodes=24 --frames=500 --budget-s=130`, every head in one pass), session 4 (records indexed
-instead of parsed, decode buffers kept in the heap, 15 decode threads):
-  encode: 5,233 dataset frames/s steady (target 10,000 NOT met), 1,939 end-to-end; cache build
-  2,528 frames/s including tracing, the main thread waited 1.22 s of it for decoded episodes
-  and spent 1.09 s in encoder calls.  cached: 56,653 steady (target 20,000 met; from a 0.2 s
-  wall-clock difference, so imprecise), 4,938 end-to-end; the labelling loop alone 44,712.
+--episodes=24 --frames=500 --budget-s=130`, every head in one pass):
+  session 5 (decode threads return contiguous frames): encode 5,634 dataset frames/s steady
+  (target 10,000 NOT met), 2,190 end-to-end; cache build 2,771 frames/s incl. tracing, main
+  thread waited 1.13 s for decoded episodes and spent 1.26 s in encoder calls.  Decoding alone
+  (`--episodes=12 --decode-threads=1,4,15`): 1,917 / 4,592 / 5,718 frames/s: the decode threads
+  are the limit, and they stop scaling (see `data/allocator.py`).  cached: the labelling loop
+  alone 44,700 (target 20,000 met); the two-point steady figure was lost to noise (one run per
+  call then), end-to-end 5,965.
+  Session 4 (records indexed instead of parsed, decode buffers kept in the heap, 15 decode
+  threads): encode 5,233 steady, 1,939 end-to-end; cached 56,653 steady (from a 0.2 s
+  wall-clock difference), the labelling loop alone 44,712.
   Session 3 (protobuf parsing, 4 decode threads): encode 3,715 steady, cache build 2,218;
   cached 30,569 steady.
 Everything is written under `<workdir>/sarm_label_bench/` (default: a temporary directory) and
@@ -384,8 +392,12 @@ def bench_dataset(args, budget: Budget) -> dict:
                     continue
                 if drop_cache:
                     shutil.rmtree(default_cache_root(ds))
-                runs[tag] = timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose,
-                                        args.cprofile if tag == "encode" else "")
+                # Cached calls are short next to their fixed costs: the fastest of a few runs
+                # keeps the two-point steady figure from being noise.
+                repeats = args.cached_repeats if tag.endswith("cached") else 1
+                tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose,
+                                     args.cprofile if tag == "encode" else "") for _ in range(repeats)]
+                runs[tag] = min(tries, key=lambda r: r["wall_s"])
         heads = len(model.protocols)
         res["heads"] = heads
         if "cold" in runs:
@@ -520,6 +532,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--budget-s", dest="budget_s", type=float, default=0.0, help="0: no limit")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--verbose", action="store_true", help="show label_dataset's own output")
+    ap.add_argument("--cached-repeats", dest="cached_repeats", type=int, default=3,
+                    help="dataset: runs of each cached labelling call; the fastest counts")
     ap.add_argument("--decode-threads", dest="decode_threads", default="",
                     help="dataset: first time decoding the main dataset alone with these thread counts (1,4,15)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"

@@ -9,19 +9,21 @@ Inputs are random: the step's cost does not depend on their values.  Prints one 
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, device tool, jax 0.11.2; batch 64, bf16,
-dropout 0.1, gt_prob 0.75, fused backbones, 60 steps; session 4, `experiments/benchmarks/gpu_round.sh`
-and the commands below):
-  storage (prepass full): paired_tree 7,669 samples/s (8.35 ms/step), flat 7,475 (8.56 ms; the
-  backbones stacked in the vector), flat_unpaired 6,937 (9.23 ms; session 3's default).
-  stage pre-pass (flat): gt_prob 1 (no pre-pass) 8,510 (7.52 ms); subset 7,863 (8.14 ms); full
-  7,475 (8.56 ms).
-  attention: cudnn (sequence padded to 64) 7,086 (9.03 ms) vs xla 8,308 (7.70 ms), both
-  `--layout=paired_tree --prepass=subset --prng=rbg --mu_dtype=bfloat16`: XLA's stays default.
-  `--layout=paired_tree,flat --prepass=subset --prng=rbg --mu_dtype=bfloat16`: 8,305 (7.71 ms)
-  and 8,025 (7.97 ms).  The 10,000 target is not met.
-  Profiles (`--profile`, same options): paired_tree 1,094 kernels/step, device busy 84% of the
+dropout 0.1, gt_prob 0.75, fused backbones, 60 steps, `experiments/benchmarks/gpu_round.sh all`):
+  session 5, prepass subset, threefry keys: `--layout=paired_tree,packed,flat`: packed 8,398
+  samples/s (7.62 ms/step, now the default), paired_tree 8,161 (7.84 ms), flat 7,871 (8.13 ms);
+  `--layout=paired_tree --mu_dtype=bfloat16` 8,338 (7.68 ms), adding `--prng=rbg` 8,346 (7.67
+  ms): the bf16 first moment gains ~2%, rbg keys nothing.  The 10,000 target is not met.
+  session 4: storage (prepass full): paired_tree 7,669 samples/s (8.35 ms/step), flat 7,475
+  (8.56 ms; the backbones stacked in the vector), flat_unpaired 6,937 (9.23 ms; session 3's
+  default).  Stage pre-pass (flat): gt_prob 1 (no pre-pass) 8,510 (7.52 ms); subset 7,863 (8.14
+  ms); full 7,475 (8.56 ms).  Attention: cudnn (sequence padded to 64) 7,086 (9.03 ms) vs xla
+  8,308 (7.70 ms), both `--layout=paired_tree --prepass=subset --prng=rbg --mu_dtype=bfloat16`:
+  XLA's stays default.
+  Profiles (session 4, `--profile`): paired_tree 1,094 kernels/step, device busy 84% of the
   profiled step (7.66 of 9.14 ms); flat 784 kernels, busy 98%, of which the gradient concatenate
-  0.56 ms, slices of the vector 0.39 ms and the AdamW kernel 0.94 ms.
+  0.56 ms, slices of the vector 0.39 ms and the AdamW kernel 0.94 ms.  Packing the 92 tensors
+  below 2^20 elements (of 124) leaves 32 large ones per-tensor with no large concatenate.
   Session 3 (flat_unpaired, prepass full): 6,921; `--prng=rbg --mu_dtype=bfloat16` 7,098.
   Earlier sessions (per-tensor + optax.flatten): fused 5,728, separate models 4,810 at batch
   64; separate 5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (other H100s).
@@ -121,10 +123,10 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--steps_per_call", type=int, default=1)
-    ap.add_argument("--layout", default="paired_tree",
-                    help="parameter storage list: paired_tree (per tensor, the two backbones stacked: the "
-                         "training default of fused models), packed (paired_tree with the tensors below 2^20 "
-                         "elements in one vector), flat (one vector; fused: the backbones stacked), "
+    ap.add_argument("--layout", default="packed",
+                    help="parameter storage list: packed (per tensor, the two backbones stacked, the tensors below "
+                         "2^20 elements in one vector: the GPU training default of fused models), paired_tree "
+                         "(the same without the vector), flat (one vector; fused: the backbones stacked), "
                          "flat_unpaired (one vector in tree order), tree (per tensor), tree_flatopt (per tensor, "
                          "optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
