@@ -54,7 +54,11 @@ def _predict_heads(learner, inputs):
 
 
 def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
-                  batch_size: int = 1024, smoothing_window: int = 0) -> Path:
+                  batch_size: int = 1024, smoothing_window: int = 0, decode: str | None = None) -> Path:
+    """Progress of every frame of the dataset at `dataset_path` under each head of `model`,
+    written to `output` (default <dataset>/progress/) as <name>.npz + <name>.json; returns the
+    npz path.  A CLIP model's embedding cache is built first if missing or stale, decoding in
+    threads or worker processes (`decode`, default the model config's `data.decode`, else threads)."""
     cfg = model.config
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
@@ -65,7 +69,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
                           "and its learned text table cannot embed them")
     texts = model.texts_for(m["task"] for m in metas)
     encoder = load_frozen_encoder(cfg) if cfg.encoder.kind == "clip" else None
-    store = open_store(cfg, ds, "label", encoder, sorted(texts))
+    store = open_store(cfg, ds, "label", encoder, sorted(texts), decode=decode)
     episodes = [types.SimpleNamespace(episode_id=f"label/{m['episode_id']}", task=m["task"]) for m in metas]
     data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
     inputs_fn = WindowInputs(data, episodes, texts, cfg.encoder.kind)
@@ -108,7 +112,8 @@ def run(config, workdir: str) -> dict[str, float]:
         raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>")
     model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
     path = label_dataset(model, learner, config.dataset, name=config.name, output=config.output or None,
-                         batch_size=config.batch_size, smoothing_window=config.smoothing_window)
+                         batch_size=config.batch_size, smoothing_window=config.smoothing_window,
+                         decode=config.get("decode", "threads"))
     with np.load(path) as z:
         keys = [k for k in z.files if k.startswith("progress")]
         return {f"mean_{k}": float(z[k].mean()) for k in keys} | {"frames": float(z["offsets"][-1])}

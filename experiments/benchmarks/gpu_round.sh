@@ -6,10 +6,11 @@
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|all]", carry=[".whl"])
 #
-# train (about 4 min): the training default's step (packed storage, subset pre-pass) vs paired
-# per-tensor storage, then with a bf16 first moment, then a device trace of the default;
-# label (about 5 min): labelling with and without the CLIP cache, then decoding alone per
-# thread count and a main-thread cProfile of the cache build.
+# all (about 9.5 min): the training default's step (packed storage, subset pre-pass) vs paired
+# per-tensor storage; labelling with and without the CLIP cache, decoding in threads and in
+# worker processes; decoding alone per thread and process count, with a main-thread cProfile
+# of the cache build.  train: the first step, then a bf16 first moment and a device trace;
+# label: the labelling steps; profile: the trace.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -34,16 +35,17 @@ if [[ $what == train || $what == all ]]; then
   step train_default 120 python3 $T $B --layout=packed,paired_tree
 fi
 if [[ $what == label || $what == all ]]; then
-  step label 150 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=24 --frames=500 --budget-s=130
-  step label_cprofile 130 python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 \
-    --episodes=12 --frames=500 --budget-s=115 --decode-threads=1,4,15 --cprofile="$OUT/label_cprofile.txt"
+  L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
+  step label 150 $L --episodes=24 --budget-s=130
+  step label_processes 150 $L --episodes=24 --budget-s=130 --decode=processes
+  step label_cprofile 130 $L --episodes=12 --budget-s=115 --decode-threads=1,4,15 --decode-processes=4,15 \
+    --cprofile="$OUT/label_cprofile.txt"
 fi
-if [[ $what == train || $what == all ]]; then
-  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics), then a trace.
+if [[ $what == train ]]; then
+  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics).
   step train_mu 80 python3 $T $B --mu_dtype=bfloat16
 fi
-if [[ $what == profile || $what == train || $what == all ]]; then
+if [[ $what == profile || $what == train ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do

@@ -233,7 +233,8 @@ def make_reward_model(args, clip_dir: Path):
 # Timed calls
 
 
-def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool, cprofile: str = "") -> dict:
+def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool, cprofile: str = "",
+                decode: str = "threads") -> dict:
     """Wall clock of one `label_dataset` call, plus what it recorded (label json, cache stats).
 
     `cprofile`: write the main thread's cProfile of the call there (top functions by own and by
@@ -250,7 +251,7 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
         t0 = time.perf_counter()
         if prof is not None:
             prof.enable()
-        path = label_dataset(model, learner, dataset, name=name, batch_size=batch)
+        path = label_dataset(model, learner, dataset, name=name, batch_size=batch, decode=decode)
         if prof is not None:
             prof.disable()
         wall = time.perf_counter() - t0
@@ -274,27 +275,43 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
     }
 
 
-def decode_only(dataset: Path, thread_counts: list[int]) -> dict:
-    """Frames/s of decoding every episode (array_record read, zstd, contiguous frames), as the
-    cache build's decode pool does it, with each thread count: how far the decode threads
-    scale on this host."""
+def decode_only(dataset: Path, thread_counts: list[int], process_counts: list[int] = ()) -> dict:
+    """Frames/s of decoding every episode (array_record read, zstd, contiguous frames) as the
+    cache build's decode pool does it, with each count of threads and of worker processes (the
+    processes' figure includes starting the pool, printed apart): how far decoding scales."""
     import concurrent.futures
 
     from sarm_jax.data.allocator import retained_heap
+    from sarm_jax.data.decode_pool import ProcessDecoder
     from sarm_jax.data.embeddings import _decode_contiguous
     from sarm_jax.data.rlds import EpisodeDataset
 
     ds = EpisodeDataset.open(dataset, quiet=True)
-    frames = sum(int(ds.metadata(i)["num_frames"]) for i in range(len(ds)))
+    metas = [ds.metadata(i) for i in range(len(ds))]
+    frames = sum(int(m["num_frames"]) for m in metas)
+    episode_bytes = max(int(m["num_frames"]) for m in metas) * sum(3 * h * w for h, w in ds.schema.image_shapes.values())
     res = {}
-    for n in thread_counts:
-        t0 = time.perf_counter()
-        with retained_heap(), concurrent.futures.ThreadPoolExecutor(n) as pool:
-            for _ in pool.map(lambda i: _decode_contiguous(ds, i), range(len(ds))):
-                pass
-        rate = frames / (time.perf_counter() - t0)
-        res[f"decode_{n}_threads_frames_per_s"] = rate
-        print(f"decode only, {n:2d} threads: {rate:9,.0f} frames/s ({len(ds)} episodes, {frames:,} frames)", flush=True)
+    for kind, counts in (("threads", thread_counts), ("processes", process_counts)):
+        for n in counts:
+            t0 = time.perf_counter()
+            start = 0.0
+            with retained_heap():
+                if kind == "threads":
+                    with concurrent.futures.ThreadPoolExecutor(n) as pool:
+                        for _ in pool.map(lambda i: _decode_contiguous(ds, i), range(len(ds))):
+                            pass
+                else:
+                    with ProcessDecoder(ds, n, episode_bytes) as pool:
+                        futures = [pool.submit(i) for i in range(len(ds))]
+                        futures[0].result()
+                        start = time.perf_counter() - t0
+                        for f in futures[1:]:
+                            f.result()
+            rate = frames / (time.perf_counter() - t0)
+            res[f"decode_{n}_{kind}_frames_per_s"] = rate
+            note = f"; first episode after {start:.2f} s (pool start)" if kind == "processes" else ""
+            print(f"decode only, {n:2d} {kind:9s}: {rate:9,.0f} frames/s ({len(ds)} episodes, {frames:,} frames{note})",
+                  flush=True)
     return res
 
 
@@ -379,8 +396,9 @@ def bench_dataset(args, budget: Budget) -> dict:
                   f" in {time.perf_counter() - t0:.1f} s, plus a warm-up dataset of {n_warm} frames", flush=True)
         else:
             budget.skipped.append(f"the main dataset (writing it would take ~{projected:.0f} s)")
-        if main is not None and args.decode_threads:
-            res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x]))
+        if main is not None and (args.decode_threads or args.decode_processes):
+            res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x],
+                                   [int(x) for x in args.decode_processes.split(",") if x]))
         cc_dir = work / "jax_cache" if args.compile_cache else None
         with persistent_compile_cache(cc_dir):
             runs = {}
@@ -396,7 +414,7 @@ def bench_dataset(args, budget: Budget) -> dict:
                 # keeps the two-point steady figure from being noise.
                 repeats = args.cached_repeats if tag.endswith("cached") else 1
                 tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose,
-                                     args.cprofile if tag == "encode" else "") for _ in range(repeats)]
+                                     args.cprofile if tag == "encode" else "", args.decode) for _ in range(repeats)]
                 runs[tag] = min(tries, key=lambda r: r["wall_s"])
         heads = len(model.protocols)
         res["heads"] = heads
@@ -536,6 +554,10 @@ def main(argv=None) -> dict:
                     help="dataset: runs of each cached labelling call; the fastest counts")
     ap.add_argument("--decode-threads", dest="decode_threads", default="",
                     help="dataset: first time decoding the main dataset alone with these thread counts (1,4,15)")
+    ap.add_argument("--decode-processes", dest="decode_processes", default="",
+                    help="dataset: the same with these counts of worker processes (4,15)")
+    ap.add_argument("--decode", choices=("threads", "processes"), default="threads",
+                    help="dataset: how the labelling calls' cache builds decode episodes")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
                     " encode call to this file (its wall clock then includes the profiler's overhead)")
     args = ap.parse_args(argv)

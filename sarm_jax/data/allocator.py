@@ -42,6 +42,17 @@ def _glibc():
     return libc
 
 
+def retain_heap_for_process() -> bool:
+    """The settings of `retained_heap`, never restored: for worker processes that only decode.
+    Returns whether they were applied (glibc only)."""
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.mallopt(_M_MMAP_MAX, 0)
+    libc.mallopt(_M_TRIM_THRESHOLD, _KEEP)
+    return True
+
+
 @contextlib.contextmanager
 def retained_heap():
     """Large allocations from the heap, freed memory kept, for the block (see the module doc)."""

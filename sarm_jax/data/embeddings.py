@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -36,6 +37,7 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 
 from sarm_jax.data.allocator import retained_heap
+from sarm_jax.data.decode_pool import DECODE_MODES, ProcessDecoder
 from sarm_jax.data.sampling import DEFAULT_WRONG_INSTRUCTIONS
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 
@@ -291,6 +293,7 @@ def build_cache(
     text_batch_size: int = 64,
     progress: bool = True,
     prefetch: int | None = None,
+    decode: str = "threads",
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
@@ -300,7 +303,9 @@ def build_cache(
     `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
     release the GIL and records are indexed, not parsed, so threads decode in parallel; one
     thread decodes about 3,000 raw 224x224 frames/s on a 2-core CPU, slower than the GPU
-    encodes); default one per CPU core but one, 2 to 16.  `check_pixels` also hashes
+    encodes); default one per CPU core but one, 2 to 16.  `decode`: "threads", or "processes"
+    (`decode_pool.ProcessDecoder`: `prefetch` spawned worker processes, for hosts whose decode
+    threads stop scaling; RLDS `EpisodeDataset`s only).  `check_pixels` also hashes
     every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
     digests; under it an episode cached without a matching digest is re-encoded.
     The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
@@ -309,6 +314,8 @@ def build_cache(
     """
     if prefetch is None:
         prefetch = min(16, max(2, (os.cpu_count() or 2) - 1))
+    if decode not in DECODE_MODES:
+        raise EmbeddingCacheError(f"decode={decode!r}: expected one of {DECODE_MODES}")
     if min(batch_size, commit_every, prefetch) < 1:
         raise EmbeddingCacheError(
             f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
@@ -529,15 +536,17 @@ def build_cache(
             if not check_pixels:
                 copy_from_old(i, j)
         # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
-        with retained_heap(), concurrent.futures.ThreadPoolExecutor(max_workers=prefetch) as pool:
+        # Nothing to decode (a resumed or pixel-checked-only build): no worker processes to spawn.
+        mode = decode if to_decode else "threads"
+        with retained_heap(), _decoder(dataset, mode, prefetch, int(lengths.max())) as submit:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
-            futures = collections.deque(pool.submit(_decode_contiguous, dataset, i) for i in to_decode[:prefetch])
+            futures = collections.deque(submit(i) for i in to_decode[:prefetch])
             for pos, i in enumerate(to_decode):
                 t_wait = time.perf_counter()
                 episode = futures.popleft().result()
                 stats["decode_wait_s"] += time.perf_counter() - t_wait
                 if pos + prefetch < len(to_decode):
-                    futures.append(pool.submit(_decode_contiguous, dataset, to_decode[pos + prefetch]))
+                    futures.append(submit(to_decode[pos + prefetch]))
                 m, n = metas[i], int(lengths[i])
                 if episode.episode_id != m["episode_id"] or episode.num_frames != n:
                     raise EmbeddingCacheError(
@@ -596,6 +605,20 @@ def build_cache(
     if trash.exists():
         shutil.rmtree(trash)
     return EmbeddingCache.open(final)
+
+
+@contextlib.contextmanager
+def _decoder(dataset, mode: str, workers: int, max_frames: int):
+    """submit(i) -> future of episode i with contiguous frames, decoded by `workers` threads or
+    worker processes."""
+    if mode == "processes":
+        shapes = getattr(getattr(dataset, "schema", None), "image_shapes", {})
+        episode_bytes = max_frames * sum(3 * h * w for h, w in shapes.values())
+        with ProcessDecoder(dataset, workers, episode_bytes) as pool:
+            yield pool.submit
+    else:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+            yield lambda i: pool.submit(_decode_contiguous, dataset, i)
 
 
 def _decode_contiguous(dataset, i: int):

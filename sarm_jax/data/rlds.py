@@ -840,6 +840,30 @@ def write_dataset(episodes: Iterable[Episode], directory, **writer_kwargs) -> pa
 # Reading.
 
 
+def decode_record(readers: dict, path: str, position: int, schema_json: dict, meta: Mapping,
+                  where: str) -> Episode:
+    """One episode record read and decoded, frames contiguous: the work of a decode worker
+    process (`EpisodeDataset.decode_task` gives the arguments after `readers`).
+
+    `readers` (file -> open reader, filled as needed) belongs to one thread: `seek` + `read()`
+    took about half the time of TFDS's `read([i])` on a 2-core CPU (60 vs 135 ms for a 45 MB
+    record, half the page faults), but it holds the GIL and moves the reader's position."""
+    from array_record.python import array_record_module
+
+    try:
+        reader = readers.get(path)
+        if reader is None:
+            reader = readers[path] = array_record_module.ArrayRecordReader(
+                path, options="readahead_buffer_size:0", file_reader_buffer_size=1 << 20)
+        reader.seek(position)
+        raw = reader.read()
+    except Exception as e:
+        raise DatasetError(f"{where}: cannot read the record ({e})") from None
+    episode = _deserialize(raw, Schema.from_json(schema_json), meta, where)
+    episode.images = {c: np.ascontiguousarray(v) for c, v in episode.images.items()}
+    return episode
+
+
 class EpisodeDataset:
     """Random access to a finished dataset; pixels are read only by `episode(i)`.
 
@@ -848,8 +872,10 @@ class EpisodeDataset:
     not grow with the number of episodes read.
     """
 
-    def __init__(self, path: pathlib.Path, index: dict, summary: dict, sources: dict):
+    def __init__(self, path: pathlib.Path, index: dict, summary: dict, sources: dict,
+                 shards: dict[str, list[tuple[str, int]]] | None = None):
         self.path = path
+        self._shards = shards or {}  # split -> [(array_record file, records in it)], in order
         self._index = index
         self.summary = summary
         self._sources = sources
@@ -884,7 +910,7 @@ class EpisodeDataset:
                                f"got {index.get('format')} v{index.get('format_version')}")
         builder = tfds.builder_from_directory(os.fspath(path))
         counts = collections.Counter(m["split"] for m in index["episodes"])
-        sources = {}
+        sources, shards = {}, {}
         for split in SPLITS:
             in_tfds = builder.info.splits[split].num_examples if split in builder.info.splits else 0
             if in_tfds != counts.get(split, 0):
@@ -894,7 +920,9 @@ class EpisodeDataset:
                 sources[split] = builder.as_data_source(
                     split=split, deserialize_method=decode.DeserializeMethod.RAW_BYTES
                 )
-        ds = cls(path, index, summary, sources)
+                info = builder.info.splits[split]
+                shards[split] = [(os.fspath(f), int(n)) for f, n in zip(info.filepaths, info.shard_lengths)]
+        ds = cls(path, index, summary, sources, shards)
         if not quiet:
             print(format_summary(summary))
         return ds
@@ -938,10 +966,27 @@ class EpisodeDataset:
             "split": m["split"],
         }
 
+    def _where(self, i: int) -> str:
+        m = self._episodes[i]
+        return f"{self.path}, episode {m['episode_id']!r} (index {i}, {m['split']} record {m['split_index']})"
+
+    def decode_task(self, i: int) -> tuple:
+        """The arguments of `decode_record` for episode i, which decodes it without this object
+        (in a worker process): (array_record file, position in it, schema json, index entry,
+        where)."""
+        i = self._check(i)
+        m = self._episodes[i]
+        pos = int(m["split_index"])
+        for path, n in self._shards.get(m["split"], []):
+            if pos < n:
+                return path, pos, self._index["schema"], m, self._where(i)
+            pos -= n
+        raise DatasetError(f"{self._where(i)}: no array_record shard of split {m['split']!r} holds this record")
+
     def episode(self, i: int) -> Episode:
         i = self._check(i)
         m = self._episodes[i]
-        where = f"{self.path}, episode {m['episode_id']!r} (index {i}, {m['split']} record {m['split_index']})"
+        where = self._where(i)
         try:
             raw = self._sources[m["split"]][m["split_index"]]
         except Exception as e:

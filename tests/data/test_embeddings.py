@@ -225,3 +225,40 @@ def test_real_rlds_dataset(tmp_path, encoder):
         got = np.asarray(cache.episode_frames(ep.episode_id, "left_wrist"), np.float32)
         np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-3)
     assert E.EmbeddingCache.open_for(ds, encoder).fingerprint == encoder.fingerprint()
+
+
+def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, encoder):
+    """decode="processes" (spawned workers, frames passed through RAM-backed files) gives the
+    thread-decoded cache bit for bit, removes its scratch files, and names bad input."""
+    rlds = pytest.importorskip("sarm_jax.data.rlds")
+    from sarm_jax.data.decode_pool import ProcessDecoder
+    eps = [_episode("x0", 6, 20), _episode("x1", 5, 21, task="open the drawer"), _episode("x2", 4, 22)]
+    ds = rlds.EpisodeDataset.open(rlds.write_dataset(eps, tmp_path / "sim", name="sim"), quiet=True)
+    by_threads = E.build_cache(ds, encoder, root=tmp_path / "threads", batch_size=4, progress=False, prefetch=2)
+    by_processes = E.build_cache(ds, encoder, root=tmp_path / "processes", batch_size=4, progress=False,
+                                 prefetch=2, decode="processes")
+    for cam in by_threads.cameras:
+        np.testing.assert_array_equal(np.asarray(by_processes.frames[cam]), np.asarray(by_threads.frames[cam]))
+    np.testing.assert_array_equal(np.asarray(by_processes.joint_state), np.asarray(by_threads.joint_state))
+    assert by_processes.index["episodes"] == by_threads.index["episodes"]
+    with ProcessDecoder(ds, 1, 10**6) as pool:
+        scratch = Path(pool.directory)
+        got = pool.submit(2).result()
+        assert got.episode_id == "x2" and set(got.images) == {"top", "left_wrist"}
+        for cam in got.images:
+            assert not got.images[cam].flags.writeable and got.images[cam].flags.c_contiguous
+            np.testing.assert_array_equal(got.images[cam], eps[2].images[cam])
+        np.testing.assert_array_equal(got.joint_state, eps[2].joint_state)
+        assert list(scratch.iterdir()) == []  # the frame file is unlinked once mapped
+        # A record the worker cannot read: its error, naming the episode, reaches the caller.
+        from sarm_jax.data import decode_pool
+        path, _, schema, meta, where = ds.decode_task(0)
+        bad = decode_pool._Mapped(pool._pool.submit(decode_pool._decode_to_file, path, 99, schema, meta, where,
+                                                    pool.directory))
+        with pytest.raises(rlds.DatasetError, match="episode 'x0'.*cannot read the record"):
+            bad.result()
+    assert not scratch.exists()
+    with pytest.raises(E.EmbeddingCacheError, match="decode='fork': expected one of"):
+        E.build_cache(ds, encoder, root=tmp_path / "x", progress=False, decode="fork")
+    with pytest.raises(TypeError, match="needs an RLDS EpisodeDataset"):
+        ProcessDecoder(_Dataset(tmp_path, eps), 1, 10)

@@ -34,7 +34,7 @@ def _positive(x) -> bool:
 def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
     res = _script().main(["--source=dataset", "--clip=tiny", *TINY_MODEL, f"--episodes={EPISODES}",
                           f"--frames={FRAMES}", "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--keep",
-                          "--decode-threads=1,2", f"--cprofile={tmp_path / 'encode.prof.txt'}"])
+                          "--decode-threads=1,2", "--decode-processes=1", f"--cprofile={tmp_path / 'encode.prof.txt'}"])
     n = EPISODES * FRAMES
     assert res["frames"] == n and res["heads"] == 2 and res["skipped"] == []
     for case in ("encode", "cached"):
@@ -45,6 +45,7 @@ def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
         if f"{case}_steady_frames_per_s" in res:  # two-point rate; absent only if timing noise inverts it
             assert _positive(res[f"{case}_steady_frames_per_s"])
     assert _positive(res["decode_1_threads_frames_per_s"]) and _positive(res["decode_2_threads_frames_per_s"])
+    assert _positive(res["decode_1_processes_frames_per_s"])
     profile = (tmp_path / "encode.prof.txt").read_text()
     assert "Ordered by: internal time" in profile and "Ordered by: cumulative time" in profile
     assert "build_cache" in profile  # the encode call, not the cached one, was profiled

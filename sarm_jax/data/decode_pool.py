@@ -1,0 +1,132 @@
+"""Episode decoding in worker processes, for cache builds on many-core hosts.
+
+Decode threads stop scaling well before a GPU host's core count: on an H100 host (16 cores),
+decoding 500-frame 224x224 episodes alone ran at 1,917 frames/s with 1 thread, 4,592 with 4 and
+5,718 with 15 (`experiments/benchmarks/sarm_label_throughput.py --decode-threads`).  Most of a
+read's time is page faults on freshly allocated record-sized buffers, and the faults of all
+threads of one process contend in the kernel.  A worker process is single-threaded, keeps its
+heap (`retain_heap_for_process`) and reads with `seek` + `read()` (`rlds.decode_record`).
+
+Frames come back through a file per episode on a RAM-backed file system (/dev/shm when it has
+room, else the temporary directory): the worker writes them, the parent maps the file read-only
+and unlinks it at once, so the memory goes back when the last view of the episode's frames is
+dropped, and nothing is left behind by an interrupted build (the directory is removed on
+close).  Workers are spawned, not forked (the parent runs JAX): a pool takes a second or two to
+start, so processes pay off on large datasets only.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import mmap
+import multiprocessing
+import os
+import shutil
+import tempfile
+
+import numpy as np
+
+from sarm_jax.data.allocator import retain_heap_for_process
+from sarm_jax.data.rlds import DatasetError, decode_record
+
+DECODE_MODES = ("threads", "processes")
+_SHM = "/dev/shm"
+
+
+def _scratch_dir(need_bytes: int) -> str:
+    """A fresh directory on /dev/shm when it has `need_bytes` free (a full tmpfs would kill a
+    worker with SIGBUS mid-write), else in the temporary directory."""
+    base = None
+    if os.path.isdir(_SHM) and os.access(_SHM, os.W_OK) and shutil.disk_usage(_SHM).free >= need_bytes:
+        base = _SHM
+    return tempfile.mkdtemp(prefix="sarm_decode_", dir=base)
+
+
+_worker_readers: dict = {}  # a worker process's open array_record readers (it has one thread)
+
+
+def _start_worker() -> None:
+    retain_heap_for_process()
+    _worker_readers.clear()
+
+
+def _decode_to_file(path, position, schema_json, meta, where, directory):
+    """Worker: decode one record, write its frames to a file in `directory`; returns the episode
+    without frames, the file and each camera's (offset, shape, dtype) in it."""
+    episode = decode_record(_worker_readers, path, position, schema_json, meta, where)
+    layout, offset = {}, 0
+    fd, name = tempfile.mkstemp(dir=directory, suffix=".frames")
+    with os.fdopen(fd, "wb") as f:
+        for cam, frames in episode.images.items():
+            f.write(memoryview(frames).cast("B"))
+            layout[cam] = (offset, frames.shape, frames.dtype.str)
+            offset += frames.nbytes
+    episode.images = {}
+    return episode, name, layout
+
+
+def _attach(result):
+    """Parent: the episode with its frames as read-only views of the mapped (and already
+    unlinked) file."""
+    episode, name, layout = result
+    try:
+        size = os.path.getsize(name)
+        if size:
+            with open(name, "rb") as f:
+                buf = mmap.mmap(f.fileno(), size, prot=mmap.PROT_READ)
+            episode.images = {c: np.frombuffer(buf, np.dtype(dt), int(np.prod(shape)), off).reshape(shape)
+                              for c, (off, shape, dt) in layout.items()}
+        else:
+            episode.images = {c: np.zeros(shape, np.dtype(dt)) for c, (off, shape, dt) in layout.items()}
+    finally:
+        os.unlink(name)
+    return episode
+
+
+class _Mapped:
+    """A future of a decoded episode whose `result()` maps the worker's frame file."""
+
+    def __init__(self, future: concurrent.futures.Future):
+        self._future = future
+
+    def result(self, timeout=None):
+        try:
+            return _attach(self._future.result(timeout))
+        except concurrent.futures.process.BrokenProcessPool as e:
+            raise DatasetError(f"a decode worker process died ({e}); if the main script starts the build at"
+                               " import time, guard it with `if __name__ == '__main__':` (workers are"
+                               " spawned), or decode in threads") from None
+
+
+class ProcessDecoder:
+    """`submit(i)` -> a future of episode i of `dataset` (an RLDS `EpisodeDataset`), decoded in
+    one of `workers` spawned processes, frames contiguous (read-only).  `episode_bytes`: the
+    largest episode's frames, to size the scratch space.  Use as a context manager."""
+
+    def __init__(self, dataset, workers: int, episode_bytes: int):
+        if not hasattr(dataset, "decode_task"):
+            raise TypeError(f"{getattr(dataset, 'path', dataset)}: decoding in processes needs an RLDS"
+                            f" EpisodeDataset (with decode_task), got {type(dataset).__name__}")
+        self._dataset = dataset
+        # In flight at once: the decoding episodes and those waiting in encoder batches.
+        self._dir = _scratch_dir((2 * workers + 4) * int(episode_bytes))
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_worker)
+
+    @property
+    def directory(self) -> str:
+        return self._dir
+
+    def submit(self, i: int) -> _Mapped:
+        return _Mapped(self._pool.submit(_decode_to_file, *self._dataset.decode_task(i), self._dir))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    def __enter__(self) -> "ProcessDecoder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
