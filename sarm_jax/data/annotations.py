@@ -22,7 +22,6 @@ import collections
 import dataclasses
 from typing import Iterable, Mapping, NamedTuple, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -314,6 +313,10 @@ def progress_from_stage_tau(stage, tau, proportions):
     Vectorised and jit-safe.  `proportions` is [K] (one prior for everything) or [..., K]
     broadcastable against `stage` (per-sample priors, e.g. routed by annotation protocol).
     """
+    # Imported here: the data modules stay importable without JAX (decode worker processes
+    # start in a fraction of the time).
+    import jax.numpy as jnp
+
     p = jnp.asarray(proportions, jnp.float32)
     stage = jnp.asarray(stage, jnp.int32)
     tau = jnp.asarray(tau, jnp.float32)

@@ -12,7 +12,15 @@ room, else the temporary directory): the worker writes them, the parent maps the
 and unlinks it at once, so the memory goes back when the last view of the episode's frames is
 dropped, and nothing is left behind by an interrupted build (the directory is removed on
 close).  Workers are spawned, not forked (the parent runs JAX): a pool takes a second or two to
-start, so processes pay off on large datasets only.
+start (the spawned worker re-imports the parent's main script), and each worker's first reads
+grow its heap, so processes pay off on large datasets only.
+
+Measured on a 2-core CPU (300-frame 224x224 episodes, 45 MB records, decode alone): a warm
+worker decodes about 5,900 frames/s, 2 workers 5,800-6,100 (the parent idle), against 2,900-3,200
+for 1 thread and 5,000-5,300 for 2; from a cold pool over 8 episodes, 1,000-1,150 frames/s
+(start 1.4-1.9 s).  Not yet measured on a GPU host, where the question is whether the
+processes keep scaling past 4 where the threads stop: `build_cache(decode="threads")` stays
+the default until they do (`experiments/benchmarks/gpu_round.sh label`).
 """
 
 from __future__ import annotations
