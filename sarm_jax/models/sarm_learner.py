@@ -15,7 +15,8 @@ with the fused pass's dropout key, so it equals the separate models' step exactl
 learner stores both backbones stacked tensor by tensor (`PairedLayout`), as the step reads them.
 
 Parameters are stored as one flat vector (`flat_params` True, see `flat_params.py`), per tensor
-(False) or per tensor with the small ones in one vector ("packed"); `param_tree()` gives the {"stage": ..., "subtask": ...} pytree.
+(False) or per tensor with the small ones in one vector ("packed"); `param_tree()` gives the
+{"stage": ..., "subtask": ...} pytree.
 """
 
 from __future__ import annotations
