@@ -52,8 +52,8 @@ def compute_dtype(name: str):
 
 def gpu_default(value, field: str) -> bool:
     """A boolean model option whose "auto" means on GPUs, where a small-batch step is
-    latency-bound: `model.fuse_models` (both backbones in one vmapped
-    computation) and `model.flat_params` (see `param_storage`)."""
+    latency-bound: `model.fuse_models` (both backbones in one vmapped computation) and
+    `model.flat_params` (see `param_storage`)."""
     if isinstance(value, bool):
         return value
     text = str(value).lower()

@@ -287,9 +287,7 @@ def decode_only(dataset: Path, thread_counts: list[int], process_counts: list[in
     from sarm_jax.data.rlds import EpisodeDataset
 
     ds = EpisodeDataset.open(dataset, quiet=True)
-    metas = [ds.metadata(i) for i in range(len(ds))]
-    frames = sum(int(m["num_frames"]) for m in metas)
-    episode_bytes = max(int(m["num_frames"]) for m in metas) * sum(3 * h * w for h, w in ds.schema.image_shapes.values())
+    frames = sum(int(ds.metadata(i)["num_frames"]) for i in range(len(ds)))
     res = {}
     for kind, counts in (("threads", thread_counts), ("processes", process_counts)):
         for n in counts:
@@ -301,7 +299,7 @@ def decode_only(dataset: Path, thread_counts: list[int], process_counts: list[in
                         for _ in pool.map(lambda i: _decode_contiguous(ds, i), range(len(ds))):
                             pass
                 else:
-                    with ProcessDecoder(ds, n, episode_bytes) as pool:
+                    with ProcessDecoder(ds, n) as pool:
                         futures = [pool.submit(i) for i in range(len(ds))]
                         futures[0].result()
                         start = time.perf_counter() - t0

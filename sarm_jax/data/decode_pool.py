@@ -108,16 +108,17 @@ class _Mapped:
 
 class ProcessDecoder:
     """`submit(i)` -> a future of episode i of `dataset` (an RLDS `EpisodeDataset`), decoded in
-    one of `workers` spawned processes, frames contiguous (read-only).  `episode_bytes`: the
-    largest episode's frames, to size the scratch space.  Use as a context manager."""
+    one of `workers` spawned processes, frames contiguous (read-only).  Use as a context manager."""
 
-    def __init__(self, dataset, workers: int, episode_bytes: int):
+    def __init__(self, dataset, workers: int):
         if not hasattr(dataset, "decode_task"):
             raise TypeError(f"{getattr(dataset, 'path', dataset)}: decoding in processes needs an RLDS"
                             f" EpisodeDataset (with decode_task), got {type(dataset).__name__}")
         self._dataset = dataset
+        longest = max((int(dataset.metadata(i)["num_frames"]) for i in range(len(dataset))), default=0)
+        episode_bytes = longest * sum(3 * h * w for h, w in dataset.schema.image_shapes.values())
         # In flight at once: the decoding episodes and those waiting in encoder batches.
-        self._dir = _scratch_dir((2 * workers + 4) * int(episode_bytes))
+        self._dir = _scratch_dir((2 * workers + 4) * episode_bytes)
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
             initializer=_start_worker)

@@ -538,7 +538,7 @@ def build_cache(
         # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
         # Nothing to decode (a resumed or pixel-checked-only build): no worker processes to spawn.
         mode = decode if to_decode else "threads"
-        with retained_heap(), _decoder(dataset, mode, prefetch, int(lengths.max())) as submit:
+        with retained_heap(), _decoder(dataset, mode, prefetch) as submit:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
             futures = collections.deque(submit(i) for i in to_decode[:prefetch])
             for pos, i in enumerate(to_decode):
@@ -608,13 +608,11 @@ def build_cache(
 
 
 @contextlib.contextmanager
-def _decoder(dataset, mode: str, workers: int, max_frames: int):
+def _decoder(dataset, mode: str, workers: int):
     """submit(i) -> future of episode i with contiguous frames, decoded by `workers` threads or
     worker processes."""
     if mode == "processes":
-        shapes = getattr(getattr(dataset, "schema", None), "image_shapes", {})
-        episode_bytes = max_frames * sum(3 * h * w for h, w in shapes.values())
-        with ProcessDecoder(dataset, workers, episode_bytes) as pool:
+        with ProcessDecoder(dataset, workers) as pool:
             yield pool.submit
     else:
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
@@ -625,9 +623,7 @@ def _decode_contiguous(dataset, i: int):
     """Episode i with contiguous frames.  Datasets may return frames as strided views into their
     records; the copy an encoder's input conversion would then make on the main thread is made
     here, in the decode thread (numpy releases the GIL for it)."""
-    episode = dataset.episode(i)
-    episode.images = {c: np.ascontiguousarray(v) for c, v in episode.images.items()}
-    return episode
+    return dataset.episode(i).make_frames_contiguous()
 
 
 def _encode_texts(encoder: FrameEncoder, texts: Sequence[str], normalize: bool, batch: int) -> np.ndarray:

@@ -99,6 +99,12 @@ class Episode:
             if not (0 <= a <= b < t):
                 fail("mistakes", f"segment ({a}, {b}) is not inside [0, {t - 1}]")
 
+    def make_frames_contiguous(self) -> "Episode":
+        """Replace strided frame views (into a dataset record, say) by contiguous copies, in the
+        thread or process that decoded the episode rather than in its consumer; returns self."""
+        self.images = {c: np.ascontiguousarray(v) for c, v in self.images.items()}
+        return self
+
     def metadata(self) -> Mapping[str, object]:
         """Everything but the per-step arrays (what a dataset index stores)."""
         return {

@@ -859,9 +859,7 @@ def decode_record(readers: dict, path: str, position: int, schema_json: dict, me
         raw = reader.read()
     except Exception as e:
         raise DatasetError(f"{where}: cannot read the record ({e})") from None
-    episode = _deserialize(raw, Schema.from_json(schema_json), meta, where)
-    episode.images = {c: np.ascontiguousarray(v) for c, v in episode.images.items()}
-    return episode
+    return _deserialize(raw, Schema.from_json(schema_json), meta, where).make_frames_contiguous()
 
 
 class EpisodeDataset:

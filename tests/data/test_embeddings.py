@@ -241,7 +241,7 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
         np.testing.assert_array_equal(np.asarray(by_processes.frames[cam]), np.asarray(by_threads.frames[cam]))
     np.testing.assert_array_equal(np.asarray(by_processes.joint_state), np.asarray(by_threads.joint_state))
     assert by_processes.index["episodes"] == by_threads.index["episodes"]
-    with ProcessDecoder(ds, 1, 10**6) as pool:
+    with ProcessDecoder(ds, 1) as pool:
         scratch = Path(pool.directory)
         got = pool.submit(2).result()
         assert got.episode_id == "x2" and set(got.images) == {"top", "left_wrist"}
@@ -261,4 +261,4 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
     with pytest.raises(E.EmbeddingCacheError, match="decode='fork': expected one of"):
         E.build_cache(ds, encoder, root=tmp_path / "x", progress=False, decode="fork")
     with pytest.raises(TypeError, match="needs an RLDS EpisodeDataset"):
-        ProcessDecoder(_Dataset(tmp_path, eps), 1, 10)
+        ProcessDecoder(_Dataset(tmp_path, eps), 1)
