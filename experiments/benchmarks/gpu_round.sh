@@ -30,16 +30,19 @@ step() {  # step NAME SECONDS command...
 
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
+if [[ $what == label || $what == all ]]; then
+  # Worker-process decoding first: whether it scales past the threads is the open question.
+  L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
+  step label_processes 150 $L --episodes=24 --budget-s=130 --decode=processes
+  step label_cprofile 130 $L --episodes=12 --budget-s=115 --clip-probe --decode-threads=4,15 --decode-processes=4,8,15 \
+    --cprofile="$OUT/label_cprofile.txt"
+fi
 if [[ $what == train || $what == all ]]; then
   # The training default (packed storage, subset pre-pass) vs paired per-tensor storage.
   step train_default 120 python3 $T $B --layout=packed,paired_tree
 fi
 if [[ $what == label || $what == all ]]; then
-  L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
   step label 150 $L --episodes=24 --budget-s=130
-  step label_processes 150 $L --episodes=24 --budget-s=130 --decode=processes
-  step label_cprofile 130 $L --episodes=12 --budget-s=115 --decode-threads=1,4,15 --decode-processes=4,15 \
-    --cprofile="$OUT/label_cprofile.txt"
 fi
 if [[ $what == train ]]; then
   # A bf16 first moment (train.adam_mu_dtype; not the default: numerics).

@@ -83,9 +83,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+# JAX is imported inside the functions that use it: decode worker processes re-import this
+# script, and a JAX import would cost each of them about a second (decode_pool._worker_context).
 
 REPO = Path(__file__).resolve().parents[2]
 TARGET_CACHED = 20_000
@@ -305,11 +306,52 @@ def decode_only(dataset: Path, thread_counts: list[int], process_counts: list[in
                         start = time.perf_counter() - t0
                         for f in futures[1:]:
                             f.result()
-            rate = frames / (time.perf_counter() - t0)
+            seconds = time.perf_counter() - t0
+            rate = frames / seconds
             res[f"decode_{n}_{kind}_frames_per_s"] = rate
-            note = f"; first episode after {start:.2f} s (pool start)" if kind == "processes" else ""
+            note = ""
+            if kind == "processes":
+                # The first episode waits for the pool start and a cold worker; the rest is the
+                # rate a long build sees.
+                rest = frames - int(ds.metadata(0)["num_frames"])
+                res[f"decode_{n}_{kind}_after_first_frames_per_s"] = after = rest / max(seconds - start, 1e-9)
+                note = f"; first episode after {start:.2f} s (pool start), then {after:,.0f} frames/s"
             print(f"decode only, {n:2d} {kind:9s}: {rate:9,.0f} frames/s ({len(ds)} episodes, {frames:,} frames{note})",
                   flush=True)
+    return res
+
+
+def clip_only(clip_dir: Path, batch: int, image_size: int, iters: int = 10) -> dict:
+    """Frames/s of the CLIP image function alone at the cache build's batch, as load_frozen_encoder
+    loads it (bf16 on GPU): on a device-resident batch (compute), from a numpy batch (plus the
+    host-to-device copy), and the cache build's pattern (numpy in, one batch in flight, embeddings
+    fetched): what the encode path can reach if decoding kept up."""
+    import jax
+
+    from sarm_jax.models import clip
+
+    dtype = "bfloat16" if jax.default_backend() == "gpu" else "float32"
+    enc = clip.load_encoder(clip_dir, dtype=dtype)
+    rng = np.random.default_rng(0)
+    host = [rng.integers(0, 255, (batch, image_size, image_size, 3), np.uint8) for _ in range(2)]
+    dev = jax.device_put(host[0])
+    fn = enc.image_fn(False)
+    res = {f"clip_{batch}_device_frames_per_s": batch / _timed(fn, enc.params, dev, iters=iters),
+           f"clip_{batch}_host_frames_per_s": batch / _timed(lambda x: fn(enc.params, x), host[0], iters=iters)}
+    np.asarray(enc.encode_images(host[1]))
+    t0 = time.perf_counter()
+    prev = None
+    for k in range(iters):
+        out = enc.encode_images(host[k % 2])
+        if prev is not None:
+            np.asarray(prev, np.float32)
+        prev = out
+    np.asarray(prev, np.float32)
+    res[f"clip_{batch}_pipeline_frames_per_s"] = batch * iters / (time.perf_counter() - t0)
+    print(f"CLIP image function alone ({dtype}, batch {batch}): {res[f'clip_{batch}_device_frames_per_s']:,.0f}"
+          f" frames/s on device-resident input, {res[f'clip_{batch}_host_frames_per_s']:,.0f} from numpy (with the"
+          f" copy), {res[f'clip_{batch}_pipeline_frames_per_s']:,.0f} as the cache build calls it (one batch in"
+          " flight)", flush=True)
     return res
 
 
@@ -334,6 +376,7 @@ def persistent_compile_cache(directory: Path | None):
     if directory is None:
         yield
         return
+    import jax
     from jax.experimental.compilation_cache import compilation_cache as cc
 
     keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
@@ -394,6 +437,9 @@ def bench_dataset(args, budget: Budget) -> dict:
                   f" in {time.perf_counter() - t0:.1f} s, plus a warm-up dataset of {n_warm} frames", flush=True)
         else:
             budget.skipped.append(f"the main dataset (writing it would take ~{projected:.0f} s)")
+        if args.clip_probe:
+            for b in (512, 1024):  # build_cache's default batch, and twice it
+                res.update(clip_only(clip_dir, b, args.image_size))
         if main is not None and (args.decode_threads or args.decode_processes):
             res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x],
                                    [int(x) for x in args.decode_processes.split(",") if x]))
@@ -478,6 +524,8 @@ def bench_dataset(args, budget: Budget) -> dict:
 
 
 def _timed(fn, *args, iters=20):
+    import jax
+
     out = fn(*args)
     jax.block_until_ready(out)
     t0 = time.perf_counter()
@@ -488,6 +536,9 @@ def _timed(fn, *args, iters=20):
 
 
 def bench_arrays(args, budget: Budget) -> dict:
+    import jax
+    import jax.numpy as jnp
+
     from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
     from sarm_jax.train import compute_dtype
 
@@ -556,11 +607,15 @@ def main(argv=None) -> dict:
                     help="dataset: the same with these counts of worker processes (4,15)")
     ap.add_argument("--decode", choices=("threads", "processes"), default="threads",
                     help="dataset: how the labelling calls' cache builds decode episodes")
+    ap.add_argument("--clip-probe", dest="clip_probe", action="store_true",
+                    help="dataset: first time the CLIP image function alone at batches 512 and 1024")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
                     " encode call to this file (its wall clock then includes the profiler's overhead)")
     args = ap.parse_args(argv)
     if args.source == "dataset" and args.episodes <= args.warmup_episodes:
         raise SystemExit(f"--episodes ({args.episodes}) must exceed --warmup-episodes ({args.warmup_episodes})")
+    import jax
+
     budget = Budget(args.budget_s)
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {dev.device_kind} x{jax.device_count()} | jax {jax.__version__} | source={args.source}"

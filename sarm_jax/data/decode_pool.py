@@ -11,9 +11,9 @@ Frames come back through a file per episode on a RAM-backed file system (/dev/sh
 room, else the temporary directory): the worker writes them, the parent maps the file read-only
 and unlinks it at once, so the memory goes back when the last view of the episode's frames is
 dropped, and nothing is left behind by an interrupted build (the directory is removed on
-close).  Workers are spawned, not forked (the parent runs JAX): a pool takes a second or two to
-start (the spawned worker re-imports the parent's main script), and each worker's first reads
-grow its heap, so processes pay off on large datasets only.
+close).  Workers are forked from a fork server (`_worker_context`), not from the parent (which
+runs JAX), and each worker's first reads grow its heap, so processes pay off on large datasets
+only.
 
 Measured on a 2-core CPU (300-frame 224x224 episodes, 45 MB records, decode alone): a warm
 worker decodes about 5,900 frames/s, 2 workers 5,800-6,100 (the parent idle), against 2,900-3,200
@@ -91,6 +91,22 @@ def _attach(result):
     return episode
 
 
+def _worker_context():
+    """Forkserver where the platform has it, else spawn; never fork (the parent runs JAX's
+    threads).  The fork server starts once per parent process and imports this module (numpy,
+    the record readers) once; each worker is then a fork of it.  Every worker still re-imports
+    the parent's main script (CPython hands it the main path), so a main script that imports
+    JAX at its top costs each worker a second: keep a main script's heavy imports inside its
+    functions.  On a 2-core CPU, a 4-worker pool started in 0.03-0.17 s this way, against 2.5 s
+    spawned under a main script that imports JAX."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        # Effective until the server starts (the first pool of this process).
+        ctx.set_forkserver_preload([__name__])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
 class _Mapped:
     """A future of a decoded episode whose `result()` maps the worker's frame file."""
 
@@ -102,13 +118,13 @@ class _Mapped:
             return _attach(self._future.result(timeout))
         except concurrent.futures.process.BrokenProcessPool as e:
             raise DatasetError(f"a decode worker process died ({e}); if the main script starts the build at"
-                               " import time, guard it with `if __name__ == '__main__':` (workers are"
-                               " spawned), or decode in threads") from None
+                               " import time, guard it with `if __name__ == '__main__':` (worker"
+                               " processes import it), or decode in threads") from None
 
 
 class ProcessDecoder:
     """`submit(i)` -> a future of episode i of `dataset` (an RLDS `EpisodeDataset`), decoded in
-    one of `workers` spawned processes, frames contiguous (read-only).  Use as a context manager."""
+    one of `workers` worker processes, frames contiguous (read-only).  Use as a context manager."""
 
     def __init__(self, dataset, workers: int):
         if not hasattr(dataset, "decode_task"):
@@ -120,8 +136,7 @@ class ProcessDecoder:
         # In flight at once: the decoding episodes and those waiting in encoder batches.
         self._dir = _scratch_dir((2 * workers + 4) * episode_bytes)
         self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_start_worker)
+            max_workers=workers, mp_context=_worker_context(), initializer=_start_worker)
 
     @property
     def directory(self) -> str:
