@@ -23,5 +23,5 @@ def get_config(arg=None):
     c.name = "sarm"
     c.batch_size = 64 if arg.smoke else 1024
     c.smoothing_window = 0  # frames; 0 = no smoothing
-    c.decode = "threads"  # CLIP cache build: decode episodes in "threads" or worker "processes"
+    c.decode = "auto"  # CLIP cache build: decode in "threads", worker "processes", or "auto" (processes on 8+ cores)
     return c

@@ -60,7 +60,7 @@ def get_config(arg=None):
     c.data.use_joint_state = True  # [paper]
     c.data.train_on = ()  # dataset names trained on; empty: all
     c.data.cache_dir = ""  # default: beside each dataset
-    c.data.decode = "threads"  # CLIP cache builds decode episodes in "threads" or worker "processes"
+    c.data.decode = "auto"  # CLIP cache builds: "threads", worker "processes", or "auto" (processes on 8+ cores)
     c.data.missing_hint = (
         "It needs two RLDS datasets of T-shirt folding demonstrations written by sarm_jax "
         "(top camera at 30 fps, joint state, subtask annotations under the 'sparse' protocol "

@@ -58,7 +58,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     """Progress of every frame of the dataset at `dataset_path` under each head of `model`,
     written to `output` (default <dataset>/progress/) as <name>.npz + <name>.json; returns the
     npz path.  A CLIP model's embedding cache is built first if missing or stale, decoding in
-    threads or worker processes (`decode`, default the model config's `data.decode`, else threads)."""
+    threads or worker processes (`decode`, default the model config's `data.decode`, else "auto")."""
     cfg = model.config
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
@@ -113,7 +113,7 @@ def run(config, workdir: str) -> dict[str, float]:
     model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
     path = label_dataset(model, learner, config.dataset, name=config.name, output=config.output or None,
                          batch_size=config.batch_size, smoothing_window=config.smoothing_window,
-                         decode=config.get("decode", "threads"))
+                         decode=config.get("decode", "auto"))
     with np.load(path) as z:
         keys = [k for k in z.files if k.startswith("progress")]
         return {f"mean_{k}": float(z[k].mean()) for k in keys} | {"frames": float(z["offsets"][-1])}

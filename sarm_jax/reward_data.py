@@ -63,7 +63,7 @@ def load_frozen_encoder(config):
 def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str | None = None):
     """The per-frame store of dataset `ds` for the configured encoder (built or updated once).
 
-    `decode` (default `config.data.decode`, else "threads"): how a CLIP cache build decodes
+    `decode` (default `config.data.decode`, else "auto"): how a CLIP cache build decodes
     episodes, in threads or worker processes (`build_cache`)."""
     kind = config.encoder.kind
     cameras = tuple(config.data.cameras)
@@ -75,7 +75,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
         from sarm_jax.data.embeddings import build_cache
 
         root = Path(cache_dir).expanduser() / f"embeddings_{name}" if cache_dir else None
-        decode = decode or config.data.get("decode", "threads")
+        decode = decode or config.data.get("decode", "auto")
         return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), decode=decode,
                                           progress=bool(config.get("train", {}).get("progress", True))))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)

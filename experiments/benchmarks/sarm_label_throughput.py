@@ -498,7 +498,9 @@ def bench_dataset(args, budget: Budget) -> dict:
                 print(f"    cache build_stats: {bs['encoded_frames']:,} frames encoded in {bs['seconds']:.2f} s ="
                       f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing);"
                       f" main thread waited {bs.get('decode_wait_s', float('nan')):.2f} s for decoded episodes"
-                      f" ({bs.get('prefetch', '?')} decode threads, {os.cpu_count()} CPUs) and spent"
+                      f" ({bs.get('prefetch', '?')} decode {bs.get('decode', '?')}, {os.cpu_count()} CPUs),"
+                      f" {bs.get('feed_wait_s', float('nan')):.2f} s for batches on the device"
+                      f" ({bs.get('feed_threads', '?')} feeder threads) and spent"
                       f" {bs.get('encode_s', float('nan')):.2f} s in encoder calls", flush=True)
             else:
                 print(f"    cache untouched by this call: {not r['cache_rebuilt']} (frames encoded: {r['encoded_frames']})",
@@ -605,8 +607,8 @@ def main(argv=None) -> dict:
                     help="dataset: first time decoding the main dataset alone with these thread counts (1,4,15)")
     ap.add_argument("--decode-processes", dest="decode_processes", default="",
                     help="dataset: the same with these counts of worker processes (4,15)")
-    ap.add_argument("--decode", choices=("threads", "processes"), default="threads",
-                    help="dataset: how the labelling calls' cache builds decode episodes")
+    ap.add_argument("--decode", choices=("auto", "threads", "processes"), default="auto",
+                    help="dataset: how the labelling calls' cache builds decode episodes (auto: processes on 8+ cores)")
     ap.add_argument("--clip-probe", dest="clip_probe", action="store_true",
                     help="dataset: first time the CLIP image function alone at batches 512 and 1024")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"

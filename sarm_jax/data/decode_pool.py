@@ -18,9 +18,11 @@ only.
 Measured on a 2-core CPU (300-frame 224x224 episodes, 45 MB records, decode alone): a warm
 worker decodes about 5,900 frames/s, 2 workers 5,800-6,100 (the parent idle), against 2,900-3,200
 for 1 thread and 5,000-5,300 for 2; from a cold pool over 8 episodes, 1,000-1,150 frames/s
-(start 1.4-1.9 s).  Not yet measured on a GPU host, where the question is whether the
-processes keep scaling past 4 where the threads stop: `build_cache(decode="threads")` stays
-the default until they do (`experiments/benchmarks/gpu_round.sh label`).
+(start 1.4-1.9 s, spawned).  On the H100 host (12 x 500 frames, decode alone, forked from the
+fork server): 4 / 8 / 15 processes 4,569 / 7,980 / 7,873 frames/s counting the pool start and
+a cold first episode (0.5-0.8 s), 10,185 / 18,692 / 26,827 frames/s after it, against 3,943 /
+5,118 for 4 / 15 threads.  `build_cache(decode="auto")`, the default, picks processes on hosts
+of `AUTO_MIN_CPUS` cores or more (`resolve_decode`).
 """
 
 from __future__ import annotations
@@ -37,7 +39,25 @@ import numpy as np
 from sarm_jax.data.allocator import retain_heap_for_process
 from sarm_jax.data.rlds import DatasetError, decode_record
 
-DECODE_MODES = ("threads", "processes")
+DECODE_MODES = ("auto", "threads", "processes")
+# "auto" decodes in processes from this many CPUs and episodes on.  On an H100 host (16 cores),
+# decoding 12 x 500 frames alone took 15 threads 5,118 frames/s and 15 processes 7,873 counting
+# the pool start (26,827 after the first episode); on a 2-core CPU 2 threads beat 2 processes.
+AUTO_MIN_CPUS = 8
+AUTO_MIN_EPISODES = 4
+
+
+def resolve_decode(mode: str, dataset, episodes: int, cpus: int | None = None) -> str:
+    """"threads" or "processes" for decoding `episodes` episodes of `dataset`; `mode` "auto"
+    picks processes on many-core hosts for RLDS datasets (those with `decode_task`)."""
+    if mode not in DECODE_MODES:
+        raise ValueError(f"decode={mode!r}: expected one of {DECODE_MODES}")
+    if mode != "auto":
+        return mode
+    if cpus is None:
+        cpus = os.cpu_count() or 1
+    many = cpus >= AUTO_MIN_CPUS and episodes >= AUTO_MIN_EPISODES
+    return "processes" if many and hasattr(dataset, "decode_task") else "threads"
 _SHM = "/dev/shm"
 
 

@@ -37,7 +37,7 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 
 from sarm_jax.data.allocator import retained_heap
-from sarm_jax.data.decode_pool import DECODE_MODES, ProcessDecoder
+from sarm_jax.data.decode_pool import DECODE_MODES, ProcessDecoder, resolve_decode
 from sarm_jax.data.sampling import DEFAULT_WRONG_INSTRUCTIONS
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 
@@ -293,7 +293,8 @@ def build_cache(
     text_batch_size: int = 64,
     progress: bool = True,
     prefetch: int | None = None,
-    decode: str = "threads",
+    decode: str = "auto",
+    feed_threads: int = 3,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
@@ -303,22 +304,27 @@ def build_cache(
     `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
     release the GIL and records are indexed, not parsed, so threads decode in parallel; one
     thread decodes about 3,000 raw 224x224 frames/s on a 2-core CPU, slower than the GPU
-    encodes); default one per CPU core but one, 2 to 16.  `decode`: "threads", or "processes"
-    (`decode_pool.ProcessDecoder`: `prefetch` spawned worker processes, for hosts whose decode
-    threads stop scaling; RLDS `EpisodeDataset`s only).  `check_pixels` also hashes
+    encodes); default one per CPU core but one, 2 to 16.  `decode`: "threads", "processes"
+    (`decode_pool.ProcessDecoder`: `prefetch` worker processes, for hosts whose decode threads
+    stop scaling; RLDS `EpisodeDataset`s only), or "auto" (processes on hosts of 8 cores or
+    more, `decode_pool.resolve_decode`).  `check_pixels` also hashes
     every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
     digests; under it an episode cached without a matching digest is re-encoded.
-    The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
-    the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
-    threads are the limit) and `encode_s` (encoder calls and writing their results).
+    `feed_threads`: threads that assemble encoder batches from decoded frames and, when the
+    encoder has `put_images` (CLIP does), copy them to the device, ahead of the main thread's
+    encoder calls.  The returned cache's `build_stats` holds encoded/reused frame counts,
+    frames/s, and where the main thread's time went: `decode_wait_s` (waiting for decoded
+    episodes: decoding is the limit), `feed_wait_s` (waiting for assembled batches: the
+    transfers are) and `encode_s` (encoder calls and writing their results).
     """
     if prefetch is None:
         prefetch = min(16, max(2, (os.cpu_count() or 2) - 1))
     if decode not in DECODE_MODES:
         raise EmbeddingCacheError(f"decode={decode!r}: expected one of {DECODE_MODES}")
-    if min(batch_size, commit_every, prefetch) < 1:
+    if min(batch_size, commit_every, prefetch, feed_threads) < 1:
         raise EmbeddingCacheError(
-            f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
+            f"batch_size, commit_every, prefetch and feed_threads must be >= 1, got {batch_size}, {commit_every},"
+            f" {prefetch}, {feed_threads}"
         )
     t_start = time.perf_counter()
     root = Path(root) if root is not None else default_cache_root(dataset.path)
@@ -410,7 +416,8 @@ def build_cache(
         committed.clear()
 
     stats = {"encoded_frames": 0, "reused_frames": 0, "resumed_frames": 0, "encoded_episodes": 0,
-             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0, "prefetch": prefetch}
+             "reused_episodes": 0, "decode_wait_s": 0.0, "feed_wait_s": 0.0, "encode_s": 0.0, "prefetch": prefetch,
+             "feed_threads": feed_threads}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -419,15 +426,20 @@ def build_cache(
         bar.update(int(sum(lengths[i] for i in done)) * len(cameras))
 
     pending: dict[tuple, _Pending] = {}
-    staging_buffers: dict[tuple, list[np.ndarray]] = {}
+    free_buffers: dict[tuple, list[np.ndarray]] = {}
     remaining: dict[int, int] = {}  # episode -> frames (over cameras) not yet written
     episode_recs: dict[int, dict] = {}
-    in_flight: list[tuple[Any, str, list]] = []
+    feeding: collections.deque = collections.deque()  # (future of the batch, camera, parts, buffer)
+    in_flight: list[tuple[Any, str, list, Any]] = []
     batches = [0]
+    put = getattr(encoder, "put_images", None)
+    feeders = concurrent.futures.ThreadPoolExecutor(feed_threads, thread_name_prefix="embedding-feed")
 
     def retire(item) -> None:
-        out, cam, parts = item
+        out, cam, parts, buf = item
         emb = np.asarray(out, np.float32)
+        if buf is not None:  # its batch is encoded: the buffer may be refilled
+            free_buffers[buf[0]].append(buf[1])
         if not np.isfinite(emb).all() or np.abs(emb).max(initial=0.0) > _F16_MAX:
             raise EmbeddingCacheError(f"encoder {key}: non-finite or float16-overflowing embeddings (camera {cam})")
         pos = 0
@@ -440,6 +452,22 @@ def build_cache(
             if remaining[ep] == 0:
                 committed.append(episode_recs.pop(ep))
                 del remaining[ep]
+
+    def launch() -> None:
+        fut, cam, parts, buf, take = feeding.popleft()
+        t_wait = time.perf_counter()
+        batch = fut.result()
+        t_enc = time.perf_counter()
+        stats["feed_wait_s"] += t_enc - t_wait
+        out = encoder.encode_images(batch, normalize=normalize)
+        in_flight.append((out[:take], cam, parts, buf))
+        # keep one batch in flight: the next is launched while the device works
+        while len(in_flight) > 1:
+            retire(in_flight.pop(0))
+        stats["encode_s"] += time.perf_counter() - t_enc
+        batches[0] += 1
+        if batches[0] % commit_every == 0:
+            commit()
 
     def flush_batch(shape_key: tuple, force: bool) -> None:
         p = pending[shape_key]
@@ -456,31 +484,20 @@ def build_cache(
                     p.chunks[0] = (ep, arr[n:], dst + n)
                 take += n
             p.count -= take
-            if len(chunks_out) == 1 and take == batch_size:
-                batch = chunks_out[0]  # inside one episode: no copy
-            else:
-                # Two reused staging buffers per image shape: a fresh 100+ MB array per batch
-                # costs more in page faults than the copy, and joining chunks on the device
-                # would compile a new concatenation for every split.  A buffer is refilled only
-                # after the batch that read it was retired (at most one batch stays in flight).
-                bufs = staging_buffers.setdefault(
-                    shape_key, [np.empty((batch_size,) + shape_key[1:], np.uint8) for _ in range(2)])
-                batch = bufs[batches[0] % 2]
-                pos = 0
-                for chunk in chunks_out:
-                    batch[pos:pos + len(chunk)] = chunk
-                    pos += len(chunk)
-                batch[pos:] = 0  # padding: one compiled shape per camera
-            t_enc = time.perf_counter()
-            out = encoder.encode_images(batch, normalize=normalize)
-            in_flight.append((out[:take], shape_key[0], parts))
-            # keep one batch in flight: decode/hash the next while the device works
-            while len(in_flight) > 1:
-                retire(in_flight.pop(0))
-            stats["encode_s"] += time.perf_counter() - t_enc
-            batches[0] += 1
-            if batches[0] % commit_every == 0:
-                commit()
+            buf = None
+            if len(chunks_out) > 1 or take < batch_size:
+                # Reused staging buffers per image shape: a fresh 100+ MB array per batch costs
+                # more in page faults than the copy, and joining chunks on the device would
+                # compile a new concatenation for every split.  A buffer is refilled only after
+                # the batch that read it was retired.
+                spare = free_buffers.setdefault(shape_key, [])
+                buf = (shape_key, spare.pop() if spare else np.empty((batch_size,) + shape_key[1:], np.uint8))
+            # The copy into the buffer and the host-to-device transfer run in feeder threads
+            # (both release the GIL): on the main thread they were the cache build's limit.
+            feeding.append((feeders.submit(_assemble, chunks_out, None if buf is None else buf[1], put),
+                            shape_key[0], parts, buf, take))
+            while len(feeding) > feed_threads:
+                launch()
 
     def copy_from_old(i: int, j: int) -> None:
         n = int(lengths[i])
@@ -537,7 +554,8 @@ def build_cache(
                 copy_from_old(i, j)
         # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
         # Nothing to decode (a resumed or pixel-checked-only build): no worker processes to spawn.
-        mode = decode if to_decode else "threads"
+        mode = resolve_decode(decode, dataset, len(to_decode)) if to_decode else "threads"
+        stats["decode"] = mode
         with retained_heap(), _decoder(dataset, mode, prefetch) as submit:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
             futures = collections.deque(submit(i) for i in to_decode[:prefetch])
@@ -560,10 +578,13 @@ def build_cache(
                 encode_episode(i, episode, digest)
         for shape_key in list(pending):
             flush_batch(shape_key, force=True)
+        while feeding:
+            launch()
         while in_flight:
             retire(in_flight.pop(0))
         commit()
     finally:
+        feeders.shutdown(wait=True, cancel_futures=True)
         if not progress_log.closed:
             progress_log.close()
         if bar is not None:
@@ -617,6 +638,22 @@ def _decoder(dataset, mode: str, workers: int):
     else:
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             yield lambda i: pool.submit(_decode_contiguous, dataset, i)
+
+
+def _assemble(chunks: list[np.ndarray], buf: np.ndarray | None, put):
+    """Feeder thread: one encoder batch from its chunks (copied into `buf`, zero-padded; a batch
+    inside one episode is its frames, no copy), transferred by the encoder's `put_images` when
+    it has one."""
+    if buf is None:
+        batch = chunks[0]
+    else:
+        pos = 0
+        for chunk in chunks:
+            buf[pos:pos + len(chunk)] = chunk
+            pos += len(chunk)
+        buf[pos:] = 0  # padding: one compiled shape per camera
+        batch = buf
+    return put(batch) if put is not None else batch
 
 
 def _decode_contiguous(dataset, i: int):

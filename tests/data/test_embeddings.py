@@ -228,15 +228,23 @@ def test_real_rlds_dataset(tmp_path, encoder):
 
 
 def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, encoder):
-    """decode="processes" (spawned workers, frames passed through RAM-backed files) gives the
-    thread-decoded cache bit for bit, removes its scratch files, and names bad input."""
+    """decode="processes" (workers forked from a fork server, frames passed through RAM-backed
+    files) gives the thread-decoded cache bit for bit, removes its scratch files, and names bad
+    input; "auto" picks processes only on many-core hosts for RLDS datasets."""
     rlds = pytest.importorskip("sarm_jax.data.rlds")
     from sarm_jax.data.decode_pool import ProcessDecoder
     eps = [_episode("x0", 6, 20), _episode("x1", 5, 21, task="open the drawer"), _episode("x2", 4, 22)]
     ds = rlds.EpisodeDataset.open(rlds.write_dataset(eps, tmp_path / "sim", name="sim"), quiet=True)
-    by_threads = E.build_cache(ds, encoder, root=tmp_path / "threads", batch_size=4, progress=False, prefetch=2)
+    by_threads = E.build_cache(ds, encoder, root=tmp_path / "threads", batch_size=4, progress=False, prefetch=2,
+                               decode="threads")
     by_processes = E.build_cache(ds, encoder, root=tmp_path / "processes", batch_size=4, progress=False,
                                  prefetch=2, decode="processes")
+    assert (by_threads.build_stats["decode"], by_processes.build_stats["decode"]) == ("threads", "processes")
+    from sarm_jax.data.decode_pool import resolve_decode
+    assert resolve_decode("auto", ds, 12, cpus=16) == "processes"
+    assert resolve_decode("auto", ds, 12, cpus=2) == resolve_decode("auto", ds, 2, cpus=16) == "threads"
+    assert resolve_decode("auto", _Dataset(tmp_path, eps), 12, cpus=16) == "threads"  # no decode_task
+    assert resolve_decode("threads", ds, 12, cpus=16) == "threads"
     for cam in by_threads.cameras:
         np.testing.assert_array_equal(np.asarray(by_processes.frames[cam]), np.asarray(by_threads.frames[cam]))
     np.testing.assert_array_equal(np.asarray(by_processes.joint_state), np.asarray(by_threads.joint_state))
@@ -262,3 +270,17 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
         E.build_cache(ds, encoder, root=tmp_path / "x", progress=False, decode="fork")
     with pytest.raises(TypeError, match="needs an RLDS EpisodeDataset"):
         ProcessDecoder(_Dataset(tmp_path, eps), 1)
+
+
+def test_feeder_threads_and_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
+    # batch_size 2 over 5 + 7 + 3 frames: 8 top-camera batches, most spanning two episodes or
+    # padded, so staging buffers are recycled while others are still being fed or encoded.
+    ds = _Dataset(tmp_path / "ds", _eps())
+    one = E.build_cache(ds, encoder, root=tmp_path / "one", batch_size=2, progress=False, feed_threads=1)
+    three = E.build_cache(ds, encoder, root=tmp_path / "three", batch_size=2, progress=False, feed_threads=3)
+    _check_values(three, ds, encoder)
+    for cam in one.cameras:
+        np.testing.assert_array_equal(np.asarray(one.frames[cam]), np.asarray(three.frames[cam]))
+    assert three.build_stats["feed_threads"] == 3 and three.build_stats["feed_wait_s"] >= 0
+    with pytest.raises(E.EmbeddingCacheError, match="feed_threads must be >= 1, got .* 0"):
+        E.build_cache(ds, encoder, root=tmp_path / "zero", progress=False, feed_threads=0)
