@@ -498,10 +498,8 @@ def bench_dataset(args, budget: Budget) -> dict:
                 print(f"    cache build_stats: {bs['encoded_frames']:,} frames encoded in {bs['seconds']:.2f} s ="
                       f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing);"
                       f" main thread waited {bs.get('decode_wait_s', float('nan')):.2f} s for decoded episodes"
-                      f" ({bs.get('prefetch', '?')} decode {bs.get('decode', '?')}, {os.cpu_count()} CPUs),"
-                      f" {bs.get('feed_wait_s', float('nan')):.2f} s for batches on the device"
-                      f" ({bs.get('feed_threads', '?')} feeder threads) and spent"
-                      f" {bs.get('encode_s', float('nan')):.2f} s in encoder calls", flush=True)
+                      f" ({bs.get('prefetch', '?')} decode {bs.get('decode', '?')}, {os.cpu_count()} CPUs) and"
+                      f" spent {bs.get('encode_s', float('nan')):.2f} s in encoder calls", flush=True)
             else:
                 print(f"    cache untouched by this call: {not r['cache_rebuilt']} (frames encoded: {r['encoded_frames']})",
                       flush=True)

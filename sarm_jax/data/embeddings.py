@@ -294,7 +294,6 @@ def build_cache(
     progress: bool = True,
     prefetch: int | None = None,
     decode: str = "auto",
-    feed_threads: int = 3,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
@@ -307,24 +306,20 @@ def build_cache(
     encodes); default one per CPU core but one, 2 to 16.  `decode`: "threads", "processes"
     (`decode_pool.ProcessDecoder`: `prefetch` worker processes, for hosts whose decode threads
     stop scaling; RLDS `EpisodeDataset`s only), or "auto" (processes on hosts of 8 cores or
-    more, `decode_pool.resolve_decode`).  `check_pixels` also hashes
+    more, `decode_pool.resolve_decode`; `build_stats["decode"]` says which ran).  `check_pixels` also hashes
     every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
     digests; under it an episode cached without a matching digest is re-encoded.
-    `feed_threads`: threads that assemble encoder batches from decoded frames and, when the
-    encoder has `put_images` (CLIP does), copy them to the device, ahead of the main thread's
-    encoder calls.  The returned cache's `build_stats` holds encoded/reused frame counts,
-    frames/s, and where the main thread's time went: `decode_wait_s` (waiting for decoded
-    episodes: decoding is the limit), `feed_wait_s` (waiting for assembled batches: the
-    transfers are) and `encode_s` (encoder calls and writing their results).
+    The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
+    the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
+    threads are the limit) and `encode_s` (encoder calls and writing their results).
     """
     if prefetch is None:
         prefetch = min(16, max(2, (os.cpu_count() or 2) - 1))
     if decode not in DECODE_MODES:
         raise EmbeddingCacheError(f"decode={decode!r}: expected one of {DECODE_MODES}")
-    if min(batch_size, commit_every, prefetch, feed_threads) < 1:
+    if min(batch_size, commit_every, prefetch) < 1:
         raise EmbeddingCacheError(
-            f"batch_size, commit_every, prefetch and feed_threads must be >= 1, got {batch_size}, {commit_every},"
-            f" {prefetch}, {feed_threads}"
+            f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
         )
     t_start = time.perf_counter()
     root = Path(root) if root is not None else default_cache_root(dataset.path)
@@ -416,8 +411,7 @@ def build_cache(
         committed.clear()
 
     stats = {"encoded_frames": 0, "reused_frames": 0, "resumed_frames": 0, "encoded_episodes": 0,
-             "reused_episodes": 0, "decode_wait_s": 0.0, "feed_wait_s": 0.0, "encode_s": 0.0, "prefetch": prefetch,
-             "feed_threads": feed_threads}
+             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0, "prefetch": prefetch}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -426,20 +420,15 @@ def build_cache(
         bar.update(int(sum(lengths[i] for i in done)) * len(cameras))
 
     pending: dict[tuple, _Pending] = {}
-    free_buffers: dict[tuple, list[np.ndarray]] = {}
+    staging_buffers: dict[tuple, list[np.ndarray]] = {}
     remaining: dict[int, int] = {}  # episode -> frames (over cameras) not yet written
     episode_recs: dict[int, dict] = {}
-    feeding: collections.deque = collections.deque()  # (future of the batch, camera, parts, buffer)
-    in_flight: list[tuple[Any, str, list, Any]] = []
+    in_flight: list[tuple[Any, str, list]] = []
     batches = [0]
-    put = getattr(encoder, "put_images", None)
-    feeders = concurrent.futures.ThreadPoolExecutor(feed_threads, thread_name_prefix="embedding-feed")
 
     def retire(item) -> None:
-        out, cam, parts, buf = item
+        out, cam, parts = item
         emb = np.asarray(out, np.float32)
-        if buf is not None:  # its batch is encoded: the buffer may be refilled
-            free_buffers[buf[0]].append(buf[1])
         if not np.isfinite(emb).all() or np.abs(emb).max(initial=0.0) > _F16_MAX:
             raise EmbeddingCacheError(f"encoder {key}: non-finite or float16-overflowing embeddings (camera {cam})")
         pos = 0
@@ -452,22 +441,6 @@ def build_cache(
             if remaining[ep] == 0:
                 committed.append(episode_recs.pop(ep))
                 del remaining[ep]
-
-    def launch() -> None:
-        fut, cam, parts, buf, take = feeding.popleft()
-        t_wait = time.perf_counter()
-        batch = fut.result()
-        t_enc = time.perf_counter()
-        stats["feed_wait_s"] += t_enc - t_wait
-        out = encoder.encode_images(batch, normalize=normalize)
-        in_flight.append((out[:take], cam, parts, buf))
-        # keep one batch in flight: the next is launched while the device works
-        while len(in_flight) > 1:
-            retire(in_flight.pop(0))
-        stats["encode_s"] += time.perf_counter() - t_enc
-        batches[0] += 1
-        if batches[0] % commit_every == 0:
-            commit()
 
     def flush_batch(shape_key: tuple, force: bool) -> None:
         p = pending[shape_key]
@@ -484,20 +457,31 @@ def build_cache(
                     p.chunks[0] = (ep, arr[n:], dst + n)
                 take += n
             p.count -= take
-            buf = None
-            if len(chunks_out) > 1 or take < batch_size:
-                # Reused staging buffers per image shape: a fresh 100+ MB array per batch costs
-                # more in page faults than the copy, and joining chunks on the device would
-                # compile a new concatenation for every split.  A buffer is refilled only after
-                # the batch that read it was retired.
-                spare = free_buffers.setdefault(shape_key, [])
-                buf = (shape_key, spare.pop() if spare else np.empty((batch_size,) + shape_key[1:], np.uint8))
-            # The copy into the buffer and the host-to-device transfer run in feeder threads
-            # (both release the GIL): on the main thread they were the cache build's limit.
-            feeding.append((feeders.submit(_assemble, chunks_out, None if buf is None else buf[1], put),
-                            shape_key[0], parts, buf, take))
-            while len(feeding) > feed_threads:
-                launch()
+            if len(chunks_out) == 1 and take == batch_size:
+                batch = chunks_out[0]  # inside one episode: no copy
+            else:
+                # Two reused staging buffers per image shape: a fresh 100+ MB array per batch
+                # costs more in page faults than the copy, and joining chunks on the device
+                # would compile a new concatenation for every split.  A buffer is refilled only
+                # after the batch that read it was retired (at most one batch stays in flight).
+                bufs = staging_buffers.setdefault(
+                    shape_key, [np.empty((batch_size,) + shape_key[1:], np.uint8) for _ in range(2)])
+                batch = bufs[batches[0] % 2]
+                pos = 0
+                for chunk in chunks_out:
+                    batch[pos:pos + len(chunk)] = chunk
+                    pos += len(chunk)
+                batch[pos:] = 0  # padding: one compiled shape per camera
+            t_enc = time.perf_counter()
+            out = encoder.encode_images(batch, normalize=normalize)
+            in_flight.append((out[:take], shape_key[0], parts))
+            # keep one batch in flight: decode/hash the next while the device works
+            while len(in_flight) > 1:
+                retire(in_flight.pop(0))
+            stats["encode_s"] += time.perf_counter() - t_enc
+            batches[0] += 1
+            if batches[0] % commit_every == 0:
+                commit()
 
     def copy_from_old(i: int, j: int) -> None:
         n = int(lengths[i])
@@ -578,13 +562,10 @@ def build_cache(
                 encode_episode(i, episode, digest)
         for shape_key in list(pending):
             flush_batch(shape_key, force=True)
-        while feeding:
-            launch()
         while in_flight:
             retire(in_flight.pop(0))
         commit()
     finally:
-        feeders.shutdown(wait=True, cancel_futures=True)
         if not progress_log.closed:
             progress_log.close()
         if bar is not None:
@@ -638,22 +619,6 @@ def _decoder(dataset, mode: str, workers: int):
     else:
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             yield lambda i: pool.submit(_decode_contiguous, dataset, i)
-
-
-def _assemble(chunks: list[np.ndarray], buf: np.ndarray | None, put):
-    """Feeder thread: one encoder batch from its chunks (copied into `buf`, zero-padded; a batch
-    inside one episode is its frames, no copy), transferred by the encoder's `put_images` when
-    it has one."""
-    if buf is None:
-        batch = chunks[0]
-    else:
-        pos = 0
-        for chunk in chunks:
-            buf[pos:pos + len(chunk)] = chunk
-            pos += len(chunk)
-        buf[pos:] = 0  # padding: one compiled shape per camera
-        batch = buf
-    return put(batch) if put is not None else batch
 
 
 def _decode_contiguous(dataset, i: int):

@@ -889,22 +889,13 @@ class CLIPEncoder:
         return self._text_fns[normalize]
 
     # -- conveniences ----------------------------------------------------------------------
-    def _check_images(self, images) -> None:
+    def encode_images(self, images: np.ndarray | jax.Array, normalize: bool = False) -> jax.Array:
         if images.ndim != 4 or images.shape[-1] != self.spec.vision.num_channels or images.dtype != np.uint8:
             raise CLIPError(
                 f"expected uint8 images [B, H, W, {self.spec.vision.num_channels}],"
                 f" got {images.dtype} {tuple(images.shape)}"
             )
-
-    def encode_images(self, images: np.ndarray | jax.Array, normalize: bool = False) -> jax.Array:
-        self._check_images(images)
         return self.image_fn(normalize)(self.params, images)
-
-    def put_images(self, images: np.ndarray) -> jax.Array:
-        """uint8 images on the device that holds the weights: the host-to-device copy, apart
-        from the call, so a cache build's feeder threads can make it off the main thread."""
-        self._check_images(images)
-        return jax.device_put(images, next(iter(jax.tree_util.tree_leaves(self.params))).sharding)
 
     def tokenize(self, texts: Sequence[str]) -> np.ndarray:
         if self.tokenizer is None:

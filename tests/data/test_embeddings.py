@@ -272,15 +272,14 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
         ProcessDecoder(_Dataset(tmp_path, eps), 1)
 
 
-def test_feeder_threads_and_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
+def test_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
     # batch_size 2 over 5 + 7 + 3 frames: 8 top-camera batches, most spanning two episodes or
-    # padded, so staging buffers are recycled while others are still being fed or encoded.
+    # padded, so the two staging buffers are refilled while the other batch is in flight.
     ds = _Dataset(tmp_path / "ds", _eps())
-    one = E.build_cache(ds, encoder, root=tmp_path / "one", batch_size=2, progress=False, feed_threads=1)
-    three = E.build_cache(ds, encoder, root=tmp_path / "three", batch_size=2, progress=False, feed_threads=3)
-    _check_values(three, ds, encoder)
-    for cam in one.cameras:
-        np.testing.assert_array_equal(np.asarray(one.frames[cam]), np.asarray(three.frames[cam]))
-    assert three.build_stats["feed_threads"] == 3 and three.build_stats["feed_wait_s"] >= 0
-    with pytest.raises(E.EmbeddingCacheError, match="feed_threads must be >= 1, got .* 0"):
-        E.build_cache(ds, encoder, root=tmp_path / "zero", progress=False, feed_threads=0)
+    two = E.build_cache(ds, encoder, root=tmp_path / "two", batch_size=2, progress=False)
+    _check_values(two, ds, encoder)
+    four = E.build_cache(ds, encoder, root=tmp_path / "four", batch_size=4, progress=False)
+    for cam in two.cameras:
+        np.testing.assert_allclose(np.asarray(two.frames[cam], np.float32), np.asarray(four.frames[cam], np.float32),
+                                   rtol=2e-3, atol=2e-3)
+    assert two.build_stats["decode"] == "threads"  # an in-memory dataset has no decode_task
