@@ -18,8 +18,8 @@ def get_config(arg=None):
     c = ml_collections.ConfigDict()
     c.job = "sarm_jax.label_progress:run"
     c.checkpoint = ""  # a training workdir (or its checkpoints/ directory)
-    c.dataset = ""  # an RLDS dataset directory of this project
-    c.output = ""  # default: <dataset>/progress/
+    c.dataset = ""  # an RLDS dataset directory of this project; several: comma-separated
+    c.output = ""  # default: <dataset>/progress/; several datasets: <output>/<dataset name>/
     c.name = "sarm"
     c.batch_size = 64 if arg.smoke else 1024
     c.smoothing_window = 0  # frames; 0 = no smoothing

@@ -12,6 +12,10 @@ twice.  Output, beside the dataset unless `output` is given:
                                     (and progress_<protocol>_smoothed when smoothing is on)
     <dataset>/progress/<name>.json  the model, protocols, settings and throughput
 
+Several datasets in one run (`config.dataset` comma-separated, e.g. a sparse and a dense one)
+share the model and the loaded frozen encoder; with `output` set, each dataset's labels go to
+<output>/<dataset directory name>/.
+
 Smoothing (`smooth_progress`) is a separate, optional step: a centred moving average within
 each episode, off by default because RA-BC uses the raw progress deltas of the paper.
 """
@@ -54,12 +58,18 @@ def _predict_heads(learner, inputs):
 
 
 def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
-                  batch_size: int = 1024, smoothing_window: int = 0, decode: str | None = None) -> Path:
+                  batch_size: int = 1024, smoothing_window: int = 0, decode: str | None = None,
+                  encoder=None) -> Path:
     """Progress of every frame of the dataset at `dataset_path` under each head of `model`,
     written to `output` (default <dataset>/progress/) as <name>.npz + <name>.json; returns the
     npz path.  A CLIP model's embedding cache is built first if missing or stale, decoding in
-    threads or worker processes (`decode`, default the model config's `data.decode`, else "auto")."""
+    threads or worker processes (`decode`, default the model config's `data.decode`, else "auto").
+    `encoder`: the model's frozen encoder, already loaded (`reward_data.load_frozen_encoder`), to
+    label several datasets without reloading and re-fingerprinting it each time (about 2.3 s of
+    each call on an H100 host for ViT-B/32); default: loaded here."""
     cfg = model.config
+    if encoder is not None and cfg.encoder.kind != "clip":
+        raise ConfigError(f"an encoder was passed, but the model's encoder is {cfg.encoder.kind!r}, not a frozen CLIP")
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
     metas = [ds.metadata(i) for i in range(len(ds))]
@@ -68,7 +78,8 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
         raise ConfigError(f"{ds.path}: tasks {unknown[:3]} were not in the reward model's training data, "
                           "and its learned text table cannot embed them")
     texts = model.texts_for(m["task"] for m in metas)
-    encoder = load_frozen_encoder(cfg) if cfg.encoder.kind == "clip" else None
+    if encoder is None and cfg.encoder.kind == "clip":
+        encoder = load_frozen_encoder(cfg)
     store = open_store(cfg, ds, "label", encoder, sorted(texts), decode=decode)
     episodes = [types.SimpleNamespace(episode_id=f"label/{m['episode_id']}", task=m["task"]) for m in metas]
     data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
@@ -108,12 +119,28 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
 
 
 def run(config, workdir: str) -> dict[str, float]:
-    if not config.checkpoint or not config.dataset:
-        raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>")
+    datasets = [d.strip() for d in str(config.dataset).split(",") if d.strip()]
+    if not config.checkpoint or not datasets:
+        raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>"
+                          " (several: comma-separated)")
+    names = [Path(d).expanduser().resolve().name for d in datasets]
+    if config.output and len(datasets) > 1 and len(set(names)) < len(names):
+        raise ConfigError(f"datasets {datasets} share directory names, so their labels would collide under"
+                          f" output={config.output!r}: leave output empty (labels go beside each dataset)")
     model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
-    path = label_dataset(model, learner, config.dataset, name=config.name, output=config.output or None,
-                         batch_size=config.batch_size, smoothing_window=config.smoothing_window,
-                         decode=config.get("decode", "auto"))
-    with np.load(path) as z:
-        keys = [k for k in z.files if k.startswith("progress")]
-        return {f"mean_{k}": float(z[k].mean()) for k in keys} | {"frames": float(z["offsets"][-1])}
+    # One model and one loaded encoder for every dataset of the run.
+    encoder = load_frozen_encoder(model.config) if model.config.encoder.kind == "clip" else None
+    metrics: dict[str, float] = {}
+    for d, base in zip(datasets, names):
+        output = config.output or None
+        if output and len(datasets) > 1:
+            output = str(Path(output) / base)
+        path = label_dataset(model, learner, d, name=config.name, output=output, batch_size=config.batch_size,
+                             smoothing_window=config.smoothing_window, decode=config.get("decode", "auto"),
+                             encoder=encoder)
+        prefix = f"{base}/" if len(datasets) > 1 else ""
+        with np.load(path) as z:
+            keys = [k for k in z.files if k.startswith("progress")]
+            metrics |= {f"{prefix}mean_{k}": float(z[k].mean()) for k in keys}
+            metrics[f"{prefix}frames"] = float(z["offsets"][-1])
+    return metrics

@@ -129,6 +129,8 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     z = np.load(path)
     n = int(z["offsets"][-1])
     assert z["progress_sparse"].shape == z["progress_dense"].shape == (n,)
+    with pytest.raises(configlib.ConfigError, match="an encoder was passed, but the model's encoder is 'state'"):
+        label_dataset(model, learner, data_dir / "dense", output=tmp_path / "x", encoder=object())
     assert ((z["progress_dense"] >= 0) & (z["progress_dense"] <= 1)).all()
     # The same frames through the hold-out evaluation path give the same progress.
     data = load_reward_data(c)

@@ -51,3 +51,19 @@ def test_clip_encoder_path_end_to_end(tmp_path):
 
     z = np.load(label_dataset(model, learner, tmp_path / "data/sparse", output=tmp_path / "labels", batch_size=64))
     assert z["progress_sparse"].shape == (z["offsets"][-1],)
+    # One labelling run over both datasets: one model, one loaded encoder, labels per dataset.
+    from sarm_jax import label_progress
+
+    job = configlib.load_config(str(REPO / "configs/label_progress.py"))
+    job.checkpoint, job.batch_size = str(tmp_path / "wd"), 64
+    job.dataset = f"{tmp_path / 'data/sparse'}, {tmp_path / 'data/dense'}"
+    job.output = str(tmp_path / "both")
+    metrics = label_progress.run(job, str(tmp_path / "label_wd"))
+    again = np.load(tmp_path / "both/sparse/sarm.npz")
+    np.testing.assert_array_equal(again["progress_sparse"], z["progress_sparse"])
+    dense = np.load(tmp_path / "both/dense/sarm.npz")
+    assert metrics["dense/frames"] == dense["offsets"][-1] and metrics["sparse/frames"] == z["offsets"][-1]
+    assert np.isclose(metrics["sparse/mean_progress_dense"], z["progress_dense"].mean())
+    job.dataset = f"{tmp_path / 'data/sparse'},{tmp_path / 'x/sparse'}"
+    with pytest.raises(configlib.ConfigError, match="share directory names"):
+        label_progress.run(job, str(tmp_path / "label_wd"))
