@@ -46,10 +46,24 @@ Modes
   the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
   write, including the CLIP image function's trace/compile).
   Each cached call runs `--cached-repeats` times and the fastest counts.  `--decode-threads`
-  first times decoding alone with each thread count; `--cprofile` writes the main thread's
-  profile of the encode call.
+  first times decoding alone with each thread count (`--decode-processes`: worker-process
+  count); `--clip-probe` times the CLIP image function alone; `--cprofile` writes the main
+  thread's profile of the encode call.
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
 --episodes=24 --frames=500 --budget-s=130`, every head in one pass):
+  session 6, one call of `gpu_round.sh label` at 582ff6a (decode workers forked from a fork
+  server): encode steady 6,900 dataset frames/s with `--decode=processes` (now the default on
+  this host, "auto") against 5,413 with threads in the same call (target 10,000 NOT met);
+  end-to-end 2,068 / 1,927; cached steady 39,019-57,465, the labelling loop alone 44,100-45,100.
+  The processes build: main thread waited 0.86 s for decoded episodes (pool start included) and
+  spent 0.98 s in encoder calls for 12,000 frames.  `--clip-probe`: the bf16 CLIP image function
+  alone runs 40,016 / 41,957 frames/s at batch 512 / 1024 on device-resident input, 17,481 /
+  20,271 from numpy, 33,329 / 34,111 called as the build calls it; the build's encoder calls run
+  about 12,000 frames/s, so the host side of the encoder calls (copies, transfers, contention
+  with the decode workers) is now the limit.  Decoding alone (12 episodes): 4 / 15 threads
+  3,943 / 5,118 frames/s; 4 / 8 / 15 processes 4,569 / 7,980 / 7,873 counting the pool start,
+  10,185 / 18,692 / 26,827 after the first episode.  Spawned workers that re-imported a script
+  importing JAX (before 582ff6a) decoded at 2,922-3,051 frames/s, and the labelling call at 4,367.
   session 5 (decode threads return contiguous frames): encode 5,634 dataset frames/s steady
   (target 10,000 NOT met), 2,190 end-to-end; cache build 2,771 frames/s incl. tracing, main
   thread waited 1.13 s for decoded episodes and spent 1.26 s in encoder calls.  Decoding alone

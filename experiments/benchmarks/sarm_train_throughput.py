@@ -10,6 +10,7 @@ configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H2
 
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, device tool, jax 0.11.2; batch 64, bf16,
 dropout 0.1, gt_prob 0.75, fused backbones, 60 steps, `experiments/benchmarks/gpu_round.sh all`):
+  session 6 (same command, at d8af342): packed 8,355 (7.66 ms), paired_tree 8,128 (7.87 ms).
   session 5, prepass subset, threefry keys: `--layout=paired_tree,packed,flat`: packed 8,398
   samples/s (7.62 ms/step, now the default), paired_tree 8,161 (7.84 ms), flat 7,871 (8.13 ms);
   `--layout=paired_tree --mu_dtype=bfloat16` 8,338 (7.68 ms), adding `--prng=rbg` 8,346 (7.67
