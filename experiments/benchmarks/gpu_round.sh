@@ -34,7 +34,7 @@ if [[ $what == label || $what == all ]]; then
   # Worker-process decoding first: whether it scales past the threads is the open question.
   L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
   step label_processes 150 $L --episodes=24 --budget-s=130 --decode=processes
-  step label_cprofile 130 $L --episodes=12 --budget-s=115 --clip-probe --decode-threads=4,15 --decode-processes=4,8,15 \
+  step label_cprofile 130 $L --episodes=12 --budget-s=115 --clip-probe --h2d-probe --decode-threads=4,15 --decode-processes=4,8,15 \
     --cprofile="$OUT/label_cprofile.txt"
 fi
 if [[ $what == train || $what == all ]]; then

@@ -369,6 +369,76 @@ def clip_only(clip_dir: Path, batch: int, image_size: int, iters: int = 10) -> d
     return res
 
 
+def h2d_probe(batch: int, image_size: int, iters: int = 8) -> dict:
+    """Frames/s of host-to-device copies of uint8 frame batches, the cache build's suspected limit:
+    from pageable numpy memory (one thread, and 2 / 4 threads at once), through pinned host
+    memory (the copy into it, then the transfer from it), and from a freshly mapped file on
+    /dev/shm (what process decoding hands over: its pages are touched first by the copy)."""
+    import concurrent.futures
+    import mmap
+
+    import jax
+
+    dev = jax.devices()[0]
+    frame_bytes = image_size * image_size * 3
+    rng = np.random.default_rng(0)
+    host = [rng.integers(0, 255, (batch, image_size, image_size, 3), np.uint8) for _ in range(4)]
+    res: dict = {}
+
+    def put(x, sharding=None):
+        return jax.block_until_ready(jax.device_put(x, sharding) if sharding is not None else jax.device_put(x))
+
+    def rate(name: str, seconds: float, n: int) -> None:
+        res[f"h2d_{batch}_{name}_frames_per_s"] = v = n / seconds
+        print(f"    {name:28s}: {v:9,.0f} frames/s ({v * frame_bytes / 1e9:5.1f} GB/s)", flush=True)
+
+    print(f"host-to-device copies of uint8 batches of {batch} x {image_size}x{image_size}x3 ({dev.device_kind}):",
+          flush=True)
+    put(host[0])
+    t0 = time.perf_counter()
+    for k in range(iters):
+        put(host[k % 2])
+    rate("pageable, 1 thread", time.perf_counter() - t0, batch * iters)
+    for threads in (2, 4):
+        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            t0 = time.perf_counter()
+            list(pool.map(lambda k: put(host[k % 4]), range(iters * threads)))
+            rate(f"pageable, {threads} threads at once", time.perf_counter() - t0, batch * iters * threads)
+    try:
+        pinned = jax.sharding.SingleDeviceSharding(dev, memory_kind="pinned_host")
+        on_dev = jax.sharding.SingleDeviceSharding(dev)
+        staged = put(host[0], pinned)
+        put(staged, on_dev)
+        t0 = time.perf_counter()
+        for k in range(iters):
+            staged = put(host[k % 2], pinned)
+        rate("into pinned host memory", time.perf_counter() - t0, batch * iters)
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            put(staged, on_dev)
+        rate("pinned host to device", time.perf_counter() - t0, batch * iters)
+    except Exception as e:  # a backend without pinned host memory
+        print(f"    pinned host memory: not available ({type(e).__name__}: {e})", flush=True)
+    shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
+    fd, name = tempfile.mkstemp(dir=shm)
+    try:
+        total = 0.0
+        for k in range(iters):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, memoryview(host[k % 2]).cast("B"), 0)
+            buf = mmap.mmap(fd, host[0].nbytes, prot=mmap.PROT_READ)
+            view = np.frombuffer(buf, np.uint8).reshape(host[0].shape)
+            t0 = time.perf_counter()
+            copied = put(view)
+            total += time.perf_counter() - t0
+            del copied, view, buf  # not closed: on the CPU the "copy" may alias the mapping
+        rate("fresh /dev/shm mapping", total, batch * iters)
+    finally:
+        os.close(fd)
+        os.unlink(name)
+    return res
+
+
 class Budget:
     def __init__(self, seconds: float):
         self.start, self.seconds, self.skipped = time.perf_counter(), seconds, []
@@ -454,6 +524,8 @@ def bench_dataset(args, budget: Budget) -> dict:
         if args.clip_probe:
             for b in (512, 1024):  # build_cache's default batch, and twice it
                 res.update(clip_only(clip_dir, b, args.image_size))
+        if args.h2d_probe:
+            res.update(h2d_probe(512, args.image_size))
         if main is not None and (args.decode_threads or args.decode_processes):
             res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x],
                                    [int(x) for x in args.decode_processes.split(",") if x]))
@@ -623,6 +695,8 @@ def main(argv=None) -> dict:
                     help="dataset: how the labelling calls' cache builds decode episodes (auto: processes on 8+ cores)")
     ap.add_argument("--clip-probe", dest="clip_probe", action="store_true",
                     help="dataset: first time the CLIP image function alone at batches 512 and 1024")
+    ap.add_argument("--h2d-probe", dest="h2d_probe", action="store_true",
+                    help="dataset: first time host-to-device copies of frame batches (pageable, threads, pinned, mmap)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
                     " encode call to this file (its wall clock then includes the profiler's overhead)")
     args = ap.parse_args(argv)

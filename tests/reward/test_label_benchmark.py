@@ -34,7 +34,8 @@ def _positive(x) -> bool:
 def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
     res = _script().main(["--source=dataset", "--clip=tiny", *TINY_MODEL, f"--episodes={EPISODES}",
                           f"--frames={FRAMES}", "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--keep",
-                          "--decode-threads=1,2", "--decode-processes=1", f"--cprofile={tmp_path / 'encode.prof.txt'}"])
+                          "--decode-threads=1,2", "--decode-processes=1", f"--cprofile={tmp_path / 'encode.prof.txt'}",
+                          "--clip-probe", "--h2d-probe"])
     n = EPISODES * FRAMES
     assert res["frames"] == n and res["heads"] == 2 and res["skipped"] == []
     for case in ("encode", "cached"):
@@ -46,6 +47,11 @@ def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
             assert _positive(res[f"{case}_steady_frames_per_s"])
     assert _positive(res["decode_1_threads_frames_per_s"]) and _positive(res["decode_2_threads_frames_per_s"])
     assert _positive(res["decode_1_processes_frames_per_s"])
+    assert _positive(res["decode_1_processes_after_first_frames_per_s"])
+    for b in (512, 1024):
+        assert all(_positive(res[f"clip_{b}_{k}_frames_per_s"]) for k in ("device", "host", "pipeline"))
+    assert all(_positive(res[f"h2d_512_{k}_frames_per_s"]) for k in (
+        "pageable, 1 thread", "pageable, 4 threads at once", "fresh /dev/shm mapping"))
     profile = (tmp_path / "encode.prof.txt").read_text()
     assert "Ordered by: internal time" in profile and "Ordered by: cumulative time" in profile
     assert "build_cache" in profile  # the encode call, not the cached one, was profiled
