@@ -6,11 +6,11 @@
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|all]", carry=[".whl"])
 #
-# all (about 9.5 min): the training default's step (packed storage, subset pre-pass) vs paired
-# per-tensor storage; labelling with and without the CLIP cache, decoding in threads and in
-# worker processes; decoding alone per thread and process count, with a main-thread cProfile
-# of the cache build.  train: the first step, then a bf16 first moment and a device trace;
-# label: the labelling steps; profile: the trace.
+# all (about 9 min): labelling with and without the CLIP cache (decoding in worker processes,
+# the default here); probes of CLIP alone, host-to-device copies and decoding alone; the
+# training default's step (packed storage, subset pre-pass) vs paired per-tensor storage; the
+# labelling with decode threads.  train: the training step, then a bf16 first moment and a
+# device trace; label: the labelling steps plus a main-thread cProfile; profile: the trace.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -30,19 +30,23 @@ step() {  # step NAME SECONDS command...
 
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
+L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
 if [[ $what == label || $what == all ]]; then
-  # Worker-process decoding first: whether it scales past the threads is the open question.
-  L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
-  step label_processes 150 $L --episodes=24 --budget-s=130 --decode=processes
-  step label_cprofile 130 $L --episodes=12 --budget-s=115 --clip-probe --h2d-probe --decode-threads=4,15 --decode-processes=4,8,15 \
-    --cprofile="$OUT/label_cprofile.txt"
+  # The labelling default (decode="auto": worker processes on this host), then the probes of
+  # its parts alone: CLIP, host-to-device copies, decoding (the budget stops it before labelling).
+  step label 150 $L --episodes=24 --budget-s=130
+  step label_probes 120 $L --episodes=12 --budget-s=75 --clip-probe --h2d-probe --decode-threads=15 \
+    --decode-processes=8,15
+fi
+if [[ $what == label ]]; then
+  step label_cprofile 130 $L --episodes=12 --budget-s=115 --cprofile="$OUT/label_cprofile.txt"
 fi
 if [[ $what == train || $what == all ]]; then
   # The training default (packed storage, subset pre-pass) vs paired per-tensor storage.
   step train_default 120 python3 $T $B --layout=packed,paired_tree
 fi
 if [[ $what == label || $what == all ]]; then
-  step label 150 $L --episodes=24 --budget-s=130
+  step label_threads 150 $L --episodes=24 --budget-s=130 --decode=threads
 fi
 if [[ $what == train ]]; then
   # A bf16 first moment (train.adam_mu_dtype; not the default: numerics).
