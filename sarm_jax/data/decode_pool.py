@@ -47,27 +47,41 @@ AUTO_MIN_CPUS = 8
 AUTO_MIN_EPISODES = 4
 
 
-def resolve_decode(mode: str, dataset, episodes: int, cpus: int | None = None) -> str:
-    """"threads" or "processes" for decoding `episodes` episodes of `dataset`; `mode` "auto"
-    picks processes on many-core hosts for RLDS datasets (those with `decode_task`)."""
+_SHM = "/dev/shm"
+
+
+def _scratch_bytes(dataset, workers: int) -> int:
+    """Scratch space a pool of `workers` may hold at once: the decoding episodes and those
+    waiting in encoder batches, each as large as the longest."""
+    longest = max((int(dataset.metadata(i)["num_frames"]) for i in range(len(dataset))), default=0)
+    return (2 * workers + 4) * longest * sum(3 * h * w for h, w in dataset.schema.image_shapes.values())
+
+
+def _shm_has_room(need_bytes: int) -> bool:
+    # A full tmpfs would kill a worker with SIGBUS mid-write.
+    return os.path.isdir(_SHM) and os.access(_SHM, os.W_OK) and shutil.disk_usage(_SHM).free >= need_bytes
+
+
+def _scratch_dir(need_bytes: int) -> str:
+    """A fresh directory on /dev/shm when it has `need_bytes` free, else in the temporary
+    directory."""
+    return tempfile.mkdtemp(prefix="sarm_decode_", dir=_SHM if _shm_has_room(need_bytes) else None)
+
+
+def resolve_decode(mode: str, dataset, episodes: int, workers: int, cpus: int | None = None) -> str:
+    """"threads" or "processes" for decoding `episodes` episodes of `dataset` with `workers`
+    threads or processes.  "auto" picks processes on many-core hosts for RLDS datasets (those
+    with `decode_task`) when /dev/shm has room for the frames in flight (a container's default
+    64 MB does not; frame files on disk would cost more than the threads lose)."""
     if mode not in DECODE_MODES:
         raise ValueError(f"decode={mode!r}: expected one of {DECODE_MODES}")
     if mode != "auto":
         return mode
     if cpus is None:
         cpus = os.cpu_count() or 1
-    many = cpus >= AUTO_MIN_CPUS and episodes >= AUTO_MIN_EPISODES
-    return "processes" if many and hasattr(dataset, "decode_task") else "threads"
-_SHM = "/dev/shm"
-
-
-def _scratch_dir(need_bytes: int) -> str:
-    """A fresh directory on /dev/shm when it has `need_bytes` free (a full tmpfs would kill a
-    worker with SIGBUS mid-write), else in the temporary directory."""
-    base = None
-    if os.path.isdir(_SHM) and os.access(_SHM, os.W_OK) and shutil.disk_usage(_SHM).free >= need_bytes:
-        base = _SHM
-    return tempfile.mkdtemp(prefix="sarm_decode_", dir=base)
+    if cpus < AUTO_MIN_CPUS or episodes < AUTO_MIN_EPISODES or not hasattr(dataset, "decode_task"):
+        return "threads"
+    return "processes" if _shm_has_room(_scratch_bytes(dataset, workers)) else "threads"
 
 
 _worker_readers: dict = {}  # a worker process's open array_record readers (it has one thread)
@@ -151,10 +165,7 @@ class ProcessDecoder:
             raise TypeError(f"{getattr(dataset, 'path', dataset)}: decoding in processes needs an RLDS"
                             f" EpisodeDataset (with decode_task), got {type(dataset).__name__}")
         self._dataset = dataset
-        longest = max((int(dataset.metadata(i)["num_frames"]) for i in range(len(dataset))), default=0)
-        episode_bytes = longest * sum(3 * h * w for h, w in dataset.schema.image_shapes.values())
-        # In flight at once: the decoding episodes and those waiting in encoder batches.
-        self._dir = _scratch_dir((2 * workers + 4) * episode_bytes)
+        self._dir = _scratch_dir(_scratch_bytes(dataset, workers))
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=workers, mp_context=_worker_context(), initializer=_start_worker)
 

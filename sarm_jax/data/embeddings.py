@@ -538,7 +538,7 @@ def build_cache(
                 copy_from_old(i, j)
         # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
         # Nothing to decode (a resumed or pixel-checked-only build): no worker processes to spawn.
-        mode = resolve_decode(decode, dataset, len(to_decode)) if to_decode else "threads"
+        mode = resolve_decode(decode, dataset, len(to_decode), prefetch) if to_decode else "threads"
         stats["decode"] = mode
         with retained_heap(), _decoder(dataset, mode, prefetch) as submit:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.

@@ -227,7 +227,7 @@ def test_real_rlds_dataset(tmp_path, encoder):
     assert E.EmbeddingCache.open_for(ds, encoder).fingerprint == encoder.fingerprint()
 
 
-def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, encoder):
+def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, encoder, monkeypatch):
     """decode="processes" (workers forked from a fork server, frames passed through RAM-backed
     files) gives the thread-decoded cache bit for bit, removes its scratch files, and names bad
     input; "auto" picks processes only on many-core hosts for RLDS datasets."""
@@ -240,11 +240,17 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
     by_processes = E.build_cache(ds, encoder, root=tmp_path / "processes", batch_size=4, progress=False,
                                  prefetch=2, decode="processes")
     assert (by_threads.build_stats["decode"], by_processes.build_stats["decode"]) == ("threads", "processes")
-    from sarm_jax.data.decode_pool import resolve_decode
-    assert resolve_decode("auto", ds, 12, cpus=16) == "processes"
-    assert resolve_decode("auto", ds, 12, cpus=2) == resolve_decode("auto", ds, 2, cpus=16) == "threads"
-    assert resolve_decode("auto", _Dataset(tmp_path, eps), 12, cpus=16) == "threads"  # no decode_task
-    assert resolve_decode("threads", ds, 12, cpus=16) == "threads"
+    from sarm_jax.data import decode_pool
+    assert decode_pool.resolve_decode("auto", ds, 12, 15, cpus=16) == "processes"
+    assert decode_pool.resolve_decode("auto", ds, 12, 15, cpus=2) == "threads"
+    assert decode_pool.resolve_decode("auto", ds, 2, 15, cpus=16) == "threads"
+    assert decode_pool.resolve_decode("auto", _Dataset(tmp_path, eps), 12, 15, cpus=16) == "threads"  # no decode_task
+    assert decode_pool.resolve_decode("threads", ds, 12, 15, cpus=16) == "threads"
+    need = decode_pool._scratch_bytes(ds, 15)
+    assert need == 34 * 6 * sum(3 * h * w for h, w in ds.schema.image_shapes.values())  # longest episode: 6
+    monkeypatch.setattr(decode_pool, "_SHM", str(tmp_path / "no_shm"))  # a host without room on /dev/shm
+    assert decode_pool.resolve_decode("auto", ds, 12, 15, cpus=16) == "threads"
+    monkeypatch.undo()
     for cam in by_threads.cameras:
         np.testing.assert_array_equal(np.asarray(by_processes.frames[cam]), np.asarray(by_threads.frames[cam]))
     np.testing.assert_array_equal(np.asarray(by_processes.joint_state), np.asarray(by_threads.joint_state))
@@ -259,7 +265,6 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
         np.testing.assert_array_equal(got.joint_state, eps[2].joint_state)
         assert list(scratch.iterdir()) == []  # the frame file is unlinked once mapped
         # A record the worker cannot read: its error, naming the episode, reaches the caller.
-        from sarm_jax.data import decode_pool
         path, _, schema, meta, where = ds.decode_task(0)
         bad = decode_pool._Mapped(pool._pool.submit(decode_pool._decode_to_file, path, 99, schema, meta, where,
                                                     pool.directory))
