@@ -64,7 +64,8 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
     """The per-frame store of dataset `ds` for the configured encoder (built or updated once).
 
     `decode` (default `config.data.decode`, else "auto"): how a CLIP cache build decodes
-    episodes, in threads or worker processes (`build_cache`)."""
+    episodes, in threads or worker processes; `config.data.assemble` (default "host"): where it
+    joins encoder batches (`build_cache`)."""
     kind = config.encoder.kind
     cameras = tuple(config.data.cameras)
     missing = [c for c in cameras if c not in ds.schema.cameras] if kind != "state" else []
@@ -77,6 +78,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
         root = Path(cache_dir).expanduser() / f"embeddings_{name}" if cache_dir else None
         decode = decode or config.data.get("decode", "auto")
         return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), decode=decode,
+                                          assemble=config.data.get("assemble", "host"),
                                           progress=bool(config.get("train", {}).get("progress", True))))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
     conv = kind == "conv"

@@ -9,8 +9,9 @@
 # all (about 9 min): labelling with and without the CLIP cache (decoding in worker processes,
 # the default here); probes of CLIP alone, host-to-device copies and decoding alone; the
 # training default's step (packed storage, subset pre-pass) vs paired per-tensor storage; the
-# labelling with decode threads.  train: the training step, then a bf16 first moment and a
-# device trace; label: the labelling steps plus a main-thread cProfile; profile: the trace.
+# labelling with encoder batches joined on the device.  train: the training step, then a bf16
+# first moment and a device trace; label: the labelling steps plus a main-thread cProfile;
+# profile: the trace.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -38,15 +39,16 @@ if [[ $what == label || $what == all ]]; then
   step label_probes 120 $L --episodes=12 --budget-s=75 --clip-probe --h2d-probe --decode-threads=15 \
     --decode-processes=8,15
 fi
-if [[ $what == label ]]; then
-  step label_cprofile 130 $L --episodes=12 --budget-s=115 --cprofile="$OUT/label_cprofile.txt"
-fi
 if [[ $what == train || $what == all ]]; then
   # The training default (packed storage, subset pre-pass) vs paired per-tensor storage.
   step train_default 120 python3 $T $B --layout=packed,paired_tree
 fi
 if [[ $what == label || $what == all ]]; then
-  step label_threads 150 $L --episodes=24 --budget-s=130 --decode=threads
+  # Encoder batches joined on the device instead of in a host staging buffer.
+  step label_device 150 $L --episodes=24 --budget-s=130 --assemble=device
+fi
+if [[ $what == label ]]; then
+  step label_cprofile 130 $L --episodes=12 --budget-s=115 --cprofile="$OUT/label_cprofile.txt"
 fi
 if [[ $what == train ]]; then
   # A bf16 first moment (train.adam_mu_dtype; not the default: numerics).

@@ -49,6 +49,7 @@ LAYOUT_FILE = "layout.json"
 TEXTS_FILE = "texts.npy"
 JOINT_FILE = "joint_state.npy"
 _F16_MAX = float(np.finfo(np.float16).max)
+ASSEMBLE_MODES = ("host", "device")
 
 
 class EmbeddingCacheError(ValueError):
@@ -294,6 +295,7 @@ def build_cache(
     progress: bool = True,
     prefetch: int | None = None,
     decode: str = "auto",
+    assemble: str = "host",
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
@@ -306,9 +308,13 @@ def build_cache(
     encodes); default one per CPU core but one, 2 to 16.  `decode`: "threads", "processes"
     (`decode_pool.ProcessDecoder`: `prefetch` worker processes, for hosts whose decode threads
     stop scaling; RLDS `EpisodeDataset`s only), or "auto" (processes on hosts of 8 cores or
-    more, `decode_pool.resolve_decode`; `build_stats["decode"]` says which ran).  `check_pixels` also hashes
-    every decoded episode's pixels and joint state (about 1 GB/s per core) and stores the
-    digests; under it an episode cached without a matching digest is re-encoded.
+    more, `decode_pool.resolve_decode`; `build_stats["decode"]` says which ran).  `assemble`:
+    where encoder batches that join episodes (or are padded) are put together: "host" copies
+    the chunks into a reused staging buffer on the main thread; "device" sends each chunk as it
+    lies and joins them on the device (`_DeviceBatches`; not yet measured against "host" on a
+    GPU).  `check_pixels` also hashes every decoded episode's pixels and joint state (about
+    1 GB/s per core) and stores the digests; under it an episode cached without a matching
+    digest is re-encoded.
     The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
     the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
     threads are the limit) and `encode_s` (encoder calls and writing their results).
@@ -317,6 +323,8 @@ def build_cache(
         prefetch = min(16, max(2, (os.cpu_count() or 2) - 1))
     if decode not in DECODE_MODES:
         raise EmbeddingCacheError(f"decode={decode!r}: expected one of {DECODE_MODES}")
+    if assemble not in ASSEMBLE_MODES:
+        raise EmbeddingCacheError(f"assemble={assemble!r}: expected one of {ASSEMBLE_MODES}")
     if min(batch_size, commit_every, prefetch) < 1:
         raise EmbeddingCacheError(
             f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
@@ -420,6 +428,7 @@ def build_cache(
         bar.update(int(sum(lengths[i] for i in done)) * len(cameras))
 
     pending: dict[tuple, _Pending] = {}
+    on_device = _DeviceBatches(batch_size) if assemble == "device" else None
     staging_buffers: dict[tuple, list[np.ndarray]] = {}
     remaining: dict[int, int] = {}  # episode -> frames (over cameras) not yet written
     episode_recs: dict[int, dict] = {}
@@ -459,6 +468,8 @@ def build_cache(
             p.count -= take
             if len(chunks_out) == 1 and take == batch_size:
                 batch = chunks_out[0]  # inside one episode: no copy
+            elif on_device is not None:
+                batch = on_device(chunks_out)
             else:
                 # Two reused staging buffers per image shape: a fresh 100+ MB array per batch
                 # costs more in page faults than the copy, and joining chunks on the device
@@ -619,6 +630,35 @@ def _decoder(dataset, mode: str, workers: int):
     else:
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             yield lambda i: pool.submit(_decode_contiguous, dataset, i)
+
+
+class _DeviceBatches:
+    """Encoder batches assembled on the device.  Each chunk of frames is sent as it lies in host
+    memory (for process decoding, the mapped frame file: no staging copy on the main thread), in
+    pieces of power-of-two lengths, each written into a zeroed batch (the padding) by one jitted
+    in-place update: at most log2(batch_size) + 1 compiles, not one per split."""
+
+    def __init__(self, batch_size: int):
+        import jax
+
+        self._put = jax.device_put
+        self._zeros = jax.jit(lambda like: jax.numpy.zeros((batch_size,) + like.shape[1:], like.dtype))
+        self._write = jax.jit(
+            lambda batch, piece, at: jax.lax.dynamic_update_slice(batch, piece, (at,) + (0,) * (piece.ndim - 1)),
+            donate_argnums=0)
+
+    def __call__(self, chunks: list[np.ndarray]):
+        batch, at = None, 0
+        for chunk in chunks:
+            start = 0
+            while start < len(chunk):
+                k = 1 << ((len(chunk) - start).bit_length() - 1)
+                piece = self._put(chunk[start:start + k])
+                batch = self._zeros(piece) if batch is None else batch
+                batch = self._write(batch, piece, np.int32(at + start))
+                start += k
+            at += len(chunk)
+        return batch
 
 
 def _decode_contiguous(dataset, i: int):

@@ -288,3 +288,24 @@ def test_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
         np.testing.assert_allclose(np.asarray(two.frames[cam], np.float32), np.asarray(four.frames[cam], np.float32),
                                    rtol=2e-3, atol=2e-3)
     assert two.build_stats["decode"] == "threads"  # an in-memory dataset has no decode_task
+    # The same batches joined on the device (power-of-two pieces written into a zeroed batch).
+    for b in (2, 4):
+        host = two if b == 2 else four
+        dev = E.build_cache(ds, encoder, root=tmp_path / f"device{b}", batch_size=b, progress=False, assemble="device")
+        for cam in host.cameras:
+            np.testing.assert_array_equal(np.asarray(dev.frames[cam]), np.asarray(host.frames[cam]))
+    with pytest.raises(E.EmbeddingCacheError, match="assemble='gpu': expected one of"):
+        E.build_cache(ds, encoder, root=tmp_path / "bad", progress=False, assemble="gpu")
+
+
+def test_device_batches_join_chunks_with_few_compiles():
+    join = E._DeviceBatches(8)
+    rng = np.random.default_rng(0)
+    chunks = [rng.integers(0, 255, (n, 2, 2, 3), np.uint8) for n in (3, 2, 1)]  # 6 of 8 rows, then padding
+    got = np.asarray(join(chunks))
+    want = np.zeros((8, 2, 2, 3), np.uint8)
+    want[:6] = np.concatenate(chunks)
+    np.testing.assert_array_equal(got, want)
+    pair = [chunks[0][:1], chunks[1]]
+    np.testing.assert_array_equal(np.asarray(join(pair))[:3], np.concatenate(pair))
+    assert join._write._cache_size() == 2  # piece lengths 1 and 2 so far: one compile each
