@@ -69,7 +69,8 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     each call on an H100 host for ViT-B/32); default: loaded here."""
     cfg = model.config
     if encoder is not None and cfg.encoder.kind != "clip":
-        raise ConfigError(f"an encoder was passed, but the model's encoder is {cfg.encoder.kind!r}, not a frozen CLIP")
+        raise ConfigError(f"an encoder was passed, but the model's encoder is {cfg.encoder.kind!r},"
+                          " not a frozen CLIP")
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
     metas = [ds.metadata(i) for i in range(len(ds))]

@@ -472,9 +472,8 @@ def build_cache(
                 batch = on_device(chunks_out)
             else:
                 # Two reused staging buffers per image shape: a fresh 100+ MB array per batch
-                # costs more in page faults than the copy, and joining chunks on the device
-                # would compile a new concatenation for every split.  A buffer is refilled only
-                # after the batch that read it was retired (at most one batch stays in flight).
+                # costs more in page faults than the copy.  A buffer is refilled only after the
+                # batch that read it was retired (at most one batch stays in flight).
                 bufs = staging_buffers.setdefault(
                     shape_key, [np.empty((batch_size,) + shape_key[1:], np.uint8) for _ in range(2)])
                 batch = bufs[batches[0] % 2]
