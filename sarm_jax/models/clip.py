@@ -809,7 +809,7 @@ def weights_digest(params: Any) -> str:
     for k, v in leaves:
         a = np.ascontiguousarray(np.asarray(v))
         h.update(f"{jax.tree_util.keystr(k)}|{a.dtype.str}|{a.shape}\0".encode())
-        h.update(a.tobytes())
+        h.update(a.reshape(-1).view(np.uint8).data)  # the bytes tobytes() would copy
     return h.hexdigest()
 
 
