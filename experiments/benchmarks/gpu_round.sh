@@ -4,14 +4,14 @@
 # what finished).  GPU machines are scarce: one call should bring back everything.
 #
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
-#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|all]", carry=[".whl"])
+#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|flags|all]", carry=[".whl"])
 #
 # all (about 9 min): labelling with and without the CLIP cache (decoding in worker processes,
 # the default here); probes of CLIP alone, host-to-device copies and decoding alone; the
 # training default's step (packed storage, subset pre-pass) vs paired per-tensor storage; the
 # labelling with encoder batches joined on the device.  train: the training step, then a bf16
 # first moment and a device trace; label: the labelling steps plus a main-thread cProfile;
-# profile: the trace.
+# profile: the trace; flags (about 8 min): the training step under XLA GPU options.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -53,6 +53,16 @@ fi
 if [[ $what == train ]]; then
   # A bf16 first moment (train.adam_mu_dtype; not the default: numerics).
   step train_mu 80 python3 $T $B --mu_dtype=bfloat16
+fi
+if [[ $what == flags ]]; then
+  # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options
+  # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process.
+  step flags_default 80 python3 $T $B
+  for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
+           --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false; do
+    name=$(printf %s "${f#--xla_gpu_}" | tr -c 'a-zA-Z0-9_' '_')
+    step "flags_$name" 80 env XLA_FLAGS="$f" python3 $T $B
+  done
 fi
 if [[ $what == profile || $what == train ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
