@@ -8,7 +8,7 @@
 #
 # all (about 9 min): labelling with and without the CLIP cache (decoding in worker processes,
 # the default here); probes of CLIP alone, host-to-device copies and decoding alone; the
-# training default's step (packed storage, subset pre-pass) vs paired per-tensor storage; the
+# training default's step (packed storage, subset pre-pass), also with a bf16 first moment; the
 # labelling with encoder batches joined on the device.  train: the training step, then a bf16
 # first moment and a device trace; label: the labelling steps plus a main-thread cProfile;
 # profile: the trace; flags (about 8 min): the training step under XLA GPU options.
@@ -40,8 +40,9 @@ if [[ $what == label || $what == all ]]; then
     --decode-processes=8,15
 fi
 if [[ $what == train || $what == all ]]; then
-  # The training default (packed storage, subset pre-pass) vs paired per-tensor storage.
-  step train_default 120 python3 $T $B --layout=packed,paired_tree
+  # The training default (packed storage, subset pre-pass), and with AdamW's first moment in
+  # bf16 (train.adam_mu_dtype; about 2% with paired_tree storage, never measured packed).
+  step train_default 120 python3 $T $B --layout=packed --mu_dtype=float32,bfloat16
 fi
 if [[ $what == label || $what == all ]]; then
   # Encoder batches joined on the device instead of in a host staging buffer.
