@@ -250,7 +250,7 @@ def make_reward_model(args, clip_dir: Path):
 
 
 def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool, cprofile: str = "",
-                decode: str = "threads") -> dict:
+                decode: str = "auto") -> dict:
     """Wall clock of one `label_dataset` call, plus what it recorded (label json, cache stats).
 
     `cprofile`: write the main thread's cProfile of the call there (top functions by own and by

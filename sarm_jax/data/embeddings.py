@@ -640,21 +640,19 @@ class _DeviceBatches:
     def __init__(self, batch_size: int):
         import jax
 
-        self._put = jax.device_put
-        self._zeros = jax.jit(lambda like: jax.numpy.zeros((batch_size,) + like.shape[1:], like.dtype))
+        self._batch_size, self._put, self._zeros = batch_size, jax.device_put, jax.numpy.zeros
         self._write = jax.jit(
             lambda batch, piece, at: jax.lax.dynamic_update_slice(batch, piece, (at,) + (0,) * (piece.ndim - 1)),
             donate_argnums=0)
 
     def __call__(self, chunks: list[np.ndarray]):
-        batch, at = None, 0
+        batch = self._zeros((self._batch_size,) + chunks[0].shape[1:], chunks[0].dtype)
+        at = 0
         for chunk in chunks:
             start = 0
             while start < len(chunk):
                 k = 1 << ((len(chunk) - start).bit_length() - 1)
-                piece = self._put(chunk[start:start + k])
-                batch = self._zeros(piece) if batch is None else batch
-                batch = self._write(batch, piece, np.int32(at + start))
+                batch = self._write(batch, self._put(chunk[start:start + k]), np.int32(at + start))
                 start += k
             at += len(chunk)
         return batch
