@@ -65,7 +65,8 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
 
     `decode` (default `config.data.decode`, else "auto"): how a CLIP cache build decodes
     episodes, in threads or worker processes; `config.data.assemble` (default "host"): where it
-    joins encoder batches (`build_cache`)."""
+    joins encoder batches; `config.data.decode_workers` (default 0: one per CPU but one, at most
+    16): episodes decoded at once (`build_cache`'s `prefetch`)."""
     kind = config.encoder.kind
     cameras = tuple(config.data.cameras)
     missing = [c for c in cameras if c not in ds.schema.cameras] if kind != "state" else []
@@ -79,6 +80,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
         decode = decode or config.data.get("decode", "auto")
         return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), decode=decode,
                                           assemble=config.data.get("assemble", "host"),
+                                          prefetch=config.data.get("decode_workers", 0) or None,
                                           progress=bool(config.get("train", {}).get("progress", True))))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
     conv = kind == "conv"

@@ -7,10 +7,11 @@
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|flags|all]", carry=[".whl"])
 #
 # all (about 9 min): labelling with and without the CLIP cache (decoding in worker processes,
-# the default here); probes of CLIP alone, host-to-device copies and decoding alone; the
+# the default here); probes of CLIP alone and of host-to-device copies; the
 # training default's step (packed storage, subset pre-pass), also with a bf16 first moment; the
 # labelling with encoder batches joined on the device.  train: the training step, then a bf16
-# first moment and a device trace; label: the labelling steps plus a main-thread cProfile;
+# first moment, without dropout, and a device trace; label: the labelling steps plus 8 decode
+# workers instead of 15;
 # profile: the trace; flags (about 8 min): the training step under XLA GPU options.
 set -uo pipefail
 what=${1:-all}
@@ -34,12 +35,12 @@ B="--batch=64 --steps=60 --fuse=1"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
 if [[ $what == label || $what == all ]]; then
   # The labelling default (decode="auto": worker processes on this host), then the probes of
-  # its parts alone: CLIP, host-to-device copies, decoding (the budget stops it before labelling).
+  # its parts alone: CLIP, host-to-device copies (the budget stops it before labelling; session 6
+  # timed decoding alone with --decode-threads=4,15 --decode-processes=4,8,15).
   step label 150 $L --episodes=24 --budget-s=130
-  step label_probes 120 $L --episodes=12 --budget-s=75 --clip-probe --h2d-probe --decode-threads=15 \
-    --decode-processes=8,15
+  step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
 fi
-if [[ $what == train || $what == all ]]; then
+if [[ $what == all ]]; then
   # The training default (packed storage, subset pre-pass), and with AdamW's first moment in
   # bf16 (train.adam_mu_dtype; about 2% with paired_tree storage, never measured packed).
   step train_default 120 python3 $T $B --layout=packed --mu_dtype=float32,bfloat16
@@ -49,11 +50,14 @@ if [[ $what == label || $what == all ]]; then
   step label_device 150 $L --episodes=24 --budget-s=130 --assemble=device
 fi
 if [[ $what == label ]]; then
-  step label_cprofile 130 $L --episodes=12 --budget-s=115 --cprofile="$OUT/label_cprofile.txt"
+  # Fewer decode workers than cores: the main thread's copies into the encoder batches and the
+  # host-to-device transfers compete with 15 decoding processes on 16 cores.
+  step label_w8 150 $L --episodes=24 --budget-s=130 --decode-workers=8
 fi
 if [[ $what == train ]]; then
-  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics).
-  step train_mu 80 python3 $T $B --mu_dtype=bfloat16
+  # The default with a bf16 first moment (train.adam_mu_dtype; not the default: numerics), and
+  # without dropout (what the step's random masks cost).
+  step train_grid 240 python3 $T $B --mu_dtype=float32,bfloat16 --dropout=0.1,0
 fi
 if [[ $what == flags ]]; then
   # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options

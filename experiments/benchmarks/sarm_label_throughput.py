@@ -232,6 +232,7 @@ def make_reward_model(args, clip_dir: Path):
     c.model.mlp_dim, c.model.head_dim = 4 * args.d_model, args.head_dim
     c.model.dtype = args.dtype
     c.data.assemble = args.assemble
+    c.data.decode_workers = args.decode_workers
     c.train.progress = False  # no progress bars in the timed calls
     model = RewardModel(c, {"sparse": tshirt.SPARSE_SUBTASKS, "dense": tshirt.DENSE_SUBTASKS},
                         {"sparse": tshirt.SPARSE_REPORTED_PORTIONS, "dense": tshirt.DENSE_REPORTED_PORTIONS},
@@ -698,6 +699,8 @@ def main(argv=None) -> dict:
                     help="dataset: first time the CLIP image function alone at batches 512 and 1024")
     ap.add_argument("--h2d-probe", dest="h2d_probe", action="store_true",
                     help="dataset: first time host-to-device copies of frame batches (pageable, threads, pinned, mmap)")
+    ap.add_argument("--decode-workers", dest="decode_workers", type=int, default=0,
+                    help="dataset: episodes the cache build decodes at once (0: build_cache's default)")
     ap.add_argument("--assemble", choices=("host", "device"), default="host",
                     help="dataset: where the cache builds join encoder batches (build_cache's assemble)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
