@@ -10,7 +10,7 @@
 # the default here); probes of CLIP alone and of host-to-device copies; the
 # training default's step (packed storage, subset pre-pass), also with a bf16 first moment; the
 # labelling with encoder batches joined on the device.  train: the training step, then a bf16
-# first moment, without dropout, and a device trace; label: the labelling steps plus 8 decode
+# first moment, without dropout, a device trace and the XLA options of flags; label: the labelling steps plus 8 decode
 # workers instead of 15;
 # profile: the trace; flags (about 8 min): the training step under XLA GPU options.
 set -uo pipefail
@@ -59,16 +59,6 @@ if [[ $what == train ]]; then
   # without dropout (what the step's random masks cost).
   step train_grid 240 python3 $T $B --mu_dtype=float32,bfloat16 --dropout=0.1,0
 fi
-if [[ $what == flags ]]; then
-  # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options
-  # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process.
-  step flags_default 80 python3 $T $B
-  for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
-           --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false; do
-    name=$(printf %s "${f#--xla_gpu_}" | tr -c 'a-zA-Z0-9_' '_')
-    step "flags_$name" 80 env XLA_FLAGS="$f" python3 $T $B
-  done
-fi
 if [[ $what == profile || $what == train ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
@@ -76,5 +66,16 @@ if [[ $what == profile || $what == train ]]; then
     cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"
   done
   rm -rf "$OUT/prof"
+fi
+if [[ $what == flags || $what == train ]]; then
+  # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options
+  # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process
+  # (train: train_grid's first row is the baseline).
+  [[ $what == flags ]] && step flags_default 80 python3 $T $B
+  for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
+           --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false; do
+    name=$(printf %s "${f#--xla_gpu_}" | tr -c 'a-zA-Z0-9_' '_')
+    step "flags_$name" 80 env XLA_FLAGS="$f" python3 $T $B
+  done
 fi
 ls -la "$OUT"
