@@ -84,6 +84,7 @@ def resolve_decode(mode: str, dataset, episodes: int, workers: int, cpus: int | 
     return "processes" if _shm_has_room(_scratch_bytes(dataset, workers)) else "threads"
 
 
+_MAP_POPULATE = getattr(mmap, "MAP_POPULATE", 0)  # Linux
 _worker_readers: dict = {}  # a worker process's open array_record readers (it has one thread)
 
 
@@ -115,7 +116,9 @@ def _attach(result):
         size = os.path.getsize(name)
         if size:
             with open(name, "rb") as f:
-                buf = mmap.mmap(f.fileno(), size, prot=mmap.PROT_READ)
+                # Page tables filled by one call here instead of by a fault per few pages during
+                # the main thread's first read (the staging copy or the host-to-device copy).
+                buf = mmap.mmap(f.fileno(), size, flags=mmap.MAP_SHARED | _MAP_POPULATE, prot=mmap.PROT_READ)
             episode.images = {c: np.frombuffer(buf, np.dtype(dt), int(np.prod(shape)), off).reshape(shape)
                               for c, (off, shape, dt) in layout.items()}
         else:
@@ -142,13 +145,18 @@ def _worker_context():
 
 
 class _Mapped:
-    """A future of a decoded episode whose `result()` maps the worker's frame file."""
+    """A future of a decoded episode whose frames are the worker's mapped frame file.  With an
+    `attacher` (a one-thread executor), the file is mapped there as soon as the worker is done,
+    in submission order, while the caller works on earlier episodes; else in `result()`."""
 
-    def __init__(self, future: concurrent.futures.Future):
+    def __init__(self, future: concurrent.futures.Future, attacher=None):
         self._future = future
+        self._attached = attacher.submit(lambda: _attach(future.result())) if attacher is not None else None
 
     def result(self, timeout=None):
         try:
+            if self._attached is not None:
+                return self._attached.result(timeout)
             return _attach(self._future.result(timeout))
         except concurrent.futures.process.BrokenProcessPool as e:
             raise DatasetError(f"a decode worker process died ({e}); if the main script starts the build at"
@@ -168,16 +176,20 @@ class ProcessDecoder:
         self._dir = _scratch_dir(_scratch_bytes(dataset, workers))
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=workers, mp_context=_worker_context(), initializer=_start_worker)
+        self._attacher = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="decode-attach")
 
     @property
     def directory(self) -> str:
         return self._dir
 
     def submit(self, i: int) -> _Mapped:
-        return _Mapped(self._pool.submit(_decode_to_file, *self._dataset.decode_task(i), self._dir))
+        return _Mapped(self._pool.submit(_decode_to_file, *self._dataset.decode_task(i), self._dir), self._attacher)
 
     def close(self) -> None:
+        # Cancelled decodes end the attacher's waits on them; a mapping made for an episode
+        # nobody took goes with its last reference.
         self._pool.shutdown(wait=True, cancel_futures=True)
+        self._attacher.shutdown(wait=True, cancel_futures=True)
         shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> "ProcessDecoder":
