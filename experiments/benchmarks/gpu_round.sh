@@ -4,15 +4,19 @@
 # what finished).  GPU machines are scarce: one call should bring back everything.
 #
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
-#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [train|label|profile|flags|all]", carry=[".whl"])
+#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [all|label|train|profile|flags]", carry=[".whl"])
 #
-# all (about 9 min): labelling with and without the CLIP cache (decoding in worker processes,
-# the default here); probes of CLIP alone and of host-to-device copies; the
-# training default's step (packed storage, subset pre-pass), also with a bf16 first moment; the
-# labelling with encoder batches joined on the device.  train: the training step, then a bf16
-# first moment, without dropout, a device trace and the XLA options of flags; label: the labelling steps plus 8 decode
-# workers instead of 15;
-# profile: the trace; flags (about 8 min): the training step under XLA GPU options.
+# all (about 10 min; what does not fit the call's 600 s is cut, last first):
+#   label        the labelling default with and without the CLIP cache (decoding in worker
+#                processes here), then the encode case again in the same process under other
+#                config.data settings (--variants: 8 decode workers instead of 15, encoder batches
+#                joined on the device, both, threads);
+#   train_grid   the training default's step (packed storage, subset pre-pass), with a bf16
+#                first moment and without dropout;
+#   train_profile  a device trace of the default step (kernel families, busy fraction);
+#   label_probes CLIP alone and host-to-device copies;
+#   flags_*      the training step under XLA GPU options, one process each.
+# label / train / profile / flags: those parts alone.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -29,37 +33,23 @@ step() {  # step NAME SECONDS command...
   echo "== $name (limit ${limit}s): $*"
   timeout "$limit" "$@" 2>&1 | grep -v -i -E "warn|shards" | tee "$OUT/$name.log"
 }
+has() { [[ $what == all || $what == "$1" ]]; }
 
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
-if [[ $what == label || $what == all ]]; then
-  # The labelling default (decode="auto": worker processes on this host), then the probes of
-  # its parts alone: CLIP, host-to-device copies (the budget stops it before labelling; session 6
-  # timed decoding alone with --decode-threads=4,15 --decode-processes=4,8,15).
-  step label 150 $L --episodes=24 --budget-s=130
-  step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
+if has label; then
+  # The main thread's copies into encoder batches and its host-to-device transfers compete with
+  # 15 decoding processes on 16 cores: fewer workers, no staging copy (assemble=device), both.
+  step label 240 $L --episodes=24 --budget-s=200 \
+    --variants="decode_workers=8;assemble=device;decode_workers=8,assemble=device;decode=threads"
 fi
-if [[ $what == all ]]; then
-  # The training default (packed storage, subset pre-pass), and with AdamW's first moment in
-  # bf16 (train.adam_mu_dtype; about 2% with paired_tree storage, never measured packed).
-  step train_default 120 python3 $T $B --layout=packed --mu_dtype=float32,bfloat16
+if has train; then
+  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics), and no dropout (what
+  # the step's random masks cost).
+  step train_grid 200 python3 $T $B --mu_dtype=float32,bfloat16 --dropout=0.1,0
 fi
-if [[ $what == label || $what == all ]]; then
-  # Encoder batches joined on the device instead of in a host staging buffer.
-  step label_device 150 $L --episodes=24 --budget-s=130 --assemble=device
-fi
-if [[ $what == label ]]; then
-  # Fewer decode workers than cores: the main thread's copies into the encoder batches and the
-  # host-to-device transfers compete with 15 decoding processes on 16 cores.
-  step label_w8 150 $L --episodes=24 --budget-s=130 --decode-workers=8
-fi
-if [[ $what == train ]]; then
-  # The default with a bf16 first moment (train.adam_mu_dtype; not the default: numerics), and
-  # without dropout (what the step's random masks cost).
-  step train_grid 240 python3 $T $B --mu_dtype=float32,bfloat16 --dropout=0.1,0
-fi
-if [[ $what == profile || $what == train ]]; then
+if has train || [[ $what == profile ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
@@ -67,10 +57,15 @@ if [[ $what == profile || $what == train ]]; then
   done
   rm -rf "$OUT/prof"
 fi
-if [[ $what == flags || $what == train ]]; then
+if has label; then
+  # CLIP alone and host-to-device copies (the budget stops it before labelling; session 6 timed
+  # decoding alone with --decode-threads=4,15 --decode-processes=4,8,15).
+  step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
+fi
+if has flags; then
   # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options
   # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process
-  # (train: train_grid's first row is the baseline).
+  # (all: train_grid's first row is the baseline).
   [[ $what == flags ]] && step flags_default 80 python3 $T $B
   for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
            --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false; do

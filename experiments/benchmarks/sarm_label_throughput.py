@@ -480,6 +480,57 @@ def persistent_compile_cache(directory: Path | None):
         cc.reset_cache()
 
 
+def parse_variants(text: str) -> list[dict]:
+    """"decode_workers=8;assemble=device" -> [{"decode_workers": 8}, {"assemble": "device"}]:
+    `config.data` fields the cache build reads, one set per variant (commas join fields)."""
+    known = {"decode_workers": int, "assemble": str, "decode": str}
+    out = []
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        fields = {}
+        for item in part.split(","):
+            key, sep, value = item.partition("=")
+            if not sep or key.strip() not in known:
+                raise SystemExit(f"--variants: {item!r} is not FIELD=VALUE with FIELD one of {sorted(known)}")
+            fields[key.strip()] = known[key.strip()](value.strip())
+        out.append(fields)
+    return out
+
+
+def encode_variants(args, budget: Budget, model, learner, warm: Path, main: Path, batch: int) -> dict:
+    """The encode case again under each `--variants` setting of config.data, in this process
+    (datasets written and everything compiled once): the warm-up and main datasets re-encoded
+    from scratch, and the steady rate from the two."""
+    from sarm_jax.data.embeddings import default_cache_root
+
+    data = model.config.data
+    res = {}
+    for fields in parse_variants(args.variants):
+        tag = ",".join(f"{k}={v}" for k, v in fields.items())
+        if not budget.allows(f"variant {tag}"):
+            continue
+        old = {k: data.get(k) for k in fields}
+        data.update(fields)
+        try:
+            runs = {}
+            for name, ds in (("warm", warm), ("main", main)):
+                shutil.rmtree(default_cache_root(ds), ignore_errors=True)
+                runs[name] = timed_label(model, learner, ds, f"bench_variant_{name}", batch, args.verbose,
+                                         decode=fields.get("decode", args.decode))
+        finally:
+            data.update(old)
+        r, w = runs["main"], runs["warm"]
+        steady = _rate(r["frames"] - w["frames"], r["wall_s"] - w["wall_s"])
+        bs = r["build_stats"]
+        res[tag] = {"encode_steady_frames_per_s": steady, "encode_frames_per_s": _rate(r["frames"], r["wall_s"]),
+                    "decode_wait_s": bs.get("decode_wait_s"), "encode_s": bs.get("encode_s"),
+                    "label_loop_s": r["label_loop_s"], "decode": bs.get("decode"), "prefetch": bs.get("prefetch")}
+        print(f"variant {tag}: encode steady {steady:9,.0f} dataset frames/s, end-to-end"
+              f" {_rate(r['frames'], r['wall_s']):,.0f} ({r['wall_s']:.2f} s); build: {bs.get('prefetch')} decode"
+              f" {bs.get('decode')}, waited {bs.get('decode_wait_s', float('nan')):.2f} s, encoder calls"
+              f" {bs.get('encode_s', float('nan')):.2f} s; labelling loop {r['label_loop_s']:.2f} s", flush=True)
+    return res
+
+
 def _rate(n: float, seconds: float) -> float:
     return n / seconds if seconds > 0 else float("nan")
 
@@ -548,6 +599,8 @@ def bench_dataset(args, budget: Budget) -> dict:
                 tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose,
                                      args.cprofile if tag == "encode" else "", args.decode) for _ in range(repeats)]
                 runs[tag] = min(tries, key=lambda r: r["wall_s"])
+            if main is not None and args.variants:
+                res["variants"] = encode_variants(args, budget, model, learner, warm, main, batch)
         heads = len(model.protocols)
         res["heads"] = heads
         if "cold" in runs:
@@ -701,6 +754,9 @@ def main(argv=None) -> dict:
                     help="dataset: first time host-to-device copies of frame batches (pageable, threads, pinned, mmap)")
     ap.add_argument("--decode-workers", dest="decode_workers", type=int, default=0,
                     help="dataset: episodes the cache build decodes at once (0: build_cache's default)")
+    ap.add_argument("--variants", default="",
+                    help="dataset: ';'-separated config.data settings (decode_workers=8;assemble=device;"
+                         "decode_workers=8,assemble=device) under which the encode case runs again, same process")
     ap.add_argument("--assemble", choices=("host", "device"), default="host",
                     help="dataset: where the cache builds join encoder batches (build_cache's assemble)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
