@@ -22,7 +22,10 @@ each episode, off by default because RA-BC uses the raw progress deltas of the p
 
 from __future__ import annotations
 
+import hashlib
 import io
+import queue
+import threading
 import time
 import types
 from pathlib import Path
@@ -33,7 +36,7 @@ import numpy as np
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
-from sarm_jax.reward_data import RewardData, WindowInputs, load_frozen_encoder, open_store
+from sarm_jax.reward_data import EmbeddingStore, RewardData, WindowInputs, load_frozen_encoder, open_store
 from sarm_jax.train import RewardModel, predict_frames
 
 
@@ -55,6 +58,76 @@ def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> n
 def _predict_heads(learner, inputs):
     # Module-level, so repeated labelling calls in one process reuse the compiled function.
     return learner.predict_heads(inputs)
+
+
+class _LabelsDuringBuild:
+    """Labels the episodes a CLIP cache build finishes (`build_cache`'s `on_episode`), in full
+    batches on a background thread, while the build decodes and encodes later ones.  The caller
+    then labels only what is left: the last partial batch.  The inputs are the finished cache's,
+    byte for byte, through the same compiled function, so the labels are the same."""
+
+    def __init__(self, model, learner, texts, episodes, offsets: np.ndarray, batch_size: int, heads: int):
+        self._model, self._learner, self._texts, self._episodes = model, learner, texts, episodes
+        self._offsets, self._batch_size = offsets, batch_size
+        n = int(offsets[-1])
+        self.progress = np.zeros((heads, n), np.float32)
+        self.labelled = np.zeros(n, bool)
+        self.seconds = 0.0
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def __call__(self, view, i: int) -> None:  # on the build's thread
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, args=(view,), name="label-during-build", daemon=True)
+            self._thread.start()
+        self._queue.put(i)
+
+    def _run(self, view) -> None:
+        try:
+            cfg = self._model.config
+            data = RewardData(self._model.protocol_names, self._model.proportions, [], [],
+                              {"label": EmbeddingStore(view)}, tuple(cfg.data.cameras), {})
+            inputs_fn = WindowInputs(data, self._episodes, self._texts, cfg.encoder.kind)
+            pending = np.zeros(0, np.int64)
+            while (i := self._queue.get()) is not None:
+                pending = np.concatenate([pending, np.arange(self._offsets[i], self._offsets[i + 1])])
+                k = len(pending) // self._batch_size * self._batch_size
+                if k:
+                    t0 = time.perf_counter()
+                    rows, pending = pending[:k], pending[k:]
+                    self.progress[:, rows] = _label_rows(self._model, self._learner, inputs_fn, self._offsets, rows,
+                                                         self._batch_size)
+                    self.labelled[rows] = True
+                    self.seconds += time.perf_counter() - t0
+        except BaseException as e:  # re-raised by stop() on the caller's thread
+            self._error = e
+
+    def stop(self) -> None:
+        """Waits for the batches in hand; raises what the thread raised."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            raise self._error
+
+
+def _store_name(cfg, path: Path) -> str:
+    """The frame store's (embedding cache's) name for the dataset at `path`: its name in the
+    model's training config when the model was trained on it, so that store is reused, else one
+    of its own (stores of different datasets under one `data.cache_dir` must not share a name)."""
+    for name, d in cfg.data.get("datasets", {}).items():
+        if d.get("path") and Path(d["path"]).expanduser().resolve() == path.resolve():
+            return name
+    return f"label_{path.name}_{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]}"
+
+
+def _label_rows(model, learner, inputs_fn, offsets: np.ndarray, rows: np.ndarray, batch_size: int) -> np.ndarray:
+    """[heads, len(rows)] progress of dataset frames `rows` (flat frame indices)."""
+    episode = np.searchsorted(offsets, rows, side="right") - 1
+    return predict_frames(model, learner, inputs_fn, episode, rows - offsets[episode], np.zeros(len(rows)),
+                          _predict_heads, batch_size)
 
 
 def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
@@ -81,22 +154,30 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     texts = model.texts_for(m["task"] for m in metas)
     if encoder is None and cfg.encoder.kind == "clip":
         encoder = load_frozen_encoder(cfg)
-    store = open_store(cfg, ds, "label", encoder, sorted(texts), decode=decode)
     episodes = [types.SimpleNamespace(episode_id=f"label/{m['episode_id']}", task=m["task"]) for m in metas]
-    data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
-    inputs_fn = WindowInputs(data, episodes, texts, cfg.encoder.kind)
     lengths = np.array([m["num_frames"] for m in metas], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)])
-    episode_of = np.repeat(np.arange(len(metas)), lengths)
-    frame_of = np.arange(offsets[-1]) - offsets[episode_of]
     heads = model.protocols if model.kind == "sarm" else ("progress",)
+    during = (_LabelsDuringBuild(model, learner, texts, episodes, offsets, batch_size, len(heads))
+              if cfg.encoder.kind == "clip" else None)
+    try:
+        store = open_store(cfg, ds, _store_name(cfg, Path(ds.path)), encoder, sorted(texts), decode=decode,
+                           on_episode=during)
+    finally:
+        if during is not None:
+            during.stop()
+    data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
+    inputs_fn = WindowInputs(data, episodes, texts, cfg.encoder.kind)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
     n = int(offsets[-1])
     t0 = time.perf_counter()
     # Every head in one pass: each window is gathered once and the stage backbone, which no
-    # head changes, runs once (SARMLearner.predict_heads).
-    every_head = predict_frames(model, learner, inputs_fn, episode_of, frame_of, np.zeros(n), _predict_heads,
-                                batch_size)
+    # head changes, runs once (SARMLearner.predict_heads).  What a cache build labelled as it
+    # went is kept.
+    every_head = during.progress if during is not None else np.zeros((len(heads), n), np.float32)
+    rest = np.flatnonzero(~during.labelled) if during is not None else np.arange(n)
+    if len(rest):
+        every_head[:, rest] = _label_rows(model, learner, inputs_fn, offsets, rest, batch_size)
     for h, head in enumerate(heads):
         out = every_head[h]
         key = f"progress_{head}" if model.kind == "sarm" else "progress"
@@ -104,6 +185,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
         if smoothing_window > 1:
             arrays[f"{key}_smoothed"] = smooth_progress(out, offsets, smoothing_window).astype(np.float32)
     seconds = time.perf_counter() - t0
+    during_s, during_n = (during.seconds, int(during.labelled.sum())) if during is not None else (0.0, 0)
     out_dir = Path(output) if output else Path(ds.path) / "progress"
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -111,11 +193,16 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     atomic_write_json(out_dir / f"{name}.json", {
         "model": model.kind, "protocols": {p: list(v) for p, v in model.protocol_names.items()},
         "heads": list(heads), "frames": n, "episodes": len(metas), "batch_size": batch_size,
-        "smoothing_window": smoothing_window, "seconds": seconds,
-        "frames_per_second": n / max(seconds, 1e-9),  # dataset frames, every head labelled
-        "frames_per_second_per_head": n * len(heads) / max(seconds, 1e-9),
+        "smoothing_window": smoothing_window,
+        # Labelling after the embeddings were ready, on this thread; and during the cache build,
+        # overlapped with it.  The rates are of the labelling work itself, both parts.
+        "seconds": seconds, "seconds_during_build": during_s, "frames_during_build": during_n,
+        "frames_per_second": n / max(seconds + during_s, 1e-9),  # dataset frames, every head labelled
+        "frames_per_second_per_head": n * len(heads) / max(seconds + during_s, 1e-9),
     })
-    print(f"labelled {n} frames of {len(metas)} episodes x {len(heads)} head(s) in {seconds:.1f}s -> {path}")
+    during_msg = f" ({during_n} of them during the cache build, {during_s:.1f}s)" if during_n else ""
+    print(f"labelled {n} frames of {len(metas)} episodes x {len(heads)} head(s) in {seconds + during_s:.1f}s"
+          f"{during_msg} -> {path}")
     return path
 
 

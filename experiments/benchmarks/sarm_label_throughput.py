@@ -286,6 +286,8 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
     rebuilt = before.get(indexes[0]) != indexes[0].stat().st_mtime_ns
     return {
         "wall_s": wall, "label_loop_s": float(info["seconds"]), "frames": int(info["frames"]),
+        "label_during_build_s": float(info.get("seconds_during_build", 0.0)),
+        "frames_during_build": int(info.get("frames_during_build", 0)),
         "heads": len(info["heads"]), "labels": path, "cache_rebuilt": rebuilt,
         "build_stats": dict(cache.build_stats), "encoded_frames": int(cache.build_stats["encoded_frames"]) if rebuilt else 0,
         "cache": indexes[0].parent,
@@ -523,11 +525,14 @@ def encode_variants(args, budget: Budget, model, learner, warm: Path, main: Path
         bs = r["build_stats"]
         res[tag] = {"encode_steady_frames_per_s": steady, "encode_frames_per_s": _rate(r["frames"], r["wall_s"]),
                     "decode_wait_s": bs.get("decode_wait_s"), "encode_s": bs.get("encode_s"),
-                    "label_loop_s": r["label_loop_s"], "decode": bs.get("decode"), "prefetch": bs.get("prefetch")}
+                    "label_loop_s": r["label_loop_s"], "label_during_build_s": r["label_during_build_s"],
+                    "frames_during_build": r["frames_during_build"], "decode": bs.get("decode"),
+                    "prefetch": bs.get("prefetch")}
         print(f"variant {tag}: encode steady {steady:9,.0f} dataset frames/s, end-to-end"
               f" {_rate(r['frames'], r['wall_s']):,.0f} ({r['wall_s']:.2f} s); build: {bs.get('prefetch')} decode"
               f" {bs.get('decode')}, waited {bs.get('decode_wait_s', float('nan')):.2f} s, encoder calls"
-              f" {bs.get('encode_s', float('nan')):.2f} s; labelling loop {r['label_loop_s']:.2f} s", flush=True)
+              f" {bs.get('encode_s', float('nan')):.2f} s; labelling after it {r['label_loop_s']:.2f} s, during it"
+              f" {r['frames_during_build']:,} frames in {r['label_during_build_s']:.2f} s", flush=True)
     return res
 
 
@@ -629,10 +634,16 @@ def bench_dataset(args, budget: Budget) -> dict:
                 print(f"({'a' if case == 'encode' else 'b'}) {case:6s} steady:     {steady:9,.0f} dataset frames/s"
                       f" ({steady * heads:9,.0f} per head) = ({n:,} - {w['frames']:,}) frames / ({r['wall_s']:.2f} -"
                       f" {w['wall_s']:.2f}) s of wall clock; fixed cost per call {overhead:.2f} s", flush=True)
-            loop = r["label_loop_s"]
+            loop = r["label_loop_s"] + r["label_during_build_s"]
+            res[f"{case}_label_during_build_s"] = r["label_during_build_s"]
+            res[f"{case}_frames_during_build"] = r["frames_during_build"]
             print(f"    label json 'seconds' (labelling loop alone, both heads, incl. tracing the predict function):"
                   f" {loop:.2f} s = {_rate(n, loop):,.0f} dataset frames/s ({_rate(n * heads, loop):,.0f} per head)",
                   flush=True)
+            if r["frames_during_build"]:
+                print(f"    of which during the cache build (a background thread, overlapped with it):"
+                      f" {r['frames_during_build']:,} frames in {r['label_during_build_s']:.2f} s; after it"
+                      f" {r['label_loop_s']:.2f} s", flush=True)
             if case == "encode":
                 bs = r["build_stats"]
                 res.update(cache_build_s=bs["seconds"], cache_build_frames_per_s=bs["frames_per_s"])

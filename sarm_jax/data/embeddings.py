@@ -32,7 +32,7 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Mapping, Protocol, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -296,6 +296,7 @@ def build_cache(
     prefetch: int | None = None,
     decode: str = "auto",
     assemble: str = "host",
+    on_episode: Callable[[EmbeddingCache, int], None] | None = None,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
@@ -314,7 +315,11 @@ def build_cache(
     lies and joins them on the device (`_DeviceBatches`; not yet measured against "host" on a
     GPU).  `check_pixels` also hashes every decoded episode's pixels and joint state (about
     1 GB/s per core) and stores the digests; under it an episode cached without a matching
-    digest is re-encoded.
+    digest is re-encoded.  `on_episode(view, i)`, called on the caller's thread as soon as episode
+    i's rows are written (encoded, reused or resumed): work that overlaps the build, such as
+    labelling finished episodes while later ones encode (`label_progress`).  `view` is a
+    read-only `EmbeddingCache` of the files being built, with every episode's rows and every
+    text; it reads correctly the rows of the episodes it was called for.
     The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
     the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
     threads are the limit) and `encode_s` (encoder calls and writing their results).
@@ -450,6 +455,7 @@ def build_cache(
             if remaining[ep] == 0:
                 committed.append(episode_recs.pop(ep))
                 del remaining[ep]
+                ready(ep)
 
     def flush_batch(shape_key: tuple, force: bool) -> None:
         p = pending[shape_key]
@@ -506,6 +512,7 @@ def build_cache(
         stats["reused_episodes"] += 1
         if bar is not None:
             bar.update(n * len(cameras))
+        ready(i)
 
     def encode_episode(i: int, episode, digest: str | None) -> None:
         n, dst0 = int(lengths[i]), int(offsets[i])
@@ -528,8 +535,28 @@ def build_cache(
         if remaining.get(i) == 0:
             committed.append(episode_recs.pop(i))
             del remaining[i]
+            ready(i)
         stats["encoded_frames"] += n
         stats["encoded_episodes"] += 1
+
+    # Texts first (small; reused from the old cache when it has them): an `on_episode` view
+    # holds them from the first finished episode on.
+    have = {t: e for t, e in zip(old.texts, old._text_emb)} if old is not None else {}
+    todo = [t for t in all_texts if t not in have]
+    have.update(zip(todo, _encode_texts(encoder, todo, normalize, text_batch_size)))
+    text_arr = np.stack([have[t] for t in all_texts]) if all_texts else np.zeros((0, dim), np.float16)
+    atomic_write_bytes(staging / TEXTS_FILE, _npy_bytes(text_arr.astype(np.float16)))
+    view: list[EmbeddingCache | None] = [None]
+
+    def ready(i: int) -> None:
+        if on_episode is None:
+            return
+        if view[0] is None:  # opened once the joint-state file exists (the first episode made it)
+            view[0] = EmbeddingCache(staging, {
+                "fingerprint": key, "dim": dim, "cameras": cameras, "normalize": bool(normalize), "texts": all_texts,
+                "episodes": [{"episode_id": ids[j], "num_frames": int(lengths[j]), "offset": int(offsets[j]),
+                              "cameras": list(metas[j]["cameras"])} for j in range(len(metas))]})
+        on_episode(view[0], i)
 
     try:
         # Plan: episodes committed by an interrupted build are done; those the old cache holds
@@ -543,6 +570,8 @@ def build_cache(
             if j is not None and old.index["episodes"][j]["key"] == keys[i] and int(old.lengths[j]) == lengths[i]:
                 reuse[i] = j
         to_decode = [i for i in range(len(metas)) if i not in done and (i not in reuse or check_pixels)]
+        for i in sorted(done):
+            ready(i)
         for i, j in reuse.items():
             if not check_pixels:
                 copy_from_old(i, j)
@@ -584,13 +613,6 @@ def build_cache(
     if joint[0] is None:
         raise EmbeddingCacheError(f"{dataset.path}: no joint state was written")
     joint_dim = int(joint[0].shape[1])
-
-    # Texts: small; reused from the old cache when it has them.
-    have = {t: e for t, e in zip(old.texts, old._text_emb)} if old is not None else {}
-    todo = [t for t in all_texts if t not in have]
-    have.update(zip(todo, _encode_texts(encoder, todo, normalize, text_batch_size)))
-    text_arr = np.stack([have[t] for t in all_texts]) if all_texts else np.zeros((0, dim), np.float16)
-    atomic_write_bytes(staging / TEXTS_FILE, _npy_bytes(text_arr.astype(np.float16)))
 
     for arr in [*frames.values(), joint[0]]:
         arr.flush()

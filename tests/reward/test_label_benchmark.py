@@ -45,6 +45,8 @@ def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
         assert 0 < res[f"{case}_label_loop_s"] <= res[f"{case}_wall_s"]
         if f"{case}_steady_frames_per_s" in res:  # two-point rate; absent only if timing noise inverts it
             assert _positive(res[f"{case}_steady_frames_per_s"])
+    # Labelled while the cache built (batch 32 of 20-frame episodes), none when it exists.
+    assert res["encode_frames_during_build"] == 32 and res["cached_frames_during_build"] == 0
     assert _positive(res["decode_1_threads_frames_per_s"]) and _positive(res["decode_2_threads_frames_per_s"])
     assert _positive(res["decode_1_processes_frames_per_s"])
     assert _positive(res["decode_1_processes_after_first_frames_per_s"])

@@ -174,3 +174,14 @@ def test_param_storage_reads_the_config_field():
     assert adam_mu_dtype("float32") is None and adam_mu_dtype("bfloat16") == jax.numpy.bfloat16
     with pytest.raises(ConfigError, match="train.adam_mu_dtype must be 'float32' or 'bfloat16', got 'fp8'"):
         adam_mu_dtype("fp8")
+
+
+def test_labelling_during_a_cache_build_reraises_its_thread_error():
+    from sarm_jax.label_progress import _LabelsDuringBuild
+
+    during = _LabelsDuringBuild(None, None, (), [], np.array([0, 4]), 2, 2)  # no model: its thread fails
+    during.stop()  # never started: nothing to wait for
+    during(object(), 0)
+    with pytest.raises(AttributeError, match="config"):
+        during.stop()
+    assert not during.labelled.any()

@@ -1,5 +1,6 @@
 """Training and labelling through the frozen CLIP encoder and its embedding cache."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,17 @@ def test_clip_encoder_path_end_to_end(tmp_path):
 
     z = np.load(label_dataset(model, learner, tmp_path / "data/sparse", output=tmp_path / "labels", batch_size=64))
     assert z["progress_sparse"].shape == (z["offsets"][-1],)
+    meta = json.loads((tmp_path / "labels/sarm.json").read_text())
+    assert meta["frames_during_build"] == 0  # the training cache of this dataset was reused
+    # A fresh cache: full batches of finished episodes are labelled while later ones encode, and
+    # the labels are those of the finished cache.
+    model.config.data.cache_dir = str(tmp_path / "cache_fresh")
+    fresh = np.load(label_dataset(model, learner, tmp_path / "data/sparse", output=tmp_path / "fresh", batch_size=64))
+    meta = json.loads((tmp_path / "fresh/sarm.json").read_text())
+    assert 0 < meta["frames_during_build"] < meta["frames"] and meta["frames_during_build"] % 64 == 0
+    for head in ("sparse", "dense"):
+        np.testing.assert_array_equal(fresh[f"progress_{head}"], z[f"progress_{head}"])
+    model.config.data.cache_dir = str(tmp_path / "cache")
     # One labelling run over both datasets: one model, one loaded encoder, labels per dataset.
     from sarm_jax import label_progress
 
