@@ -5,8 +5,11 @@ frame t of every episode, the window ending at t (episode start + N frames at ga
 the episode's own task text) is evaluated and the progress at the current-frame slot kept.
 Frames of all episodes are packed into large fixed-size batches of one jitted function that
 labels every head at once, and
-per-frame inputs are gathered from a frame store (built once), so nothing is decoded or encoded
-twice.  Output, beside the dataset unless `output` is given:
+per-frame inputs are gathered from a frame store (built once; a dataset the model was trained on
+reuses its training store), so nothing is decoded or encoded twice.  When a CLIP embedding cache
+has to be built first, the episodes it has finished are labelled on a background thread while
+it encodes the rest (`_LabelsDuringBuild`), with the same labels.  Output, beside the dataset
+unless `output` is given:
 
     <dataset>/progress/<name>.npz   episode_ids, offsets [E+1], progress_<protocol> [N] float32
                                     (and progress_<protocol>_smoothed when smoothing is on)
