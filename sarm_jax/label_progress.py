@@ -106,13 +106,14 @@ class _LabelsDuringBuild:
         except BaseException as e:  # re-raised by stop() on the caller's thread
             self._error = e
 
-    def stop(self) -> None:
-        """Waits for the batches in hand; raises what the thread raised."""
+    def stop(self, raise_error: bool = True) -> None:
+        """Waits for the batches in hand; raises what the thread raised (unless the build itself
+        failed: its error is the one to see)."""
         if self._thread is not None:
             self._queue.put(None)
             self._thread.join()
             self._thread = None
-        if self._error is not None:
+        if self._error is not None and raise_error:
             raise self._error
 
 
@@ -166,9 +167,12 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     try:
         store = open_store(cfg, ds, _store_name(cfg, Path(ds.path)), encoder, sorted(texts), decode=decode,
                            on_episode=during)
-    finally:
+    except BaseException:
         if during is not None:
-            during.stop()
+            during.stop(raise_error=False)
+        raise
+    if during is not None:
+        during.stop()
     data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
     inputs_fn = WindowInputs(data, episodes, texts, cfg.encoder.kind)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}

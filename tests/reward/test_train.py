@@ -182,6 +182,8 @@ def test_labelling_during_a_cache_build_reraises_its_thread_error():
     during = _LabelsDuringBuild(None, None, (), [], np.array([0, 4]), 2, 2)  # no model: its thread fails
     during.stop()  # never started: nothing to wait for
     during(object(), 0)
+    during.stop(raise_error=False)  # the cache build failed too: its error is the one raised
+    during(object(), 0)
     with pytest.raises(AttributeError, match="config"):
         during.stop()
     assert not during.labelled.any()
