@@ -61,8 +61,8 @@ def get_config(arg=None):
     c.data.train_on = ()  # dataset names trained on; empty: all
     c.data.cache_dir = ""  # default: beside each dataset
     c.data.decode = "auto"  # CLIP cache builds: "threads", worker "processes", or "auto" (processes on 8+ cores)
-    c.data.assemble = "host"  # CLIP cache builds join encoder batches on the "host" or the "device"
-    c.data.decode_workers = 0  # episodes a CLIP cache build decodes at once; 0: one per CPU but one (<= 16)
+    c.data.assemble = "auto"  # CLIP cache builds join encoder batches on the "host", the "device" or auto (GPU: device)
+    c.data.decode_workers = 0  # episodes a CLIP cache build decodes at once; 0: per thread/process default
     c.data.missing_hint = (
         "It needs two RLDS datasets of T-shirt folding demonstrations written by sarm_jax "
         "(top camera at 30 fps, joint state, subtask annotations under the 'sparse' protocol "

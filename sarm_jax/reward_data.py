@@ -64,10 +64,11 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
     """The per-frame store of dataset `ds` for the configured encoder (built or updated once).
 
     `decode` (default `config.data.decode`, else "auto"): how a CLIP cache build decodes
-    episodes, in threads or worker processes; `config.data.assemble` (default "host"): where it
-    joins encoder batches; `config.data.decode_workers` (default 0: one per CPU but one, at most
-    16): episodes decoded at once (`build_cache`'s `prefetch`).  `on_episode`: `build_cache`'s hook,
-    called for each episode a CLIP cache build finishes (other stores are built before use)."""
+    episodes, in threads or worker processes; `config.data.assemble` (default "auto"): where it
+    joins encoder batches; `config.data.decode_workers` (default 0: a thread per core but one,
+    a process per two cores): episodes decoded at once (`build_cache`'s `prefetch`).
+    `on_episode`: `build_cache`'s hook, called for each episode a CLIP cache build finishes
+    (other stores are built before use)."""
     kind = config.encoder.kind
     cameras = tuple(config.data.cameras)
     missing = [c for c in cameras if c not in ds.schema.cameras] if kind != "state" else []
@@ -80,7 +81,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
         root = Path(cache_dir).expanduser() / f"embeddings_{name}" if cache_dir else None
         decode = decode or config.data.get("decode", "auto")
         return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), decode=decode,
-                                          assemble=config.data.get("assemble", "host"),
+                                          assemble=config.data.get("assemble", "auto"),
                                           prefetch=config.data.get("decode_workers", 0) or None,
                                           on_episode=on_episode,
                                           progress=bool(config.get("train", {}).get("progress", True))))

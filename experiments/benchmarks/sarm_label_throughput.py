@@ -48,9 +48,20 @@ Modes
   Each cached call runs `--cached-repeats` times and the fastest counts.  `--decode-threads`
   first times decoding alone with each thread count (`--decode-processes`: worker-process
   count); `--clip-probe` times the CLIP image function alone; `--cprofile` writes the main
-  thread's profile of the encode call.
+  thread's profile of the encode call.  `--variants="decode_workers=8;assemble=device"` runs
+  the encode case again (warm-up and main datasets, caches removed first) under each set of
+  `config.data` fields, in the same process, after the main plan.
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
 --episodes=24 --frames=500 --budget-s=130`, every head in one pass):
+  session 7, one call of `gpu_round.sh label` at f3bd8ca (labelling overlapped with the cache
+  build; a slow host: setup 58 s, first call 33.5 s, against about 30 s and 27-29 s before),
+  `--budget-s=200 --variants="decode_workers=8;assemble=device;decode_workers=8,assemble=device"`,
+  encode steady, dataset frames/s: 15 decode processes + host staging (then the default) 3,901;
+  8 processes + host 4,943; 15 + device assembly 8,208; **8 + device 12,526** (target 10,000
+  met; end-to-end 1,939), now the default on GPUs (`default_decode_workers`, assemble "auto").
+  One run each: the steady figures are two-point differences of a few seconds.  In every run
+  the labelling thread labelled 11,264 of the 12,000 frames during the build (0.50-0.66 s),
+  leaving 0.04-0.05 s after it.  Cached: 52,357 steady, the labelling loop alone 41,820.
   session 6, one call of `gpu_round.sh label` at 582ff6a (decode workers forked from a fork
   server): encode steady 6,900 dataset frames/s with `--decode=processes` (now the default on
   this host, "auto") against 5,413 with threads in the same call (target 10,000 NOT met);
@@ -768,7 +779,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--variants", default="",
                     help="dataset: ';'-separated config.data settings (decode_workers=8;assemble=device;"
                          "decode_workers=8,assemble=device) under which the encode case runs again, same process")
-    ap.add_argument("--assemble", choices=("host", "device"), default="host",
+    ap.add_argument("--assemble", choices=("auto", "host", "device"), default="auto",
                     help="dataset: where the cache builds join encoder batches (build_cache's assemble)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
                     " encode call to this file (its wall clock then includes the profiler's overhead)")

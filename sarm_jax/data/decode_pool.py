@@ -22,7 +22,8 @@ for 1 thread and 5,000-5,300 for 2; from a cold pool over 8 episodes, 1,000-1,15
 fork server): 4 / 8 / 15 processes 4,569 / 7,980 / 7,873 frames/s counting the pool start and
 a cold first episode (0.5-0.8 s), 10,185 / 18,692 / 26,827 frames/s after it, against 3,943 /
 5,118 for 4 / 15 threads.  `build_cache(decode="auto")`, the default, picks processes on hosts
-of `AUTO_MIN_CPUS` cores or more (`resolve_decode`).
+of `AUTO_MIN_CPUS` cores or more (`resolve_decode`), a process per two cores
+(`default_decode_workers`).
 """
 
 from __future__ import annotations
@@ -48,6 +49,15 @@ AUTO_MIN_EPISODES = 4
 
 
 _SHM = "/dev/shm"
+
+
+def default_decode_workers(mode: str, cpus: int | None = None) -> int:
+    """Episodes decoded at once by default: a thread per core but one (2-16); a worker process
+    per two cores (2-8).  Processes decode fast enough with fewer: on an H100 host (16 cores), 8
+    decode 18,692 frames/s once started, and a labelling call including CLIP ran 12,526 frames/s
+    steady with 8 against 8,208 with 15, whose decoding competed with the main thread's copies."""
+    cpus = cpus or os.cpu_count() or 2
+    return max(2, min(8, cpus // 2)) if mode == "processes" else min(16, max(2, cpus - 1))
 
 
 def _scratch_bytes(dataset, workers: int) -> int:

@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from sarm_jax.data.allocator import retained_heap
-from sarm_jax.data.decode_pool import DECODE_MODES, ProcessDecoder, resolve_decode
+from sarm_jax.data.decode_pool import DECODE_MODES, ProcessDecoder, default_decode_workers, resolve_decode
 from sarm_jax.data.sampling import DEFAULT_WRONG_INSTRUCTIONS
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 
@@ -49,7 +49,7 @@ LAYOUT_FILE = "layout.json"
 TEXTS_FILE = "texts.npy"
 JOINT_FILE = "joint_state.npy"
 _F16_MAX = float(np.finfo(np.float16).max)
-ASSEMBLE_MODES = ("host", "device")
+ASSEMBLE_MODES = ("auto", "host", "device")
 
 
 class EmbeddingCacheError(ValueError):
@@ -295,7 +295,7 @@ def build_cache(
     progress: bool = True,
     prefetch: int | None = None,
     decode: str = "auto",
-    assemble: str = "host",
+    assemble: str = "auto",
     on_episode: Callable[[EmbeddingCache, int], None] | None = None,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
@@ -306,31 +306,31 @@ def build_cache(
     `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
     release the GIL and records are indexed, not parsed, so threads decode in parallel; one
     thread decodes about 3,000 raw 224x224 frames/s on a 2-core CPU, slower than the GPU
-    encodes); default one per CPU core but one, 2 to 16.  `decode`: "threads", "processes"
+    encodes); default `decode_pool.default_decode_workers`: a thread per core but one (2-16),
+    a worker process per two cores (2-8).  `decode`: "threads", "processes"
     (`decode_pool.ProcessDecoder`: `prefetch` worker processes, for hosts whose decode threads
     stop scaling; RLDS `EpisodeDataset`s only), or "auto" (processes on hosts of 8 cores or
     more, `decode_pool.resolve_decode`; `build_stats["decode"]` says which ran).  `assemble`:
     where encoder batches that join episodes (or are padded) are put together: "host" copies
     the chunks into a reused staging buffer on the main thread; "device" sends each chunk as it
-    lies and joins them on the device (`_DeviceBatches`; not yet measured against "host" on a
-    GPU).  `check_pixels` also hashes every decoded episode's pixels and joint state (about
-    1 GB/s per core) and stores the digests; under it an episode cached without a matching
-    digest is re-encoded.  `on_episode(view, i)`, called on the caller's thread as soon as episode
-    i's rows are written (encoded, reused or resumed): work that overlaps the build, such as
-    labelling finished episodes while later ones encode (`label_progress`).  `view` is a
-    read-only `EmbeddingCache` of the files being built, with every episode's rows and every
-    text; it reads correctly the rows of the episodes it was called for.
+    lies and joins them on the device (`_DeviceBatches`); "auto" (default): "device" on GPUs,
+    "host" on the CPU (`resolve_assemble`; `build_stats["assemble"]`).  `check_pixels` also
+    hashes every decoded episode's pixels and joint state (about 1 GB/s per core) and stores
+    the digests; under it an episode cached without a matching digest is re-encoded.
+    `on_episode(view, i)`, called on the caller's thread as soon as episode i's rows are
+    written (encoded, reused or resumed): work that overlaps the build, such as labelling
+    finished episodes while later ones encode (`label_progress`).  `view` is a read-only
+    `EmbeddingCache` of the files being built, with every episode's rows and every text; it
+    reads correctly the rows of the episodes it was called for.
     The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
     the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
     threads are the limit) and `encode_s` (encoder calls and writing their results).
     """
-    if prefetch is None:
-        prefetch = min(16, max(2, (os.cpu_count() or 2) - 1))
     if decode not in DECODE_MODES:
         raise EmbeddingCacheError(f"decode={decode!r}: expected one of {DECODE_MODES}")
     if assemble not in ASSEMBLE_MODES:
         raise EmbeddingCacheError(f"assemble={assemble!r}: expected one of {ASSEMBLE_MODES}")
-    if min(batch_size, commit_every, prefetch) < 1:
+    if min(batch_size, commit_every, 1 if prefetch is None else prefetch) < 1:
         raise EmbeddingCacheError(
             f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
         )
@@ -424,7 +424,7 @@ def build_cache(
         committed.clear()
 
     stats = {"encoded_frames": 0, "reused_frames": 0, "resumed_frames": 0, "encoded_episodes": 0,
-             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0, "prefetch": prefetch}
+             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -433,6 +433,7 @@ def build_cache(
         bar.update(int(sum(lengths[i] for i in done)) * len(cameras))
 
     pending: dict[tuple, _Pending] = {}
+    stats["assemble"] = assemble = resolve_assemble(assemble)
     on_device = _DeviceBatches(batch_size) if assemble == "device" else None
     staging_buffers: dict[tuple, list[np.ndarray]] = {}
     remaining: dict[int, int] = {}  # episode -> frames (over cameras) not yet written
@@ -577,8 +578,10 @@ def build_cache(
                 copy_from_old(i, j)
         # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
         # Nothing to decode (a resumed or pixel-checked-only build): no worker processes to spawn.
-        mode = resolve_decode(decode, dataset, len(to_decode), prefetch) if to_decode else "threads"
-        stats["decode"] = mode
+        workers = prefetch or default_decode_workers("processes")
+        mode = resolve_decode(decode, dataset, len(to_decode), workers) if to_decode else "threads"
+        prefetch = prefetch or default_decode_workers(mode)
+        stats.update(decode=mode, prefetch=prefetch)
         with retained_heap(), _decoder(dataset, mode, prefetch) as submit:
             # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
             futures = collections.deque(submit(i) for i in to_decode[:prefetch])
@@ -639,6 +642,16 @@ def build_cache(
     if trash.exists():
         shutil.rmtree(trash)
     return EmbeddingCache.open(final)
+
+
+def resolve_assemble(mode: str) -> str:
+    """"auto": "device" on an accelerator backend (on an H100 host the labelling call including
+    CLIP ran 8,208 frames/s steady with it against 3,901 with "host"), "host" on the CPU."""
+    if mode != "auto":
+        return mode
+    import jax
+
+    return "host" if jax.default_backend() == "cpu" else "device"
 
 
 @contextlib.contextmanager

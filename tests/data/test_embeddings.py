@@ -246,6 +246,9 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
     assert decode_pool.resolve_decode("auto", ds, 2, 15, cpus=16) == "threads"
     assert decode_pool.resolve_decode("auto", _Dataset(tmp_path, eps), 12, 15, cpus=16) == "threads"  # no decode_task
     assert decode_pool.resolve_decode("threads", ds, 12, 15, cpus=16) == "threads"
+    # Default workers: a thread per core but one (2-16), a process per two cores (2-8).
+    assert [decode_pool.default_decode_workers("threads", c) for c in (2, 16, 64)] == [2, 15, 16]
+    assert [decode_pool.default_decode_workers("processes", c) for c in (2, 16, 64)] == [2, 8, 8]
     need = decode_pool._scratch_bytes(ds, 15)
     assert need == 34 * 6 * sum(3 * h * w for h, w in ds.schema.image_shapes.values())  # longest episode: 6
     monkeypatch.setattr(decode_pool, "_SHM", str(tmp_path / "no_shm"))  # a host without room on /dev/shm
@@ -294,6 +297,9 @@ def test_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
         dev = E.build_cache(ds, encoder, root=tmp_path / f"device{b}", batch_size=b, progress=False, assemble="device")
         for cam in host.cameras:
             np.testing.assert_array_equal(np.asarray(dev.frames[cam]), np.asarray(host.frames[cam]))
+    # "auto", the default: joined on the device on GPUs, in the host staging buffer on the CPU.
+    assert E.resolve_assemble("auto") == "host" and E.resolve_assemble("device") == "device"
+    assert two.build_stats["assemble"] == "host" and dev.build_stats["assemble"] == "device"
     with pytest.raises(E.EmbeddingCacheError, match="assemble='gpu': expected one of"):
         E.build_cache(ds, encoder, root=tmp_path / "bad", progress=False, assemble="gpu")
 
