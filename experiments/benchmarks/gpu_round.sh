@@ -7,10 +7,10 @@
 #   device:  run(command="bash experiments/benchmarks/gpu_round.sh [all|label|train|profile|flags]", carry=[".whl"])
 #
 # all (about 10 min; what does not fit the call's 600 s is cut, last first):
-#   label        the labelling default with and without the CLIP cache (decoding in worker
-#                processes here), then the encode case again in the same process under other
-#                config.data settings (--variants: 8 decode workers instead of 15, encoder batches
-#                joined on the device, both, threads);
+#   label        the labelling default with and without the CLIP cache (8 decoding worker
+#                processes here, encoder batches joined on the device), then the encode case
+#                again in the same process under other config.data settings (--variants: the
+#                former defaults, 15 processes with host staging, each half of it, threads);
 #   train_grid   the training default's step (packed storage, subset pre-pass), with a bf16
 #                first moment and without dropout;
 #   train_profile  a device trace of the default step (kernel families, busy fraction);
@@ -39,10 +39,10 @@ T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
 if has label; then
-  # The main thread's copies into encoder batches and its host-to-device transfers compete with
-  # 15 decoding processes on 16 cores: fewer workers, no staging copy (assemble=device), both.
+  # The defaults (here: 8 decode processes, batches joined on the device; session 7: 12,526
+  # frames/s in one run), then the former defaults and their halves again in the same process.
   step label 240 $L --episodes=24 --budget-s=200 \
-    --variants="decode_workers=8;assemble=device;decode_workers=8,assemble=device;decode=threads"
+    --variants="decode_workers=15,assemble=host;assemble=host;decode_workers=15;decode=threads"
 fi
 if has train; then
   # A bf16 first moment (train.adam_mu_dtype; not the default: numerics), and no dropout (what
