@@ -88,10 +88,7 @@ class _LabelsDuringBuild:
 
     def _run(self, view) -> None:
         try:
-            cfg = self._model.config
-            data = RewardData(self._model.protocol_names, self._model.proportions, [], [],
-                              {"label": EmbeddingStore(view)}, tuple(cfg.data.cameras), {})
-            inputs_fn = WindowInputs(data, self._episodes, self._texts, cfg.encoder.kind)
+            inputs_fn = _label_inputs(self._model, EmbeddingStore(view), self._episodes, self._texts)
             pending = np.zeros(0, np.int64)
             while (i := self._queue.get()) is not None:
                 pending = np.concatenate([pending, np.arange(self._offsets[i], self._offsets[i + 1])])
@@ -127,6 +124,14 @@ def _store_name(cfg, path: Path) -> str:
     return f"label_{path.name}_{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]}"
 
 
+def _label_inputs(model, store, episodes, texts) -> WindowInputs:
+    """Model inputs of the windows of `episodes` (ids "label/<episode>"), read from `store`."""
+    cfg = model.config
+    cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
+    data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
+    return WindowInputs(data, episodes, texts, cfg.encoder.kind)
+
+
 def _label_rows(model, learner, inputs_fn, offsets: np.ndarray, rows: np.ndarray, batch_size: int) -> np.ndarray:
     """[heads, len(rows)] progress of dataset frames `rows` (flat frame indices)."""
     episode = np.searchsorted(offsets, rows, side="right") - 1
@@ -149,7 +154,6 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
         raise ConfigError(f"an encoder was passed, but the model's encoder is {cfg.encoder.kind!r},"
                           " not a frozen CLIP")
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
-    cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
     metas = [ds.metadata(i) for i in range(len(ds))]
     unknown = sorted({m["task"] for m in metas} - set(model.texts))
     if unknown and cfg.encoder.kind != "clip":
@@ -162,27 +166,24 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     lengths = np.array([m["num_frames"] for m in metas], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     heads = model.protocols if model.kind == "sarm" else ("progress",)
-    during = (_LabelsDuringBuild(model, learner, texts, episodes, offsets, batch_size, len(heads))
-              if cfg.encoder.kind == "clip" else None)
+    # Called by a CLIP cache build only: other stores are complete before labelling starts.
+    during = _LabelsDuringBuild(model, learner, texts, episodes, offsets, batch_size, len(heads))
     try:
         store = open_store(cfg, ds, _store_name(cfg, Path(ds.path)), encoder, sorted(texts), decode=decode,
                            on_episode=during)
     except BaseException:
-        if during is not None:
-            during.stop(raise_error=False)
+        during.stop(raise_error=False)
         raise
-    if during is not None:
-        during.stop()
-    data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
-    inputs_fn = WindowInputs(data, episodes, texts, cfg.encoder.kind)
+    during.stop()
+    inputs_fn = _label_inputs(model, store, episodes, texts)
     arrays = {"episode_ids": np.array([m["episode_id"] for m in metas]), "offsets": offsets}
     n = int(offsets[-1])
     t0 = time.perf_counter()
     # Every head in one pass: each window is gathered once and the stage backbone, which no
     # head changes, runs once (SARMLearner.predict_heads).  What a cache build labelled as it
     # went is kept.
-    every_head = during.progress if during is not None else np.zeros((len(heads), n), np.float32)
-    rest = np.flatnonzero(~during.labelled) if during is not None else np.arange(n)
+    every_head = during.progress
+    rest = np.flatnonzero(~during.labelled)
     if len(rest):
         every_head[:, rest] = _label_rows(model, learner, inputs_fn, offsets, rest, batch_size)
     for h, head in enumerate(heads):
@@ -192,7 +193,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
         if smoothing_window > 1:
             arrays[f"{key}_smoothed"] = smooth_progress(out, offsets, smoothing_window).astype(np.float32)
     seconds = time.perf_counter() - t0
-    during_s, during_n = (during.seconds, int(during.labelled.sum())) if during is not None else (0.0, 0)
+    during_s, during_n = during.seconds, int(during.labelled.sum())
     out_dir = Path(output) if output else Path(ds.path) / "progress"
     buf = io.BytesIO()
     np.savez(buf, **arrays)

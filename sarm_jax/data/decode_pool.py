@@ -155,19 +155,16 @@ def _worker_context():
 
 
 class _Mapped:
-    """A future of a decoded episode whose frames are the worker's mapped frame file.  With an
-    `attacher` (a one-thread executor), the file is mapped there as soon as the worker is done,
-    in submission order, while the caller works on earlier episodes; else in `result()`."""
+    """A future of a decoded episode whose frames are the worker's mapped frame file, mapped by
+    `attacher` (a one-thread executor) as soon as the worker is done, in submission order, while
+    the caller works on earlier episodes."""
 
-    def __init__(self, future: concurrent.futures.Future, attacher=None):
-        self._future = future
-        self._attached = attacher.submit(lambda: _attach(future.result())) if attacher is not None else None
+    def __init__(self, future: concurrent.futures.Future, attacher: concurrent.futures.Executor):
+        self._attached = attacher.submit(lambda: _attach(future.result()))
 
     def result(self, timeout=None):
         try:
-            if self._attached is not None:
-                return self._attached.result(timeout)
-            return _attach(self._future.result(timeout))
+            return self._attached.result(timeout)
         except concurrent.futures.process.BrokenProcessPool as e:
             raise DatasetError(f"a decode worker process died ({e}); if the main script starts the build at"
                                " import time, guard it with `if __name__ == '__main__':` (worker"

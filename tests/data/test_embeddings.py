@@ -270,7 +270,7 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
         # A record the worker cannot read: its error, naming the episode, reaches the caller.
         path, _, schema, meta, where = ds.decode_task(0)
         bad = decode_pool._Mapped(pool._pool.submit(decode_pool._decode_to_file, path, 99, schema, meta, where,
-                                                    pool.directory))
+                                                    pool.directory), pool._attacher)
         with pytest.raises(rlds.DatasetError, match="episode 'x0'.*cannot read the record"):
             bad.result()
     assert not scratch.exists()

@@ -2,6 +2,7 @@
 
 import json
 import math
+import types
 from pathlib import Path
 
 import jax
@@ -180,10 +181,11 @@ def test_labelling_during_a_cache_build_reraises_its_thread_error():
     from sarm_jax.label_progress import _LabelsDuringBuild
 
     during = _LabelsDuringBuild(None, None, (), [], np.array([0, 4]), 2, 2)  # no model: its thread fails
+    view = types.SimpleNamespace(directory=None)  # what EmbeddingStore reads of a cache up front
     during.stop()  # never started: nothing to wait for
-    during(object(), 0)
+    during(view, 0)
     during.stop(raise_error=False)  # the cache build failed too: its error is the one raised
-    during(object(), 0)
+    during(view, 0)
     with pytest.raises(AttributeError, match="config"):
         during.stop()
     assert not during.labelled.any()
