@@ -12,7 +12,8 @@
 #                again in the same process under other config.data settings (--variants: the
 #                former defaults, 15 processes with host staging, each half of it, threads);
 #   train_grid   the training default's step (packed storage, subset pre-pass), with a bf16
-#                first moment and without dropout;
+#                first moment and/or bf16 gradients of the large matrices; train_nodrop without
+#                dropout;
 #   train_profile  a device trace of the default step (kernel families, busy fraction);
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
@@ -45,9 +46,10 @@ if has label; then
     --variants="decode_workers=15,assemble=host;assemble=host;decode_workers=15;decode=threads"
 fi
 if has train; then
-  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics), and no dropout (what
-  # the step's random masks cost).
-  step train_grid 200 python3 $T $B --mu_dtype=float32,bfloat16 --dropout=0.1,0
+  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics) x bf16 gradients of the
+  # large matrices (half the gradient bytes), then no dropout (what the step's random masks cost).
+  step train_grid 200 python3 $T $B --mu_dtype=float32,bfloat16 --grad_dtype=float32,bfloat16
+  step train_nodrop 60 python3 $T $B --dropout=0
 fi
 if has train || [[ $what == profile ]]; then
   step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5

@@ -60,7 +60,7 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
-def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, gt_prob, prepass, b):
+def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass, b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=max(1, args.d_model // 64),
@@ -73,7 +73,8 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
                                                 mu_dtype=None if mu_dtype == "float32" else mu_dtype),
                                  gt_stage_prob=gt_prob, fuse_models=bool(fuse),
                                  flat_params="packed" if layout == "packed" else layout in ("flat", "flat_unpaired"),
-                                 prepass=prepass, pair_backbones=bool(fuse) and layout in ("flat", "paired_tree", "packed"))
+                                 prepass=prepass, pair_backbones=bool(fuse) and layout in ("flat", "paired_tree", "packed"),
+                                 grad_dtype=None if grad_dtype == "float32" else grad_dtype)
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch, over k different batches
@@ -103,10 +104,11 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
     print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
           f"compile {compile_s:.1f}s, params/model {count_params(learner.param_tree()['stage']) / 1e6:.1f}M, "
           f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {gt_prob}, "
-          f"attention {attention}, params {layout}, mu_dtype {mu_dtype}, prepass {prepass})", flush=True)
+          f"attention {attention}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, prepass {prepass})",
+          flush=True)
     if args.profile:
         logdir = os.path.join(args.profile,
-                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_g{gt_prob}_{prepass}")
+                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}")
         with jax.profiler.trace(logdir, create_perfetto_trace=True):
             for _ in range(args.profile_steps):
                 learner, info = step(learner, data)
@@ -131,6 +133,9 @@ def main(argv=None) -> list[float]:
                          "flat_unpaired (one vector in tree order), tree (per tensor), tree_flatopt (per tensor, "
                          "optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
+    ap.add_argument("--grad_dtype", default="float32",
+                    help="dtype list of the large matrices' gradients (float32, bfloat16: differentiated at their "
+                         "bfloat16 cast, half the gradient bytes)")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
@@ -146,7 +151,8 @@ def main(argv=None) -> list[float]:
     rng = np.random.default_rng(0)
     grid = itertools.product(args.attention.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
                              [float(x) for x in args.dropout.split(",")], args.layout.split(","),
-                             args.mu_dtype.split(","), [float(x) for x in args.gt_prob.split(",")],
+                             args.mu_dtype.split(","), args.grad_dtype.split(","),
+                             [float(x) for x in args.gt_prob.split(",")],
                              args.prepass.split(","),
                              [int(x) for x in args.batch.split(",")])
     rates = []

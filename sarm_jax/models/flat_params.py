@@ -181,6 +181,26 @@ class PairedLayout:
 STORAGE = (True, False, "packed")  # values of `store`'s `flat`
 
 
+def large_in(stored, layout, dtype):
+    """`stored` parameters with their large arrays cast to `dtype` (None: unchanged): a packed
+    layout's per-tensor matrices, otherwise every floating array of `PACK_BELOW` elements or more.
+
+    Differentiating the loss at this view gives those gradients in `dtype`: a bfloat16 step
+    then writes and reads half the gradient bytes (the matrices are cast to the compute dtype
+    inside the step anyway, so the forward pass is unchanged)."""
+    if dtype is None:
+        return stored
+    inner = layout.inner if isinstance(layout, PairedLayout) else layout
+
+    def cast(x):
+        big = jnp.issubdtype(x.dtype, jnp.floating) and x.size >= PACK_BELOW
+        return x.astype(dtype) if big else x
+
+    if isinstance(inner, PackedLayout):
+        return {"large": tuple(x.astype(dtype) for x in stored["large"]), "small": stored["small"]}
+    return jax.tree.map(cast, stored)
+
+
 def _inner_layout(tree, flat: bool | str) -> FlatLayout | PackedLayout | None:
     if flat not in STORAGE:
         raise ValueError(f"parameter storage flat={flat!r}; expected True (one vector), False (per tensor) or"

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, PackedLayout, PairedLayout, param_tree, store
+from sarm_jax.models.flat_params import FlatLayout, PackedLayout, PairedLayout, large_in, param_tree, store
 from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
@@ -72,16 +72,18 @@ class SARMLearner(struct.PyTreeNode):
     fuse_models: bool = struct.field(pytree_node=False, default=False)
     layout: FlatLayout | PackedLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
     prepass: str = struct.field(pytree_node=False, default="subset")
+    grad_dtype: Any = struct.field(pytree_node=False, default=None)  # of the large tensors' gradients
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
                gt_stage_prob: float = 0.75, fuse_models: bool = False,
                flat_params: bool | str = True, prepass: str = "subset",
-               pair_backbones: bool | None = None) -> "SARMLearner":
+               pair_backbones: bool | None = None, grad_dtype=None) -> "SARMLearner":
         """`pair_backbones` (default: `fuse_models`) stores the two backbones stacked, tensor by
         tensor, as the fused step reads them (`PairedLayout`); else the fused step stacks them
-        per step."""
+        per step.  `grad_dtype` (e.g. bfloat16, the compute dtype): the large matrices'
+        gradients in that dtype (`flat_params.large_in`); None keeps the parameters' float32."""
         if prepass not in PREPASS_MODES:
             raise ValueError(f"unknown stage pre-pass {prepass!r}; expected one of {PREPASS_MODES}")
         num_stages = tuple(int(k) for k in num_stages)
@@ -98,7 +100,8 @@ class SARMLearner(struct.PyTreeNode):
         pair = fuse_models if pair_backbones is None else pair_backbones
         params, layout = store(params, flat_params, (("stage", "subtask"), "backbone") if pair else None)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass)
+                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass,
+                   None if grad_dtype is None else jnp.dtype(grad_dtype))
 
     def param_tree(self, params=None):
         """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: this learner's)."""
@@ -248,9 +251,11 @@ def gradient_step(learner, batch):
     """One optimizer step of a learner with `loss(params, batch, rng)`; dropout keys from (rng, step).
 
     Works on the stored parameters as they are: with a flat layout the gradient, the optimizer
-    state and the update are single vectors."""
+    state and the update are single vectors.  A learner's `grad_dtype` differentiates at its
+    large tensors cast to that dtype; the optimizer still updates the float32 parameters."""
     rng = jax.random.fold_in(learner.rng, learner.step)
-    grads, info = jax.grad(learner.loss, has_aux=True)(learner.params, batch, rng)
+    view = large_in(learner.params, learner.layout, getattr(learner, "grad_dtype", None))
+    grads, info = jax.grad(learner.loss, has_aux=True)(view, batch, rng)
     updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
     info["grad_norm"] = optax.tree_utils.tree_norm(grads)
     return learner.replace(step=learner.step + 1, params=optax.apply_updates(learner.params, updates),

@@ -335,3 +335,50 @@ def test_predict_heads_equals_predict_under_each_protocol(learner):
         one = learner.predict(dict(batch, protocol=np.full_like(batch["protocol"], p)))["progress"]
         np.testing.assert_allclose(both[p], np.asarray(one), atol=1e-6)
     assert not np.allclose(both[0], both[1])  # the heads differ, so the check above can fail
+
+
+def test_large_in_casts_only_the_large_tensors():
+    """`grad_dtype`'s view: a packed layout's per-tensor matrices, else floating arrays of
+    PACK_BELOW elements or more, in the new dtype; everything else as stored."""
+    from sarm_jax.models.flat_params import PACK_BELOW, PackedLayout, large_in
+    tree = {"a": np.ones((3, 4), np.float32), "b": np.ones(3, np.float32)}
+    layout = PackedLayout.of(tree, threshold=10)
+    stored = layout.ravel(tree)
+    view = large_in(stored, layout, jnp.bfloat16)
+    assert [x.dtype for x in view["large"]] == [jnp.bfloat16] and view["small"].dtype == jnp.float32
+    assert large_in(stored, layout, None) is stored
+    big = {"w": np.ones(PACK_BELOW, np.float32), "b": np.ones(8, np.float32), "i": np.ones(PACK_BELOW, np.int32)}
+    cast = large_in(big, None, jnp.bfloat16)
+    assert (cast["w"].dtype, cast["b"].dtype, cast["i"].dtype) == (jnp.bfloat16, jnp.float32, jnp.int32)
+
+
+def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
+    """grad_dtype=bfloat16: the backbone matrices' gradients come back in bfloat16 and match
+    the float32 gradients to bfloat16 precision; parameters and moments stay float32, and training
+    follows the float32-gradient run."""
+    from sarm_jax.models.flat_params import large_in
+    batch = make_batch()
+    priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
+    backbone = dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dropout=0.0, dtype=jnp.bfloat16)
+    kw = dict(head_dim=16, fuse_models=True, flat_params="packed")
+    tx = make_optimizer(1e-3, 1e-3, 100, 1, 1.0)
+    ref = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, tx, **kw)
+    half = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, tx, grad_dtype="bfloat16",
+                              **kw)
+    assert len(half.params["large"]) >= 2  # the paired qkv and MLP matrices
+    rng = jax.random.PRNGKey(3)
+    g32 = jax.grad(lambda p: ref.loss(p, batch, rng)[0])(ref.params)
+    g16 = jax.grad(lambda p: half.loss(p, batch, rng)[0])(large_in(half.params, half.layout, half.grad_dtype))
+    assert {x.dtype for x in g16["large"]} == {jnp.dtype(jnp.bfloat16)} and g16["small"].dtype == jnp.float32
+    for a, b in zip(g32["large"], g16["large"]):
+        err = float(jnp.linalg.norm(a - b.astype(jnp.float32)) / jnp.linalg.norm(a))
+        assert err < 2e-2, err  # 0 on the CPU: the float32 gradient is the bf16 product's upcast
+    step = jax.jit(lambda l, b: l.update(b))
+    for _ in range(2):
+        ref, _ = step(ref, batch)
+        half, info = step(half, batch)
+    assert {x.dtype for x in jax.tree.leaves(half.params)} == {jnp.dtype(jnp.float32)}
+    assert {x.dtype for x in jax.tree.leaves(half.opt_state[1][0].mu)} == {jnp.dtype(jnp.float32)}
+    assert np.isfinite(float(info["grad_norm"]))
+    moved = [float(jnp.abs(a - b).max()) for a, b in zip(ref.params["large"], half.params["large"])]
+    assert max(moved) < 1e-4, moved
