@@ -52,7 +52,11 @@ if has train; then
   step train_nodrop 60 python3 $T $B --dropout=0
 fi
 if has train || [[ $what == profile ]]; then
-  step train_profile 70 python3 $T $B --profile="$OUT/prof" --profile_steps=5
+  step train_profile 70 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
+    python3 $T $B --profile="$OUT/prof" --profile_steps=5
+  # The training step's optimized HLO (the largest module), for reading its fusions offline.
+  big=$(ls -S /tmp/hlo/*after_optimizations.txt 2>/dev/null | head -1)
+  [[ -n $big ]] && gzip -c "$big" > "$OUT/train_step_hlo.txt.gz"
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
     cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"
