@@ -11,9 +11,9 @@
 #                processes here, encoder batches joined on the device), then the encode case
 #                again in the same process under other config.data settings (--variants: the
 #                former defaults, 15 processes with host staging, each half of it, threads);
-#   train_grid   the training default's step (packed storage, subset pre-pass), with a bf16
-#                first moment and/or bf16 gradients of the large matrices; train_nodrop without
-#                dropout;
+#   train_grid   the training default's step (packed storage, subset pre-pass), with bf16
+#                gradients of the large matrices (and their cast kept between steps); train_mu
+#                adds a bf16 first moment; train_nodrop without dropout;
 #   train_profile  a device trace of the default step (kernel families, busy fraction);
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
@@ -46,9 +46,11 @@ if has label; then
     --variants="decode_workers=15,assemble=host;assemble=host;decode_workers=15;decode=threads"
 fi
 if has train; then
-  # A bf16 first moment (train.adam_mu_dtype; not the default: numerics) x bf16 gradients of the
-  # large matrices (half the gradient bytes), then no dropout (what the step's random masks cost).
-  step train_grid 200 python3 $T $B --mu_dtype=float32,bfloat16 --grad_dtype=float32,bfloat16
+  # bf16 gradients of the large matrices (half the gradient bytes), with their bf16 cast kept
+  # between steps; that with a bf16 first moment (train.adam_mu_dtype; not the default:
+  # numerics); no dropout (what the step's random masks cost).
+  step train_grid 170 python3 $T $B --grad_dtype=float32,bfloat16,bfloat16+copy
+  step train_mu 70 python3 $T $B --mu_dtype=bfloat16 --grad_dtype=bfloat16+copy
   step train_nodrop 60 python3 $T $B --dropout=0
 fi
 if has train || [[ $what == profile ]]; then

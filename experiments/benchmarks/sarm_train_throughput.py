@@ -74,7 +74,8 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
                                  gt_stage_prob=gt_prob, fuse_models=bool(fuse),
                                  flat_params="packed" if layout == "packed" else layout in ("flat", "flat_unpaired"),
                                  prepass=prepass, pair_backbones=bool(fuse) and layout in ("flat", "paired_tree", "packed"),
-                                 grad_dtype=None if grad_dtype == "float32" else grad_dtype)
+                                 grad_dtype=None if grad_dtype == "float32" else grad_dtype.split("+")[0],
+                                 keep_compute_copy=grad_dtype.endswith("+copy"))
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch, over k different batches
@@ -135,7 +136,8 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
     ap.add_argument("--grad_dtype", default="float32",
                     help="dtype list of the large matrices' gradients (float32, bfloat16: differentiated at their "
-                         "bfloat16 cast, half the gradient bytes)")
+                         "bfloat16 cast, half the gradient bytes; bfloat16+copy: that cast kept between steps, "
+                         "written by the optimizer)")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")

@@ -181,24 +181,38 @@ class PairedLayout:
 STORAGE = (True, False, "packed")  # values of `store`'s `flat`
 
 
-def large_in(stored, layout, dtype):
+def _packed(layout) -> bool:
+    return isinstance(layout.inner if isinstance(layout, PairedLayout) else layout, PackedLayout)
+
+
+def large_in(stored, layout, dtype, copy=None):
     """`stored` parameters with their large arrays cast to `dtype` (None: unchanged): a packed
-    layout's per-tensor matrices, otherwise every floating array of `PACK_BELOW` elements or more.
+    layout's per-tensor matrices (`copy`: those already cast, see `compute_copy`), otherwise
+    every floating array of `PACK_BELOW` elements or more.
 
     Differentiating the loss at this view gives those gradients in `dtype`: a bfloat16 step
     then writes and reads half the gradient bytes (the matrices are cast to the compute dtype
     inside the step anyway, so the forward pass is unchanged)."""
     if dtype is None:
         return stored
-    inner = layout.inner if isinstance(layout, PairedLayout) else layout
+    if _packed(layout):
+        large = copy if copy is not None else tuple(x.astype(dtype) for x in stored["large"])
+        return {"large": tuple(large), "small": stored["small"]}
 
     def cast(x):
         big = jnp.issubdtype(x.dtype, jnp.floating) and x.size >= PACK_BELOW
         return x.astype(dtype) if big else x
 
-    if isinstance(inner, PackedLayout):
-        return {"large": tuple(x.astype(dtype) for x in stored["large"]), "small": stored["small"]}
     return jax.tree.map(cast, stored)
+
+
+def compute_copy(stored, layout, dtype):
+    """A packed layout's matrices cast to `dtype`, kept between steps: the optimizer writes them
+    in the kernel that updates the float32 ones, so no step reads the float32 matrices only to
+    cast them.  None without a dtype or a packed layout (nothing to keep)."""
+    if dtype is None or layout is None or not _packed(layout):
+        return None
+    return tuple(x.astype(dtype) for x in stored["large"])
 
 
 def _inner_layout(tree, flat: bool | str) -> FlatLayout | PackedLayout | None:
@@ -237,7 +251,9 @@ def as_tree_layout(learner):
         return learner
     opt_state = jax.tree.map(lambda x: layout.unravel(x) if layout.is_stored(x) else x, learner.opt_state,
                              is_leaf=layout.is_stored)
-    return learner.replace(params=layout.unravel(learner.params), opt_state=opt_state, layout=None)
+    # A kept compute-dtype copy is derived from the parameters: not saved, made again by as_layout.
+    copy = {"compute_copy": None} if getattr(learner, "compute_copy", None) is not None else {}
+    return learner.replace(params=layout.unravel(learner.params), opt_state=opt_state, layout=None, **copy)
 
 
 def as_layout(learner, layout: FlatLayout | PackedLayout | PairedLayout | None):
@@ -248,4 +264,7 @@ def as_layout(learner, layout: FlatLayout | PackedLayout | PairedLayout | None):
         raise ValueError("as_layout expects a per-tensor learner (see as_tree_layout)")
     is_params = lambda x: jax.tree.structure(x) == layout.treedef  # noqa: E731
     opt_state = jax.tree.map(lambda x: layout.ravel(x) if is_params(x) else x, learner.opt_state, is_leaf=is_params)
-    return learner.replace(params=layout.ravel(learner.params), opt_state=opt_state, layout=layout)
+    stored = learner.replace(params=layout.ravel(learner.params), opt_state=opt_state, layout=layout)
+    if getattr(learner, "keep_compute_copy", False):
+        stored = stored.replace(compute_copy=compute_copy(stored.params, layout, stored.grad_dtype))
+    return stored

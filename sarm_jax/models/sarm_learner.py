@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, PackedLayout, PairedLayout, large_in, param_tree, store
+from sarm_jax.models.flat_params import (FlatLayout, PackedLayout, PairedLayout, compute_copy, large_in, param_tree,
+                                         store)
 from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
@@ -73,17 +74,22 @@ class SARMLearner(struct.PyTreeNode):
     layout: FlatLayout | PackedLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
     prepass: str = struct.field(pytree_node=False, default="subset")
     grad_dtype: Any = struct.field(pytree_node=False, default=None)  # of the large tensors' gradients
+    compute_copy: Any = None  # the packed matrices in grad_dtype, kept between steps (keep_compute_copy)
+    keep_compute_copy: bool = struct.field(pytree_node=False, default=False)
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
                gt_stage_prob: float = 0.75, fuse_models: bool = False,
                flat_params: bool | str = True, prepass: str = "subset",
-               pair_backbones: bool | None = None, grad_dtype=None) -> "SARMLearner":
+               pair_backbones: bool | None = None, grad_dtype=None,
+               keep_compute_copy: bool = False) -> "SARMLearner":
         """`pair_backbones` (default: `fuse_models`) stores the two backbones stacked, tensor by
         tensor, as the fused step reads them (`PairedLayout`); else the fused step stacks them
         per step.  `grad_dtype` (e.g. bfloat16, the compute dtype): the large matrices'
-        gradients in that dtype (`flat_params.large_in`); None keeps the parameters' float32."""
+        gradients in that dtype (`flat_params.large_in`); None keeps the parameters' float32.
+        `keep_compute_copy` (with `grad_dtype` and packed storage) keeps those matrices cast
+        between steps (`flat_params.compute_copy`)."""
         if prepass not in PREPASS_MODES:
             raise ValueError(f"unknown stage pre-pass {prepass!r}; expected one of {PREPASS_MODES}")
         num_stages = tuple(int(k) for k in num_stages)
@@ -99,9 +105,11 @@ class SARMLearner(struct.PyTreeNode):
         # Fused steps read both backbones as one stacked tree: store their tensors side by side.
         pair = fuse_models if pair_backbones is None else pair_backbones
         params, layout = store(params, flat_params, (("stage", "subtask"), "backbone") if pair else None)
+        grad_dtype = None if grad_dtype is None else jnp.dtype(grad_dtype)
+        copy = compute_copy(params, layout, grad_dtype) if keep_compute_copy else None
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass,
-                   None if grad_dtype is None else jnp.dtype(grad_dtype))
+                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass, grad_dtype, copy,
+                   copy is not None)
 
     def param_tree(self, params=None):
         """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: this learner's)."""
@@ -254,12 +262,14 @@ def gradient_step(learner, batch):
     state and the update are single vectors.  A learner's `grad_dtype` differentiates at its
     large tensors cast to that dtype; the optimizer still updates the float32 parameters."""
     rng = jax.random.fold_in(learner.rng, learner.step)
-    view = large_in(learner.params, learner.layout, getattr(learner, "grad_dtype", None))
+    dtype, copy = getattr(learner, "grad_dtype", None), getattr(learner, "compute_copy", None)
+    view = large_in(learner.params, learner.layout, dtype, copy)
     grads, info = jax.grad(learner.loss, has_aux=True)(view, batch, rng)
     updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
     info["grad_norm"] = optax.tree_utils.tree_norm(grads)
-    return learner.replace(step=learner.step + 1, params=optax.apply_updates(learner.params, updates),
-                           opt_state=opt_state), info
+    params = optax.apply_updates(learner.params, updates)
+    kept = {} if copy is None else {"compute_copy": compute_copy(params, learner.layout, dtype)}
+    return learner.replace(step=learner.step + 1, params=params, opt_state=opt_state, **kept), info
 
 
 def pad_priors(proportions: Sequence[np.ndarray]) -> np.ndarray:

@@ -382,3 +382,31 @@ def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
     assert np.isfinite(float(info["grad_norm"]))
     moved = [float(jnp.abs(a - b).max()) for a, b in zip(ref.params["large"], half.params["large"])]
     assert max(moved) < 1e-4, moved
+
+
+def test_kept_compute_copy_trains_the_same_and_is_made_again_on_restore():
+    """keep_compute_copy: the bf16 matrices carried between steps are always the cast of the
+    float32 ones, training is bit-identical to casting each step, and the checkpoint form drops
+    the copy while converting back makes it again."""
+    from sarm_jax.models.flat_params import as_layout, as_tree_layout
+    batch = make_batch()
+    priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
+    backbone = dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dropout=0.1, dtype=jnp.bfloat16)
+    kw = dict(head_dim=16, fuse_models=True, flat_params="packed", grad_dtype="bfloat16")
+    tx = make_optimizer(1e-3, 1e-3, 100, 1, 1.0)
+    cast = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, tx, **kw)
+    kept = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, tx, keep_compute_copy=True,
+                              **kw)
+    assert cast.compute_copy is None and len(kept.compute_copy) == len(kept.params["large"])
+    step = jax.jit(lambda l, b: l.update(b))
+    for _ in range(2):
+        cast, _ = step(cast, batch)
+        kept, _ = step(kept, batch)
+    jax.tree.map(np.testing.assert_array_equal, kept.params, cast.params)
+    for c, p in zip(kept.compute_copy, kept.params["large"]):
+        assert c.dtype == jnp.bfloat16
+        np.testing.assert_array_equal(np.asarray(c, np.float32), np.asarray(p.astype(jnp.bfloat16), np.float32))
+    saved = as_tree_layout(kept)
+    assert saved.compute_copy is None and saved.layout is None
+    back = as_layout(saved, kept.layout)
+    jax.tree.map(np.testing.assert_array_equal, back.compute_copy, kept.compute_copy)
