@@ -134,10 +134,10 @@ def main(argv=None) -> list[float]:
                          "flat_unpaired (one vector in tree order), tree (per tensor), tree_flatopt (per tensor, "
                          "optax.flatten around AdamW)")
     ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
-    ap.add_argument("--grad_dtype", default="float32",
+    ap.add_argument("--grad_dtype", default="bfloat16+copy",
                     help="dtype list of the large matrices' gradients (float32, bfloat16: differentiated at their "
                          "bfloat16 cast, half the gradient bytes; bfloat16+copy: that cast kept between steps, "
-                         "written by the optimizer)")
+                         "written by the optimizer: the GPU training default, train.grad_dtype='auto')")
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")

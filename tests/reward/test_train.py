@@ -175,6 +175,12 @@ def test_param_storage_reads_the_config_field():
     assert adam_mu_dtype("float32") is None and adam_mu_dtype("bfloat16") == jax.numpy.bfloat16
     with pytest.raises(ConfigError, match="train.adam_mu_dtype must be 'float32' or 'bfloat16', got 'fp8'"):
         adam_mu_dtype("fp8")
+    from sarm_jax.train import gradient_dtype
+    bf16 = jax.numpy.dtype(jax.numpy.bfloat16)
+    assert gradient_dtype("auto", jax.numpy.float32) is None and gradient_dtype("auto", jax.numpy.bfloat16) == bf16
+    assert gradient_dtype("float32", jax.numpy.bfloat16) is None and gradient_dtype("bfloat16", jax.numpy.float32) == bf16
+    with pytest.raises(ConfigError, match="train.grad_dtype must be 'auto', 'float32' or 'bfloat16', got 'fp16'"):
+        gradient_dtype("fp16", jax.numpy.float32)
 
 
 def test_labelling_during_a_cache_build_reraises_its_thread_error():
@@ -189,3 +195,31 @@ def test_labelling_during_a_cache_build_reraises_its_thread_error():
     with pytest.raises(AttributeError, match="config"):
         during.stop()
     assert not during.labelled.any()
+
+
+def test_resume_with_the_kept_bfloat16_copy_gives_the_uninterrupted_result(data_dir, tmp_path, monkeypatch):
+    """The GPU step's storage (fused, packed, bf16 compute, train.grad_dtype auto: the matrices'
+    bf16 cast kept between steps) resumes from its checkpoint, which holds no copy, to the
+    uninterrupted run's parameters."""
+    from sarm_jax.models.sarm_learner import SARMLearner
+    created = []
+    create = SARMLearner.create.__func__
+    monkeypatch.setattr(SARMLearner, "create", classmethod(lambda cls, *a, **k: created.append(create(cls, *a, **k))
+                                                           or created[-1]))
+
+    def config(**train):
+        c = tiny_config(data_dir, max_steps=4, checkpoint_every_steps=2, **train)
+        c.model.update(dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dtype="bfloat16",
+                            fuse_models="true", flat_params="packed"))
+        return c
+    train_and_evaluate(config(), str(tmp_path / "full"))
+    assert created and created[0].keep_compute_copy and created[0].grad_dtype == np.dtype(jax.numpy.bfloat16)
+    assert len(created[0].compute_copy) >= 2 and all(x.dtype == jax.numpy.bfloat16 for x in created[0].compute_copy)
+    train_and_evaluate(config(halt_after_steps=2), str(tmp_path / "cut"))
+    train_and_evaluate(config(), str(tmp_path / "cut"))
+    (s1, a), (s2, b) = params_of(tmp_path / "full"), params_of(tmp_path / "cut")
+    assert s1 == s2 == 4 and a.get("compute_copy") is None
+    big = [x for x in jax.tree.leaves(a["params"]) if np.size(x) >= 1 << 20]
+    assert big and all(np.asarray(x).dtype == np.float32 for x in big)
+    for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
