@@ -85,7 +85,8 @@ def param_storage(value, fused_sarm: bool) -> bool | str:
 def adam_mu_dtype(name: str):
     """`train.adam_mu_dtype`: float32 (default) or bfloat16, AdamW's first moment stored at half
     precision (less optimizer memory traffic; on an H100 at the paper's size 8,338 vs 8,161
-    samples/s, paired per-tensor storage)."""
+    samples/s, paired per-tensor storage; on an H200 with packed storage and grad_dtype auto
+    9,573 vs 9,325)."""
     if str(name) not in ("float32", "bfloat16"):
         raise ConfigError(f"train.adam_mu_dtype must be 'float32' or 'bfloat16', got {name!r}")
     return None if str(name) == "float32" else jnp.bfloat16

@@ -11,9 +11,9 @@
 #                processes here, encoder batches joined on the device), then the encode case
 #                again in the same process under other config.data settings (--variants: the
 #                former defaults, 15 processes with host staging, each half of it, threads);
-#   train_grid   the training default's step (packed storage, subset pre-pass), with bf16
-#                gradients of the large matrices (and their cast kept between steps); train_mu
-#                adds a bf16 first moment; train_nodrop without dropout;
+#   train_grid   the training step (packed storage, subset pre-pass) with float32 gradients (the
+#                former default) and bf16 ones with their cast kept (the default), with and
+#                without dropout; train_mu the default with a bf16 first moment;
 #   train_profile  a device trace of the default step (kernel families, busy fraction);
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
@@ -46,12 +46,12 @@ if has label; then
     --variants="decode_workers=15,assemble=host;assemble=host;decode_workers=15;decode=threads"
 fi
 if has train; then
-  # bf16 gradients of the large matrices (half the gradient bytes), with their bf16 cast kept
-  # between steps; that with a bf16 first moment (train.adam_mu_dtype; not the default:
-  # numerics); no dropout (what the step's random masks cost).
-  step train_grid 170 python3 $T $B --grad_dtype=float32,bfloat16,bfloat16+copy
-  step train_mu 70 python3 $T $B --mu_dtype=bfloat16 --grad_dtype=bfloat16+copy
-  step train_nodrop 60 python3 $T $B --dropout=0
+  # The former (float32 gradients) and the current default (bf16 gradients of the large matrices,
+  # their cast kept between steps), each with and without dropout, in one process (between
+  # processes the figures move by a few percent); then a bf16 first moment (train.adam_mu_dtype;
+  # not the default: numerics).
+  step train_grid 180 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
+  step train_mu 100 python3 $T $B --mu_dtype=float32,bfloat16
 fi
 if has train || [[ $what == profile ]]; then
   step train_profile 70 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
@@ -73,7 +73,7 @@ fi
 if has flags; then
   # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options
   # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process
-  # (all: train_grid's first row is the baseline).
+  # (all: train_grid's second row, the default, is the baseline).
   [[ $what == flags ]] && step flags_default 80 python3 $T $B
   for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
            --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false; do
