@@ -98,8 +98,9 @@ def gradient_dtype(name, dtype):
     packed storage (the GPU default) the matrices' bfloat16 cast is also kept between steps.
 
     The float32 gradient of a matrix used in bfloat16 is the upcast of a bfloat16 product, so
-    this changes no value; it saves memory traffic (on an H200 at the paper's size: 9,325
-    against 9,205 samples/s)."""
+    this changes no value; the kept cast saves the step's reading of the float32 matrices (on an
+    H200 at the paper's size: 9,325 against 9,205 samples/s; bfloat16 gradients without the
+    kept cast, 9,200)."""
     text = str(name)
     if text == "auto":
         return None if jnp.dtype(dtype) == jnp.float32 else jnp.dtype(dtype)

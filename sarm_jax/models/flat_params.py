@@ -190,9 +190,11 @@ def large_in(stored, layout, dtype, copy=None):
     layout's per-tensor matrices (`copy`: those already cast, see `compute_copy`), otherwise
     every floating array of `PACK_BELOW` elements or more.
 
-    Differentiating the loss at this view gives those gradients in `dtype`: a bfloat16 step
-    then writes and reads half the gradient bytes (the matrices are cast to the compute dtype
-    inside the step anyway, so the forward pass is unchanged)."""
+    Differentiating the loss at this view gives those gradients in `dtype`.  The matrices are
+    cast to the compute dtype inside the step anyway, so the forward pass is unchanged, and the
+    float32 gradient of a matrix used in bfloat16 is the upcast of the bfloat16 one: the values
+    are the same.  What it changes is where the cast happens: outside the differentiated
+    function, so that a step can take it ready-made (`compute_copy`)."""
     if dtype is None:
         return stored
     if _packed(layout):

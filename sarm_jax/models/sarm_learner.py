@@ -260,11 +260,16 @@ def gradient_step(learner, batch):
 
     Works on the stored parameters as they are: with a flat layout the gradient, the optimizer
     state and the update are single vectors.  A learner's `grad_dtype` differentiates at its
-    large tensors cast to that dtype; the optimizer still updates the float32 parameters."""
+    large tensors cast to that dtype (or at its kept `compute_copy`); the optimizer still
+    updates the float32 parameters."""
     rng = jax.random.fold_in(learner.rng, learner.step)
     dtype, copy = getattr(learner, "grad_dtype", None), getattr(learner, "compute_copy", None)
     view = large_in(learner.params, learner.layout, dtype, copy)
     grads, info = jax.grad(learner.loss, has_aux=True)(view, batch, rng)
+    if view is not learner.params:
+        # Back to the parameters' dtype, so clipping's norm and AdamW see the float32 path's exact
+        # values; XLA fuses the upcast into its consumers, nothing float32 is written.
+        grads = jax.tree.map(lambda g, p: g.astype(p.dtype), grads, learner.params)
     updates, opt_state = learner.tx.update(grads, learner.opt_state, learner.params)
     info["grad_norm"] = optax.tree_utils.tree_norm(grads)
     params = optax.apply_updates(learner.params, updates)

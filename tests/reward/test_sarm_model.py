@@ -355,7 +355,7 @@ def test_large_in_casts_only_the_large_tensors():
 def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
     """grad_dtype=bfloat16: the backbone matrices' gradients come back in bfloat16 and match
     the float32 gradients to bfloat16 precision; parameters and moments stay float32, and training
-    follows the float32-gradient run."""
+    is the float32-gradient run's, value for value."""
     from sarm_jax.models.flat_params import large_in
     batch = make_batch()
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
@@ -380,8 +380,9 @@ def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
     assert {x.dtype for x in jax.tree.leaves(half.params)} == {jnp.dtype(jnp.float32)}
     assert {x.dtype for x in jax.tree.leaves(half.opt_state[1][0].mu)} == {jnp.dtype(jnp.float32)}
     assert np.isfinite(float(info["grad_norm"]))
-    moved = [float(jnp.abs(a - b).max()) for a, b in zip(ref.params["large"], half.params["large"])]
-    assert max(moved) < 1e-4, moved
+    # The same values: the float32 gradient is the bf16 one upcast, and clipping sees float32.
+    jax.tree.map(np.testing.assert_array_equal, half.params, ref.params)
+    jax.tree.map(np.testing.assert_array_equal, half.opt_state, ref.opt_state)
 
 
 def test_kept_compute_copy_trains_the_same_and_is_made_again_on_restore():
