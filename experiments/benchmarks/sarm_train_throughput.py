@@ -14,13 +14,14 @@ pre-pass, 60 steps): `--grad_dtype=float32,bfloat16,bfloat16+copy` (one process)
 samples/s (6.95 ms/step; the former default), 9,200 (6.96 ms), 9,325 (6.86 ms; now the
 default); in separate processes, bfloat16+copy with `--mu_dtype=bfloat16` 9,573 (6.69 ms),
 the former default without dropout 8,961 (7.14 ms, slower than with it) and the former
-default again 9,290 (the profiled process).  The 10,000 target is not met.  Profile of the
-former default (5 steps): 859 kernels/step, busy 6.89 of 7.06 ms; GEMMs 2.87 ms (cuBLAS 1.26,
-Triton GEMM fusions 1.61); the AdamW update fusions 0.83 ms (memory-bound: 28 bytes per
-parameter); the qkv bias gradients 0.29 ms (16 reductions of the attention's dq/dk/dv through a
-transposed layout) and the transposes of dq/dk/dv back to the projection's layout 0.47 ms; the
-parameter casts 0.27 ms (what the kept copy removes); all dropout masks in one threefry fusion
-0.17 ms.
+default again 9,290 (the profiled process).  Taken before f05a178 upcast the bf16 gradients
+for clipping and AdamW (the float32 path's own pattern; not re-measured).  The 10,000 target
+is not met.  Profile of the former default (5 steps): 859 kernels/step, busy 6.89 of 7.06 ms;
+GEMMs 2.87 ms (cuBLAS 1.26, Triton GEMM fusions 1.61); the AdamW update fusions 0.83 ms
+(memory-bound: 28 bytes per parameter); the qkv bias gradients 0.29 ms (16 reductions of the
+attention's dq/dk/dv through a transposed layout) and the transposes of dq/dk/dv back to the
+projection's layout 0.47 ms; the parameter casts 0.27 ms (what the kept copy removes); all
+dropout masks in one threefry fusion 0.17 ms.
 
 Measured before (one NVIDIA H100 80GB HBM3, 16 CPU cores, device tool, jax 0.11.2; batch 64,
 bf16, dropout 0.1, gt_prob 0.75, fused backbones, 60 steps, `gpu_round.sh all`):
