@@ -13,8 +13,10 @@
 #                former defaults, 15 processes with host staging, each half of it, threads);
 #   train_grid   the training step (packed storage, subset pre-pass) with float32 gradients (the
 #                former default) and bf16 ones with their cast kept (the default), with and
-#                without dropout; train_mu the default with a bf16 first moment;
-#   train_profile  a device trace of the default step (kernel families, busy fraction);
+#                without dropout; train_attention the heads_in_rows attention; train_mu the
+#                default with a bf16 first moment;
+#   train_profile  device traces (kernel families, busy fraction) and the optimized HLO of the
+#                default step and of heads_in_rows attention;
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
 # label / train / profile / flags: those parts alone.
@@ -51,14 +53,18 @@ if has train; then
   # processes the figures move by a few percent); then a bf16 first moment (train.adam_mu_dtype;
   # not the default: numerics).
   step train_grid 180 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
+  # All heads in one product per sample (no dq/dk/dv transposes, a contiguous qkv bias gradient).
+  step train_attention 100 python3 $T $B --attention=xla,heads_in_rows
   step train_mu 100 python3 $T $B --mu_dtype=float32,bfloat16
 fi
 if has train || [[ $what == profile ]]; then
-  step train_profile 70 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
-    python3 $T $B --profile="$OUT/prof" --profile_steps=5
-  # The training step's optimized HLO (the largest module), for reading its fusions offline.
-  big=$(ls -S /tmp/hlo/*after_optimizations.txt 2>/dev/null | head -1)
-  [[ -n $big ]] && gzip -c "$big" > "$OUT/train_step_hlo.txt.gz"
+  step train_profile 120 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
+    python3 $T $B --attention=xla,heads_in_rows --profile="$OUT/prof" --profile_steps=5
+  # The training steps' optimized HLO (the two largest modules; module numbers follow the
+  # compile order, xla first), for reading their fusions offline.
+  for f in $(ls -S /tmp/hlo/*after_optimizations.txt 2>/dev/null | head -2); do
+    gzip -c "$f" > "$OUT/$(basename "$f").gz"
+  done
   # Traces live 4 folders down, deeper than the device tool brings back: copy them up.
   for f in $(find "$OUT/prof" -name perfetto_trace.json.gz 2>/dev/null); do
     cp "$f" "$OUT/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$f")")")")").json.gz"

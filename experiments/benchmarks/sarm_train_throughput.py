@@ -156,7 +156,8 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
-    ap.add_argument("--attention", default="xla", help="xla or cudnn (list)")
+    ap.add_argument("--attention", default="xla", help="list of xla, cudnn, heads_in_rows (all heads in one product "
+                                                       "per sample, no transposes around it)")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
     ap.add_argument("--prepass", default="subset", help="stage pre-pass list: full (whole batch), subset (only the "
                                                       "rows conditioned on the prediction, inference mode)")

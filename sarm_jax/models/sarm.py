@@ -25,13 +25,41 @@ from sarm_jax.data.annotations import progress_from_stage_tau
 NEG_INF = -1e9
 
 
+ATTENTION = ("xla", "cudnn", "heads_in_rows")
+
+
+def attention_heads_in_rows(q, k, v, key_mask):
+    """Softmax attention of [B, T, N, H] queries over [B, S, N, H] keys/values (`key_mask` [B, S])
+    with every head in one product per sample: the rows are (token, head) pairs, and a pair
+    attends only to keys of its own head.
+
+    The scores of all head pairs are computed and those of other heads masked, N times the
+    arithmetic of per-head products, which at the windows here (27 tokens, 12 heads) is small
+    beside what it removes: the per-head products of `jax.nn.dot_product_attention` read and
+    write their operands heads-major, so the projections around them need transposes (and the
+    qkv bias gradient a strided reduction) in every layer.  Here each operand is a [T*N, H]
+    view of the projection's own layout.  Same arithmetic as the "xla" implementation (float32
+    scores and softmax, probabilities in the input dtype) up to summation order."""
+    b, t, n, h = q.shape
+    s = k.shape[1]
+    scores = jnp.einsum("bih,bjh->bij", q.reshape(b, t * n, h), k.reshape(b, s * n, h),
+                        preferred_element_type=jnp.float32) * (h ** -0.5)
+    same_head = (jnp.arange(t * n) % n)[:, None] == (jnp.arange(s * n) % n)[None, :]
+    allowed = same_head[None] & jnp.repeat(key_mask, n, axis=1)[:, None, :]
+    scores = jnp.where(allowed, scores, NEG_INF)
+    probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
+    return jnp.einsum("bij,bjh->bih", probs, v.reshape(b, s * n, h)).reshape(b, t, n, h)
+
+
 class EncoderBlock(nn.Module):
     d_model: int
     num_heads: int
     mlp_dim: int
     dropout: float = 0.0
     dtype: jnp.dtype = jnp.float32
-    attention: str = "xla"  # jax.nn.dot_product_attention implementation: xla or cudnn (GPU, bf16)
+    # jax.nn.dot_product_attention's "xla" or "cudnn" (GPU, bf16), or "heads_in_rows"
+    # (`attention_heads_in_rows`: all heads in one product, no transposes around it).
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x, key_mask, deterministic: bool):
@@ -39,7 +67,21 @@ class EncoderBlock(nn.Module):
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        t = x.shape[1]
+        if self.attention not in ATTENTION:
+            raise ValueError(f"unknown attention {self.attention!r}; expected one of {ATTENTION}")
+        if self.attention == "heads_in_rows":
+            attn = attention_heads_in_rows(q, k, v, key_mask)
+        else:
+            attn = self._dot_product_attention(q, k, v, key_mask)
+        attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
+        x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
+        h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
+        h = nn.Dense(self.mlp_dim, dtype=self.dtype, name="mlp_in")(h)
+        h = nn.Dense(self.d_model, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
+        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+
+    def _dot_product_attention(self, q, k, v, key_mask):
+        t = q.shape[1]
         if self.attention == "cudnn":
             # cuDNN's fused training kernels take sequence lengths in multiples of 64 and the mask
             # as a bias of the full [heads, T, T] shape (its vmap rule, for fused backbones, needs
@@ -47,16 +89,10 @@ class EncoderBlock(nn.Module):
             tp = -(-t // 64) * 64
             q, k, v = (jnp.pad(a, ((0, 0), (0, tp - t), (0, 0), (0, 0))) for a in (q, k, v))
             key_mask = jnp.pad(key_mask, ((0, 0), (0, tp - t)))
-            mask = jnp.broadcast_to(key_mask[:, None, None, :], (x.shape[0], self.num_heads, tp, tp))
+            mask = jnp.broadcast_to(key_mask[:, None, None, :], (q.shape[0], self.num_heads, tp, tp))
         else:
             mask = key_mask[:, None, None, :]
-        attn = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.attention)[:, :t]
-        attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
-        x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
-        h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
-        h = nn.Dense(self.mlp_dim, dtype=self.dtype, name="mlp_in")(h)
-        h = nn.Dense(self.d_model, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
-        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.attention)[:, :t]
 
 
 class ConvFrameEncoder(nn.Module):
