@@ -77,7 +77,7 @@ if has label; then
   step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
 fi
 if has flags; then
-  # The step is launch-bound (about 1,000 small kernels beside 3.2 ms of GEMMs): XLA options
+  # The step runs 859 kernels, most of them small, beside 2.9 ms of GEMMs (H200): XLA options
   # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process
   # (all: train_grid's second row, the default, is the baseline).
   [[ $what == flags ]] && step flags_default 80 python3 $T $B

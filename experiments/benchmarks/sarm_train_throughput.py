@@ -124,7 +124,8 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
           flush=True)
     if args.profile:
         logdir = os.path.join(args.profile,
-                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}")
+                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}"
+                              .replace("+", "_"))  # plain names: the device tool returns no others
         with jax.profiler.trace(logdir, create_perfetto_trace=True):
             for _ in range(args.profile_steps):
                 learner, info = step(learner, data)
