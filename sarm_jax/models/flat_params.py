@@ -181,24 +181,28 @@ class PairedLayout:
 STORAGE = (True, False, "packed")  # values of `store`'s `flat`
 
 
-def _packed(layout) -> bool:
-    return isinstance(layout.inner if isinstance(layout, PairedLayout) else layout, PackedLayout)
+def _inner(layout):
+    """The storage of `layout`'s tensors: a paired layout's inner one."""
+    return layout.inner if isinstance(layout, PairedLayout) else layout
 
 
 def large_in(stored, layout, dtype, copy=None):
     """`stored` parameters with their large arrays cast to `dtype` (None: unchanged): a packed
-    layout's per-tensor matrices (`copy`: those already cast, see `compute_copy`), otherwise
-    every floating array of `PACK_BELOW` elements or more.
+    layout's per-tensor matrices (`copy`: those already cast, see `compute_copy`), in a
+    per-tensor tree every floating array of `PACK_BELOW` elements or more.  One flat vector is
+    left as it is: it also holds tensors used in float32 (the heads' outputs), which a cast
+    would round.
 
     Differentiating the loss at this view gives those gradients in `dtype`.  The matrices are
     cast to the compute dtype inside the step anyway, so the forward pass is unchanged, and the
     float32 gradient of a matrix used in bfloat16 is the upcast of the bfloat16 one: the values
     are the same.  What it changes is where the cast happens: outside the differentiated
     function, so that a step can take it ready-made (`compute_copy`)."""
-    if dtype is None:
+    inner = _inner(layout)
+    if dtype is None or isinstance(inner, FlatLayout):
         return stored
-    if _packed(layout):
-        large = copy if copy is not None else tuple(x.astype(dtype) for x in stored["large"])
+    if isinstance(inner, PackedLayout):
+        large = copy if copy is not None else compute_copy(stored, layout, dtype)
         return {"large": tuple(large), "small": stored["small"]}
 
     def cast(x):
@@ -212,7 +216,7 @@ def compute_copy(stored, layout, dtype):
     """A packed layout's matrices cast to `dtype`, kept between steps: the optimizer writes them
     in the kernel that updates the float32 ones, so no step reads the float32 matrices only to
     cast them.  None without a dtype or a packed layout (nothing to keep)."""
-    if dtype is None or layout is None or not _packed(layout):
+    if dtype is None or not isinstance(_inner(layout), PackedLayout):
         return None
     return tuple(x.astype(dtype) for x in stored["large"])
 

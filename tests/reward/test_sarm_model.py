@@ -385,6 +385,26 @@ def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
     jax.tree.map(np.testing.assert_array_equal, half.opt_state, ref.opt_state)
 
 
+def test_bfloat16_gradients_leave_a_flat_vector_as_it_is():
+    """One flat parameter vector (the GPU storage of unfused models) also holds the heads'
+    float32 tensors: grad_dtype casts none of it, so training is the float32 run's."""
+    from sarm_jax.models.flat_params import large_in
+    batch = make_batch()
+    priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
+    backbone = dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dropout=0.0, dtype=jnp.bfloat16)
+    tx = make_optimizer(1e-3, 1e-3, 100, 1, 1.0)
+    runs = []
+    for grad_dtype in (None, "bfloat16"):
+        learner = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, tx, head_dim=16,
+                                     flat_params=True, grad_dtype=grad_dtype, keep_compute_copy=True)
+        assert learner.params.size >= 1 << 20 and learner.compute_copy is None
+        assert large_in(learner.params, learner.layout, learner.grad_dtype) is learner.params
+        for _ in range(2):
+            learner, _ = jax.jit(lambda l, b: l.update(b))(learner, batch)
+        runs.append(learner.params)
+    np.testing.assert_array_equal(runs[1], runs[0])
+
+
 def test_kept_compute_copy_trains_the_same_and_is_made_again_on_restore():
     """keep_compute_copy: the bf16 matrices carried between steps are always the cast of the
     float32 ones, training is bit-identical to casting each step, and the checkpoint form drops
