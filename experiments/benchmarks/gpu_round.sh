@@ -11,12 +11,12 @@
 #                processes here, encoder batches joined on the device), then the encode case
 #                again in the same process under other config.data settings (--variants: the
 #                former defaults, 15 processes with host staging, each half of it, threads);
-#   train_grid   the training step (packed storage, subset pre-pass) with float32 gradients (the
-#                former default) and bf16 ones with their cast kept (the default), with and
-#                without dropout; train_attention the heads_in_rows attention; train_mu the
-#                default with a bf16 first moment;
+#   train_*      the training step (packed storage, subset pre-pass): cuDNN's fused attention
+#                against XLA's (the default); the default with a bf16 first moment; float32
+#                gradients (the former default) and bf16 ones with their cast kept (the
+#                default), with and without dropout;
 #   train_profile  device traces (kernel families, busy fraction) and the optimized HLO of the
-#                default step and of heads_in_rows attention;
+#                default step and of the cuDNN-attention step;
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
 # label / train / profile / flags: those parts alone.
@@ -48,18 +48,19 @@ if has label; then
     --variants="decode_workers=15,assemble=host;assemble=host;decode_workers=15;decode=threads"
 fi
 if has train; then
-  # The former (float32 gradients) and the current default (bf16 gradients of the large matrices,
-  # their cast kept between steps), each with and without dropout, in one process (between
-  # processes the figures move by a few percent); then a bf16 first moment (train.adam_mu_dtype;
-  # not the default: numerics).
-  step train_grid 180 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
-  # All heads in one product per sample (no dq/dk/dv transposes, a contiguous qkv bias gradient).
-  step train_attention 100 python3 $T $B --attention=xla,heads_in_rows
-  step train_mu 100 python3 $T $B --mu_dtype=float32,bfloat16
+  # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
+  # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
+  # of 7.4 ms on the H100 in session 9) against the default; a bf16 first moment
+  # (train.adam_mu_dtype; not the default: numerics); the former default (float32 gradients)
+  # against the current one, with and without dropout, in one process (between processes the
+  # figures move by about 1%).
+  step train_attention 100 python3 $T $B --attention=xla,cudnn
+  step train_mu 80 python3 $T $B --mu_dtype=float32,bfloat16
+  step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
 fi
 if has train || [[ $what == profile ]]; then
   step train_profile 120 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
-    python3 $T $B --attention=xla,heads_in_rows --profile="$OUT/prof" --profile_steps=5
+    python3 $T $B --attention=xla,cudnn --profile="$OUT/prof" --profile_steps=5
   # The training steps' optimized HLO (the two largest modules; module numbers follow the
   # compile order, xla first), for reading their fusions offline.
   for f in $(ls -S /tmp/hlo/*after_optimizations.txt 2>/dev/null | head -2); do
@@ -77,12 +78,14 @@ if has label; then
   step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
 fi
 if has flags; then
-  # The step runs 859 kernels, most of them small, beside 2.9 ms of GEMMs (H200): XLA options
-  # that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its own process
-  # (all: train_grid's second row, the default, is the baseline).
+  # XLA options that fuse GEMM epilogues or capture more of the step in CUDA graphs, each in its
+  # own process.  Session 9 (H100): all within 2% of the default (8,591 samples/s): cublaslt
+  # 8,617, graph_min_graph_size=1 8,625, triton_gemm_any 8,580, command buffers off 8,409;
+  # --xla_gpu_enable_triton_gemm=false fails (cublasLtMatmul: "the requested functionality is
+  # not supported", with or without command buffers), so it is not run.
   [[ $what == flags ]] && step flags_default 80 python3 $T $B
   for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
-           --xla_gpu_triton_gemm_any=true --xla_gpu_enable_triton_gemm=false; do
+           --xla_gpu_triton_gemm_any=true; do
     name=$(printf %s "${f#--xla_gpu_}" | tr -c 'a-zA-Z0-9_' '_')
     step "flags_$name" 80 env XLA_FLAGS="$f" python3 $T $B
   done

@@ -53,6 +53,17 @@ Modes
   `config.data` fields, in the same process, after the main plan.
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
 --episodes=24 --frames=500 --budget-s=130`, every head in one pass):
+  session 9, at 9853fdc (the current defaults: 8 decode processes, device assembly), encode
+  steady, dataset frames/s: `gpu_round.sh label` (24 episodes, 12,000 frames): the default 7,290
+  (target NOT met; end-to-end 2,641), then in the same process 15 processes + host 7,177, 8 +
+  host 13,818, 15 + device 13,996, threads 5,644.  With `--episodes=48` (24,000 frames, the
+  fixed cost weighs half as much) `--budget-s=330 --variants="assemble=device;assemble=host;
+  assemble=device"`: the default 10,441 (met; end-to-end 4,329), then 10,183 (device), 10,939
+  (host), 14,222 (device).  So the default meets 10,000 in 3 of its 4 runs of 24,000 frames
+  but not in its one run of 12,000: the steady figure subtracts a ~3 s fixed cost from a 4.5-5.5
+  s call and moves by +-30% between runs of one setting; the settings differ less than that.
+  Cached steady 46,173 / 45,429 (target 20,000 met), the labelling loop alone 45,267 / 45,806.
+  `--clip-probe`: bf16 CLIP alone 42,148 frames/s on device-resident input at batch 1024.
   session 7, one call of `gpu_round.sh label` at f3bd8ca (labelling overlapped with the cache
   build; a slow host: setup 58 s, first call 33.5 s, against about 30 s and 27-29 s before),
   `--budget-s=200 --variants="decode_workers=8;assemble=device;decode_workers=8,assemble=device"`,

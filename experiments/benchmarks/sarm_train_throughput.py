@@ -8,6 +8,19 @@ Paper size by default: two models of 8 layers x 768 (about 59M parameters each),
 Inputs are random: the step's cost does not depend on their values.  Prints one line per
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
+Measured on one NVIDIA H100 80GB HBM3 (16 CPU cores, device tool, jax 0.11.2; session 9, at
+9853fdc + gpu_round.sh reordered; packed storage, batch 64, bf16, dropout 0.1, gt_prob 0.75,
+subset pre-pass, 60 steps; each line one process): the default (bf16 gradients, cast kept)
+8,638 samples/s (7.41 ms/step), 8,599, 8,591 and 8,620 (profiled) in four processes; with
+`--mu_dtype=bfloat16` 8,775 (7.29 ms); `--grad_dtype=float32,bfloat16+copy --dropout=0.1,0`:
+8,420 (float32 gradients, the former default), 8,567, and without dropout 8,176 / 8,418 (again
+slower than with it).  The heads-in-rows attention (all heads in one product per sample, other
+heads' scores masked; since removed) ran 7,009 (9.13 ms): its 12x score arithmetic and
+softmax took more than the transposes it removed, and XLA still transposed dq/dk/dv.  XLA
+options (gpu_round.sh flags) moved nothing beyond 2%.  The 10,000 target is not met.  Profile
+of the default (5 steps): 836 kernels/step, busy 7.44 of 7.60 ms; the AdamW fusions (writing
+the kept bf16 copy) 1.17 ms; the dq/dk/dv transposes 0.53 ms; the qkv bias gradients 0.29 ms.
+
 Measured on one NVIDIA H200 (16 CPU cores, device tool, jax 0.11.2; session 8, at 4f74afa,
 `gpu_round.sh train`; packed storage, batch 64, bf16, dropout 0.1, gt_prob 0.75, subset
 pre-pass, 60 steps): `--grad_dtype=float32,bfloat16,bfloat16+copy` (one process): 9,205
@@ -157,8 +170,7 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--dropout", default="0.1")
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
-    ap.add_argument("--attention", default="xla", help="list of xla, cudnn, heads_in_rows (all heads in one product "
-                                                       "per sample, no transposes around it)")
+    ap.add_argument("--attention", default="xla", help="list of xla, cudnn")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
     ap.add_argument("--prepass", default="subset", help="stage pre-pass list: full (whole batch), subset (only the "
                                                       "rows conditioned on the prediction, inference mode)")

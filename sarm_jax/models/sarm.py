@@ -25,30 +25,7 @@ from sarm_jax.data.annotations import progress_from_stage_tau
 NEG_INF = -1e9
 
 
-ATTENTION = ("xla", "cudnn", "heads_in_rows")
-
-
-def attention_heads_in_rows(q, k, v, key_mask):
-    """Softmax attention of [B, T, N, H] queries over [B, S, N, H] keys/values (`key_mask` [B, S])
-    with every head in one product per sample: the rows are (token, head) pairs, and a pair
-    attends only to keys of its own head.
-
-    The scores of all head pairs are computed and those of other heads masked, N times the
-    arithmetic of per-head products, which at the windows here (27 tokens, 12 heads) is small
-    beside what it removes: the per-head products of `jax.nn.dot_product_attention` read and
-    write their operands heads-major, so the projections around them need transposes (and the
-    qkv bias gradient a strided reduction) in every layer.  Here each operand is a [T*N, H]
-    view of the projection's own layout.  Same arithmetic as the "xla" implementation (float32
-    scores and softmax, probabilities in the input dtype) up to summation order."""
-    b, t, n, h = q.shape
-    s = k.shape[1]
-    scores = jnp.einsum("bih,bjh->bij", q.reshape(b, t * n, h), k.reshape(b, s * n, h),
-                        preferred_element_type=jnp.float32) * (h ** -0.5)
-    same_head = (jnp.arange(t * n) % n)[:, None] == (jnp.arange(s * n) % n)[None, :]
-    allowed = same_head[None] & jnp.repeat(key_mask, n, axis=1)[:, None, :]
-    scores = jnp.where(allowed, scores, NEG_INF)
-    probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-    return jnp.einsum("bij,bjh->bih", probs, v.reshape(b, s * n, h)).reshape(b, t, n, h)
+ATTENTION = ("xla", "cudnn")
 
 
 class EncoderBlock(nn.Module):
@@ -57,8 +34,7 @@ class EncoderBlock(nn.Module):
     mlp_dim: int
     dropout: float = 0.0
     dtype: jnp.dtype = jnp.float32
-    # jax.nn.dot_product_attention's "xla" or "cudnn" (GPU, bf16), or "heads_in_rows"
-    # (`attention_heads_in_rows`: all heads in one product, no transposes around it).
+    # jax.nn.dot_product_attention's "xla" or "cudnn" (GPU, bf16).
     attention: str = "xla"
 
     @nn.compact
@@ -69,10 +45,7 @@ class EncoderBlock(nn.Module):
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.attention not in ATTENTION:
             raise ValueError(f"unknown attention {self.attention!r}; expected one of {ATTENTION}")
-        if self.attention == "heads_in_rows":
-            attn = attention_heads_in_rows(q, k, v, key_mask)
-        else:
-            attn = self._dot_product_attention(q, k, v, key_mask)
+        attn = self._dot_product_attention(q, k, v, key_mask)
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
@@ -83,10 +56,11 @@ class EncoderBlock(nn.Module):
     def _dot_product_attention(self, q, k, v, key_mask):
         t = q.shape[1]
         if self.attention == "cudnn":
-            # cuDNN's fused training kernels take sequence lengths in multiples of 64 and the mask
-            # as a bias of the full [heads, T, T] shape (its vmap rule, for fused backbones, needs
-            # the heads too): pad queries, keys (masked) and values, drop the padded query rows.
-            tp = -(-t // 64) * 64
+            # cuDNN's fused training kernels with a bias (the mask becomes one) take even sequence
+            # lengths, and the bias in the full [heads, T, T] shape (its vmap rule, for fused
+            # backbones, needs the heads too): pad queries, keys (masked) and values by one token
+            # where T is odd, drop the padded query row.
+            tp = t + t % 2
             q, k, v = (jnp.pad(a, ((0, 0), (0, tp - t), (0, 0), (0, 0))) for a in (q, k, v))
             key_mask = jnp.pad(key_mask, ((0, 0), (0, tp - t)))
             mask = jnp.broadcast_to(key_mask[:, None, None, :], (q.shape[0], self.num_heads, tp, tp))

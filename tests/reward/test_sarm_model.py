@@ -433,52 +433,10 @@ def test_kept_compute_copy_trains_the_same_and_is_made_again_on_restore():
     jax.tree.map(np.testing.assert_array_equal, back.compute_copy, kept.compute_copy)
 
 
-def test_heads_in_rows_attention_equals_per_head_attention():
-    """attention="heads_in_rows" (all heads in one product per sample, other heads' scores
-    masked) gives jax.nn.dot_product_attention's outputs and gradients, masked keys included,
-    and the same model parameters; an unknown name is refused with the choices."""
-    from sarm_jax.models.sarm import ATTENTION, EncoderBlock, attention_heads_in_rows
-    rng = np.random.default_rng(0)
-    q, k, v = (jnp.asarray(rng.normal(size=(3, 5, 4, 8)), jnp.float32) for _ in range(3))
-    key_mask = jnp.asarray(rng.random((3, 5)) < 0.7).at[:, 0].set(True)
-    ref = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], implementation="xla")
-    np.testing.assert_allclose(attention_heads_in_rows(q, k, v, key_mask), ref, rtol=1e-5, atol=1e-5)
-    # A masked key changes nothing.
-    k2 = k.at[~key_mask].set(100.0)
-    np.testing.assert_allclose(attention_heads_in_rows(q, k2, v, key_mask), ref, rtol=1e-5, atol=1e-5)
-    x = jnp.asarray(rng.normal(size=(3, 5, 32)), jnp.float32)
-    blocks = {a: EncoderBlock(32, 4, 64, attention=a) for a in ("xla", "heads_in_rows")}
-    params = blocks["xla"].init(jax.random.PRNGKey(0), x, key_mask, True)
-    assert jax.tree.structure(params) == jax.tree.structure(blocks["heads_in_rows"].init(jax.random.PRNGKey(0), x,
-                                                                                          key_mask, True))
-
-    def loss(p, a):
-        return jnp.sum(blocks[a].apply(p, x, key_mask, True) ** 2)
-    np.testing.assert_allclose(loss(params, "heads_in_rows"), loss(params, "xla"), rtol=1e-5)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
-                 jax.grad(loss)(params, "heads_in_rows"), jax.grad(loss)(params, "xla"))
-    assert "heads_in_rows" in ATTENTION
-    with pytest.raises(ValueError, match="unknown attention 'flash'; expected one of"):
+def test_unknown_attention_is_refused_with_the_choices():
+    from sarm_jax.models.sarm import ATTENTION, EncoderBlock
+    x = jnp.zeros((2, 5, 32), jnp.float32)
+    key_mask = jnp.ones((2, 5), bool)
+    assert ATTENTION == ("xla", "cudnn")
+    with pytest.raises(ValueError, match=r"unknown attention 'flash'; expected one of \('xla', 'cudnn'\)"):
         EncoderBlock(32, 4, 64, attention="flash").init(jax.random.PRNGKey(0), x, key_mask, True)
-
-
-def test_fused_step_with_heads_in_rows_attention_matches_xla_attention():
-    """The fused training step (vmapped backbones, bf16 compute, packed storage) with
-    heads_in_rows attention has the xla attention step's loss and gradient, to bf16 precision,
-    and trains."""
-    batch = make_batch()
-    priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
-    out = {}
-    for a in ("xla", "heads_in_rows"):
-        learner = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors,
-                                     {**BACKBONE, "attention": a, "dtype": jnp.bfloat16},
-                                     make_optimizer(1e-3, 1e-3, 100, 1, 1.0), head_dim=16, fuse_models=True,
-                                     flat_params="packed")
-        (loss, _), grads = jax.value_and_grad(learner.loss, has_aux=True)(learner.params, batch,
-                                                                           jax.random.PRNGKey(1), True)
-        trained, info = jax.jit(lambda l, b: l.update(b))(learner, batch)
-        trained, info = jax.jit(lambda l, b: l.update(b))(trained, batch)
-        out[a] = (float(loss), jnp.concatenate([jnp.ravel(g) for g in jax.tree.leaves(grads)]), float(info["loss"]))
-    (l1, g1, t1), (l2, g2, t2) = out["xla"], out["heads_in_rows"]
-    assert l2 == pytest.approx(l1, rel=2e-2) and t2 == pytest.approx(t1, rel=2e-2)
-    assert float(jnp.linalg.norm(g2 - g1) / jnp.linalg.norm(g1)) < 5e-2
