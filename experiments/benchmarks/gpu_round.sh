@@ -42,10 +42,10 @@ T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
 if has label; then
-  # The defaults (here: 8 decode processes, batches joined on the device; session 7: 12,526
-  # frames/s in one run), then the former defaults and their halves again in the same process.
-  step label 240 $L --episodes=24 --budget-s=200 \
-    --variants="decode_workers=15,assemble=host;assemble=host;decode_workers=15;decode=threads"
+  # The defaults (here: 8 decode processes, batches joined on the device), then host staging and
+  # 15 processes again in the same process; 24,000 frames and the fastest of 3 runs per dataset
+  # (session 9: single runs of 12,000 frames moved the steady figure by +-30%, 7,290-14,222).
+  step label 280 $L --episodes=48 --budget-s=240 --variants="assemble=host;decode_workers=15"
 fi
 if has train; then
   # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused

@@ -45,7 +45,9 @@ Modes
   loop's own `seconds` from the label json written by label_dataset (both heads; it includes
   the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
   write, including the CLIP image function's trace/compile).
-  Each cached call runs `--cached-repeats` times and the fastest counts.  `--decode-threads`
+  Each cached call runs `--cached-repeats` times and each encode call (warm-up and main, and
+  per variant) `--encode-repeats` times from no cache; the fastest counts, and the steady rate
+  from the median wall clocks is printed beside it (one run each moved the figure by +-30%).  `--decode-threads`
   first times decoding alone with each thread count (`--decode-processes`: worker-process
   count); `--clip-probe` times the CLIP image function alone; `--cprofile` writes the main
   thread's profile of the encode call.  `--variants="decode_workers=8;assemble=device"` runs
@@ -537,20 +539,28 @@ def encode_variants(args, budget: Budget, model, learner, warm: Path, main: Path
         try:
             runs = {}
             for name, ds in (("warm", warm), ("main", main)):
-                shutil.rmtree(default_cache_root(ds), ignore_errors=True)
-                runs[name] = timed_label(model, learner, ds, f"bench_variant_{name}", batch, args.verbose,
-                                         decode=fields.get("decode", args.decode))
+                tries = []
+                for _ in range(args.encode_repeats):
+                    shutil.rmtree(default_cache_root(ds), ignore_errors=True)
+                    tries.append(timed_label(model, learner, ds, f"bench_variant_{name}", batch, args.verbose,
+                                             decode=fields.get("decode", args.decode)))
+                runs[name] = min(tries, key=lambda r: r["wall_s"])
+                runs[name]["all_wall_s"] = [r["wall_s"] for r in tries]
         finally:
             data.update(old)
         r, w = runs["main"], runs["warm"]
         steady = _rate(r["frames"] - w["frames"], r["wall_s"] - w["wall_s"])
+        median = _steady_of_medians(r, w)
         bs = r["build_stats"]
-        res[tag] = {"encode_steady_frames_per_s": steady, "encode_frames_per_s": _rate(r["frames"], r["wall_s"]),
+        res[tag] = {"encode_steady_frames_per_s": steady, "encode_steady_median_frames_per_s": median,
+                    "all_wall_s": r["all_wall_s"], "warm_all_wall_s": w["all_wall_s"],
+                    "encode_frames_per_s": _rate(r["frames"], r["wall_s"]),
                     "decode_wait_s": bs.get("decode_wait_s"), "encode_s": bs.get("encode_s"),
                     "label_loop_s": r["label_loop_s"], "label_during_build_s": r["label_during_build_s"],
                     "frames_during_build": r["frames_during_build"], "decode": bs.get("decode"),
                     "prefetch": bs.get("prefetch")}
-        print(f"variant {tag}: encode steady {steady:9,.0f} dataset frames/s, end-to-end"
+        print(f"variant {tag}: encode steady {steady:9,.0f} dataset frames/s (fastest of {_walls(r)} and of"
+              f" {_walls(w)} s; from the medians {median:,.0f}), end-to-end"
               f" {_rate(r['frames'], r['wall_s']):,.0f} ({r['wall_s']:.2f} s); build: {bs.get('prefetch')} decode"
               f" {bs.get('decode')}, waited {bs.get('decode_wait_s', float('nan')):.2f} s, encoder calls"
               f" {bs.get('encode_s', float('nan')):.2f} s; labelling after it {r['label_loop_s']:.2f} s, during it"
@@ -560,6 +570,15 @@ def encode_variants(args, budget: Budget, model, learner, warm: Path, main: Path
 
 def _rate(n: float, seconds: float) -> float:
     return n / seconds if seconds > 0 else float("nan")
+
+
+def _steady_of_medians(main: dict, warm: dict) -> float:
+    """The two-point steady rate from the median wall clock of each dataset's runs."""
+    return _rate(main["frames"] - warm["frames"], float(np.median(main["all_wall_s"]) - np.median(warm["all_wall_s"])))
+
+
+def _walls(run: dict) -> str:
+    return ", ".join(f"{t:.2f}" for t in run["all_wall_s"])
 
 
 def bench_dataset(args, budget: Budget) -> dict:
@@ -612,20 +631,29 @@ def bench_dataset(args, budget: Budget) -> dict:
         cc_dir = work / "jax_cache" if args.compile_cache else None
         with persistent_compile_cache(cc_dir):
             runs = {}
-            plan = [("cold", warm, False), ("warm_encode", warm, True), ("warm_cached", warm, False)]
+            plan = [("cold", warm), ("warm_encode", warm), ("warm_cached", warm)]
             if main is not None:
-                plan += [("encode", main, False), ("cached", main, False)]
-            for tag, ds, drop_cache in plan:
+                plan += [("encode", main), ("cached", main)]
+            for tag, ds in plan:
                 if not budget.allows(f"label_dataset {tag}"):
                     continue
-                if drop_cache:
-                    shutil.rmtree(default_cache_root(ds))
-                # Cached calls are short next to their fixed costs: the fastest of a few runs
-                # keeps the two-point steady figure from being noise.
-                repeats = args.cached_repeats if tag.endswith("cached") else 1
-                tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose,
-                                     args.cprofile if tag == "encode" else "", args.decode) for _ in range(repeats)]
+                # Every call is short next to its fixed costs: the fastest of a few runs keeps
+                # the two-point steady figure from being noise.  Encode runs start without a
+                # cache each time (the main dataset has none before its first).
+                if tag.endswith("cached"):
+                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, "", args.decode)
+                             for _ in range(args.cached_repeats)]
+                elif tag == "cold":
+                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, "", args.decode)]
+                else:
+                    tries = []
+                    for i in range(args.encode_repeats):
+                        shutil.rmtree(default_cache_root(ds), ignore_errors=True)
+                        profile = args.cprofile if tag == "encode" and i == 0 else ""
+                        tries.append(timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, profile,
+                                                 args.decode))
                 runs[tag] = min(tries, key=lambda r: r["wall_s"])
+                runs[tag]["all_wall_s"] = [r["wall_s"] for r in tries]
             if main is not None and args.variants:
                 res["variants"] = encode_variants(args, budget, model, learner, warm, main, batch)
         heads = len(model.protocols)
@@ -651,11 +679,14 @@ def bench_dataset(args, budget: Budget) -> dict:
             if w is not None and r["wall_s"] > w["wall_s"]:
                 steady = (n - w["frames"]) / (r["wall_s"] - w["wall_s"])
                 overhead = w["wall_s"] - w["frames"] / steady
+                median = _steady_of_medians(r, w)
                 res.update({f"{case}_steady_frames_per_s": steady, f"{case}_steady_frames_per_s_per_head": steady * heads,
-                            f"{case}_fixed_s": overhead})
+                            f"{case}_fixed_s": overhead, f"{case}_steady_median_frames_per_s": median,
+                            f"{case}_all_wall_s": r["all_wall_s"], f"warm_{case}_all_wall_s": w["all_wall_s"]})
                 print(f"({'a' if case == 'encode' else 'b'}) {case:6s} steady:     {steady:9,.0f} dataset frames/s"
                       f" ({steady * heads:9,.0f} per head) = ({n:,} - {w['frames']:,}) frames / ({r['wall_s']:.2f} -"
-                      f" {w['wall_s']:.2f}) s of wall clock; fixed cost per call {overhead:.2f} s", flush=True)
+                      f" {w['wall_s']:.2f}) s of wall clock, the fastest of {_walls(r)} and of {_walls(w)} s;"
+                      f" fixed cost per call {overhead:.2f} s; from the medians {median:,.0f}", flush=True)
             loop = r["label_loop_s"] + r["label_during_build_s"]
             res[f"{case}_label_during_build_s"] = r["label_during_build_s"]
             res[f"{case}_frames_during_build"] = r["frames_during_build"]
@@ -775,6 +806,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--verbose", action="store_true", help="show label_dataset's own output")
     ap.add_argument("--cached-repeats", dest="cached_repeats", type=int, default=3,
                     help="dataset: runs of each cached labelling call; the fastest counts")
+    ap.add_argument("--encode-repeats", dest="encode_repeats", type=int, default=3,
+                    help="dataset: runs of each encode call (warm-up and main, also per variant), each without a"
+                         " cache; the fastest counts, the median-based figure is printed beside it")
     ap.add_argument("--decode-threads", dest="decode_threads", default="",
                     help="dataset: first time decoding the main dataset alone with these thread counts (1,4,15)")
     ap.add_argument("--decode-processes", dest="decode_processes", default="",

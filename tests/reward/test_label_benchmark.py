@@ -33,7 +33,7 @@ def _positive(x) -> bool:
 
 def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
     res = _script().main(["--source=dataset", "--clip=tiny", *TINY_MODEL, f"--episodes={EPISODES}",
-                          f"--frames={FRAMES}", "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--keep",
+                          f"--frames={FRAMES}", "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--keep", "--encode-repeats=2",
                           "--decode-threads=1,2", "--decode-processes=1", f"--cprofile={tmp_path / 'encode.prof.txt'}",
                           "--clip-probe", "--h2d-probe"])
     n = EPISODES * FRAMES
@@ -45,6 +45,14 @@ def test_dataset_mode_labels_every_frame_and_reuses_the_cache(tmp_path, capsys):
         assert 0 < res[f"{case}_label_loop_s"] <= res[f"{case}_wall_s"]
         if f"{case}_steady_frames_per_s" in res:  # two-point rate; absent only if timing noise inverts it
             assert _positive(res[f"{case}_steady_frames_per_s"])
+            # The fastest run of each dataset counts (encode: --encode-repeats=2, cached: 3 by default).
+            walls, warm_walls = res[f"{case}_all_wall_s"], res[f"warm_{case}_all_wall_s"]
+            assert len(walls) == len(warm_walls) == (2 if case == "encode" else 3)
+            assert res[f"{case}_wall_s"] == min(walls)
+            assert res[f"{case}_steady_frames_per_s"] == pytest.approx((n - FRAMES) / (min(walls) - min(warm_walls)))
+            if np.median(walls) > np.median(warm_walls):
+                assert res[f"{case}_steady_median_frames_per_s"] == pytest.approx(
+                    (n - FRAMES) / (np.median(walls) - np.median(warm_walls)))
     # Labelled while the cache built (batch 32 of 20-frame episodes), none when it exists.
     assert res["encode_frames_during_build"] == 32 and res["cached_frames_during_build"] == 0
     assert _positive(res["decode_1_threads_frames_per_s"]) and _positive(res["decode_2_threads_frames_per_s"])
@@ -101,11 +109,12 @@ def test_arrays_mode_and_budget_guard(capsys):
 def test_encode_variants_rerun_the_encode_case_under_config_data_settings(tmp_path):
     res = _script().main(["--source=dataset", "--clip=tiny", *TINY_MODEL, "--episodes=2", f"--frames={FRAMES}",
                           "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--cached-repeats=1",
-                          "--variants=decode_workers=1;assemble=device,decode=threads"])
+                          "--encode-repeats=1", "--variants=decode_workers=1;assemble=device,decode=threads"])
     variants = res["variants"]
     assert list(variants) == ["decode_workers=1", "assemble=device,decode=threads"]
     for v in variants.values():
         assert _positive(v["encode_frames_per_s"]) and v["decode"] == "threads" and v["label_loop_s"] > 0
+        assert len(v["all_wall_s"]) == len(v["warm_all_wall_s"]) == 1
     assert variants["decode_workers=1"]["prefetch"] == 1
     with pytest.raises(SystemExit, match="'workers=2' is not FIELD=VALUE"):
         _script().parse_variants("workers=2")
