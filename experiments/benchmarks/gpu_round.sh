@@ -50,12 +50,11 @@ fi
 if has train; then
   # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
   # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
-  # of 7.4 ms on the H100 in session 9) against the default; a bf16 first moment
-  # (train.adam_mu_dtype; not the default: numerics); the former default (float32 gradients)
-  # against the current one, with and without dropout, in one process (between processes the
-  # figures move by about 1%).
-  step train_attention 100 python3 $T $B --attention=xla,cudnn
-  step train_mu 80 python3 $T $B --mu_dtype=float32,bfloat16
+  # of 7.4 ms on the H100 in session 9) against the default, each with a float32 and a bf16
+  # first moment (train.adam_mu_dtype; not the default: numerics); the former default (float32
+  # gradients) against the current one, with and without dropout, in one process (between
+  # processes the figures move by about 1%).
+  step train_attention 160 python3 $T $B --attention=xla,cudnn --mu_dtype=float32,bfloat16
   step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
 fi
 if has train || [[ $what == profile ]]; then
