@@ -105,6 +105,8 @@ def get_config(arg=None):
     c.model.fuse_models = "auto"  # both backbones in one vmapped step (on GPUs; same arithmetic)
     c.model.flat_params = "auto"  # GPUs: fused SARM per tensor with the small tensors packed, else one vector
     c.model.stage_prepass = "subset"  # a fixed count per batch sees the predicted stage; "full": Bernoulli
+    c.model.attention = "xla"  # or "cudnn" (GPUs, bf16): jax.nn.dot_product_attention's implementation
+    c.model.attention_keys = "mask"  # or "lengths": valid tokens first, key lengths instead of a mask
 
     c.train = ml_collections.ConfigDict()
     c.train.optimizer = "adamw"  # [paper]

@@ -9,14 +9,13 @@
 # all (about 10 min; what does not fit the call's 600 s is cut, last first):
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
 #                processes here, encoder batches joined on the device), then the encode case
-#                again in the same process under other config.data settings (--variants: the
-#                former defaults, 15 processes with host staging, each half of it, threads);
+#                again in the same process with host staging and with 15 processes (--variants);
 #   train_*      the training step (packed storage, subset pre-pass): cuDNN's fused attention
-#                against XLA's (the default); the default with a bf16 first moment; float32
-#                gradients (the former default) and bf16 ones with their cast kept (the
-#                default), with and without dropout;
+#                against XLA's (the default), keys masked or as lengths; the default with a bf16
+#                first moment; float32 gradients (the former default) and bf16 ones with their
+#                cast kept (the default), with and without dropout;
 #   train_profile  device traces (kernel families, busy fraction) and the optimized HLO of the
-#                default step and of the cuDNN-attention step;
+#                cuDNN-attention steps;
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
 # label / train / profile / flags: those parts alone.
@@ -50,18 +49,20 @@ fi
 if has train; then
   # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
   # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
-  # of 7.4 ms on the H100 in session 9) against the default, each with a float32 and a bf16
-  # first moment (train.adam_mu_dtype; not the default: numerics); the former default (float32
-  # gradients) against the current one, with and without dropout, in one process (between
-  # processes the figures move by about 1%).
-  step train_attention 160 python3 $T $B --attention=xla,cudnn --mu_dtype=float32,bfloat16
+  # of 7.4 ms on the H100 in session 9) against the default, with the mask as a bias (padded to
+  # an even length) and as key lengths (valid tokens first: no bias); then a bf16 first moment
+  # (train.adam_mu_dtype; not the default: numerics); the former default (float32 gradients)
+  # against the current one, with and without dropout, in one process (between processes the
+  # figures move by about 1%).
+  step train_attention 170 python3 $T $B --attention=xla,cudnn --attention_keys=mask,lengths
+  step train_mu 80 python3 $T $B --mu_dtype=float32,bfloat16
   step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
 fi
 if has train || [[ $what == profile ]]; then
   step train_profile 120 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
-    python3 $T $B --attention=xla,cudnn --profile="$OUT/prof" --profile_steps=5
+    python3 $T $B --attention=cudnn --attention_keys=mask,lengths --profile="$OUT/prof" --profile_steps=5
   # The training steps' optimized HLO (the two largest modules; module numbers follow the
-  # compile order, xla first), for reading their fusions offline.
+  # compile order, mask first), for reading their fusions offline (session 9 has the xla step's).
   for f in $(ls -S /tmp/hlo/*after_optimizations.txt 2>/dev/null | head -2); do
     gzip -c "$f" > "$OUT/$(basename "$f").gz"
   done

@@ -88,12 +88,13 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
-def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass, b):
+def run_config(args, mesh, rng, attention, keys, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass,
+               b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=max(1, args.d_model // 64),
                     mlp_dim=4 * args.d_model, dropout=dropout, dtype=dtype,
-                    attention=attention)
+                    attention=attention, attention_keys=keys)
     batch = random_batch(rng, b)
     learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
                                  pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
@@ -133,11 +134,11 @@ def run_config(args, mesh, rng, attention, fuse, prng, dropout, layout, mu_dtype
     print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
           f"compile {compile_s:.1f}s, params/model {count_params(learner.param_tree()['stage']) / 1e6:.1f}M, "
           f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {gt_prob}, "
-          f"attention {attention}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, prepass {prepass})",
+          f"attention {attention}, keys {keys}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, prepass {prepass})",
           flush=True)
     if args.profile:
         logdir = os.path.join(args.profile,
-                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}"
+                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{keys}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}"
                               .replace("+", "_"))  # plain names: the device tool returns no others
         with jax.profiler.trace(logdir, create_perfetto_trace=True):
             for _ in range(args.profile_steps):
@@ -171,6 +172,8 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--prng", default="threefry2x32", help="jax_default_prng_impl values, comma-separated")
     ap.add_argument("--fuse", default="1", help="fuse the two backbones into one vmapped step (0/1 list)")
     ap.add_argument("--attention", default="xla", help="list of xla, cudnn")
+    ap.add_argument("--attention_keys", default="mask", help="list of mask (invalid keys masked in place), lengths "
+                                                           "(valid tokens first, per-sample key lengths: no bias)")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
     ap.add_argument("--prepass", default="subset", help="stage pre-pass list: full (whole batch), subset (only the "
                                                       "rows conditioned on the prediction, inference mode)")
@@ -180,7 +183,7 @@ def main(argv=None) -> list[float]:
     mesh = parallel.make_mesh()
     print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
     rng = np.random.default_rng(0)
-    grid = itertools.product(args.attention.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
+    grid = itertools.product(args.attention.split(","), args.attention_keys.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
                              [float(x) for x in args.dropout.split(",")], args.layout.split(","),
                              args.mu_dtype.split(","), args.grad_dtype.split(","),
                              [float(x) for x in args.gt_prob.split(",")],

@@ -26,6 +26,7 @@ NEG_INF = -1e9
 
 
 ATTENTION = ("xla", "cudnn")
+ATTENTION_KEYS = ("mask", "lengths")
 
 
 class EncoderBlock(nn.Module):
@@ -38,14 +39,20 @@ class EncoderBlock(nn.Module):
     attention: str = "xla"
 
     @nn.compact
-    def __call__(self, x, key_mask, deterministic: bool):
+    def __call__(self, x, key_mask, deterministic: bool, key_lengths=None):
+        """`key_lengths` [B] (optional): the valid keys are each sample's first key_lengths[b]
+        (`key_mask` is that prefix), and the attention takes the lengths instead of a mask."""
         head_dim = self.d_model // self.num_heads
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.attention not in ATTENTION:
             raise ValueError(f"unknown attention {self.attention!r}; expected one of {ATTENTION}")
-        attn = self._dot_product_attention(q, k, v, key_mask)
+        if key_lengths is None:
+            attn = self._dot_product_attention(q, k, v, key_mask)
+        else:
+            attn = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=key_lengths,
+                                                implementation=self.attention)
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
@@ -113,6 +120,13 @@ class Backbone(nn.Module):
     text_vocab: int = 0  # > 0: the task text is an id into a learned table (no frozen text encoder)
     dtype: jnp.dtype = jnp.float32
     attention: str = "xla"
+    # "mask": invalid tokens are masked out as keys in place.  "lengths": the valid tokens are
+    # moved to the front of the sequence first (stable order), so the attention takes per-sample
+    # key lengths instead of a mask: cuDNN then needs no bias, and with it none of a bias's
+    # constraints (even lengths, the full [heads, T, T] shape).  The encoder is permutation-
+    # equivariant (positions are carried by token content only), so the outputs, put back in
+    # order, are the same.
+    attention_keys: str = "mask"
 
     @nn.compact
     def __call__(self, inputs: dict, slot_condition=None, deterministic: bool = True):
@@ -144,13 +158,22 @@ class Backbone(nn.Module):
             text = nn.Dense(self.d_model, dtype=self.dtype, name="text_proj")(inputs["text"].astype(self.dtype))
         seq = jnp.concatenate([text[:, None], tokens.reshape(b, w * m, self.d_model)], axis=1)
         key_mask = jnp.concatenate([jnp.ones((b, 1), bool), jnp.repeat(mask, m, axis=1)], axis=1)
-        x = seq
+        if self.attention_keys not in ATTENTION_KEYS:
+            raise ValueError(f"unknown attention_keys {self.attention_keys!r}; expected one of {ATTENTION_KEYS}")
+        x, key_lengths, order = seq, None, None
+        if self.attention_keys == "lengths":
+            order = jnp.argsort(~key_mask, axis=1, stable=True)
+            x = jnp.take_along_axis(seq, order[..., None], axis=1)
+            key_lengths = key_mask.sum(axis=1, dtype=jnp.int32)
+            key_mask = jnp.arange(key_mask.shape[1])[None, :] < key_lengths[:, None]
         for i in range(self.num_layers):
             x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype, self.attention,
                              name=f"block{i}")(
-                x, key_mask, deterministic
+                x, key_mask, deterministic, key_lengths
             )
         x = nn.LayerNorm(dtype=self.dtype, name="ln_final")(x)
+        if order is not None:
+            x = jnp.take_along_axis(x, jnp.argsort(order, axis=1)[..., None], axis=1)
         return x[:, 1:].reshape(b, w, m * self.d_model)
 
 

@@ -440,3 +440,52 @@ def test_unknown_attention_is_refused_with_the_choices():
     assert ATTENTION == ("xla", "cudnn")
     with pytest.raises(ValueError, match=r"unknown attention 'flash'; expected one of \('xla', 'cudnn'\)"):
         EncoderBlock(32, 4, 64, attention="flash").init(jax.random.PRNGKey(0), x, key_mask, True)
+
+
+def test_attention_keys_lengths_equals_masking_in_place():
+    """attention_keys="lengths" (valid tokens moved to the front, per-sample key lengths instead of
+    a mask) has the same parameters, outputs and gradients as masking in place, and masked slots
+    still change nothing; an unknown value is refused with the choices."""
+    from sarm_jax.models.sarm import Backbone
+    batch = make_batch()
+    batch["mask"][0, :3] = False  # invalid slots before valid ones: the order really changes
+    inputs = {k: jnp.asarray(batch[k]) for k in ("frames", "text", "state", "mask")}
+    models = {keys: Backbone(**BACKBONE, encoder="clip", attention_keys=keys) for keys in ("mask", "lengths")}
+    params = models["mask"].init(jax.random.PRNGKey(0), inputs)
+    assert jax.tree.structure(params) == jax.tree.structure(models["lengths"].init(jax.random.PRNGKey(0), inputs))
+    out = {keys: m.apply(params, inputs) for keys, m in models.items()}
+    valid = np.asarray(batch["mask"])
+    np.testing.assert_allclose(np.asarray(out["lengths"])[valid], np.asarray(out["mask"])[valid], rtol=1e-5, atol=1e-5)
+
+    def loss(p, keys, x):
+        return jnp.sum(jnp.where(x["mask"][..., None], models[keys].apply(p, x), 0.0) ** 2)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
+                 jax.grad(loss)(params, "lengths", inputs), jax.grad(loss)(params, "mask", inputs))
+    other = dict(inputs, frames=inputs["frames"].at[~inputs["mask"]].set(100.0))
+    np.testing.assert_allclose(loss(params, "lengths", other), loss(params, "lengths", inputs), rtol=1e-6)
+    # Training mode (dropout) runs through the reordered sequence too.
+    drop = Backbone(**{**BACKBONE, "dropout": 0.5}, encoder="clip", attention_keys="lengths")
+    y = drop.apply(params, inputs, None, False, rngs={"dropout": jax.random.PRNGKey(1)})
+    assert y.shape == out["mask"].shape and not np.allclose(np.asarray(y), np.asarray(out["mask"]))
+    with pytest.raises(ValueError, match=r"unknown attention_keys 'bias'; expected one of \('mask', 'lengths'\)"):
+        Backbone(**BACKBONE, encoder="clip", attention_keys="bias").init(jax.random.PRNGKey(0), inputs)
+
+
+def test_fused_step_with_key_lengths_matches_masking():
+    """The fused training step (vmapped backbones, bf16, packed storage, stage pre-pass) with
+    attention_keys="lengths" has the masking step's loss and gradient to bf16 precision."""
+    batch = make_batch()
+    batch["mask"][:, 0] = False
+    priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
+    out = {}
+    for keys in ("mask", "lengths"):
+        learner = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES, priors,
+                                     {**BACKBONE, "attention_keys": keys, "dtype": jnp.bfloat16},
+                                     make_optimizer(1e-3, 1e-3, 100, 1, 1.0), head_dim=16, fuse_models=True,
+                                     flat_params="packed", gt_stage_prob=0.5)
+        (loss, _), grads = jax.value_and_grad(learner.loss, has_aux=True)(learner.params, batch,
+                                                                           jax.random.PRNGKey(1), True)
+        out[keys] = (float(loss), jnp.concatenate([jnp.ravel(g) for g in jax.tree.leaves(grads)]))
+    (l1, g1), (l2, g2) = out["mask"], out["lengths"]
+    assert l2 == pytest.approx(l1, rel=2e-2)
+    assert float(jnp.linalg.norm(g2 - g1) / jnp.linalg.norm(g1)) < 5e-2

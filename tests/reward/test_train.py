@@ -181,6 +181,14 @@ def test_param_storage_reads_the_config_field():
     assert gradient_dtype("float32", jax.numpy.bfloat16) is None and gradient_dtype("bfloat16", jax.numpy.float32) == bf16
     with pytest.raises(ConfigError, match="train.grad_dtype must be 'auto', 'float32' or 'bfloat16', got 'fp16'"):
         gradient_dtype("fp16", jax.numpy.float32)
+    from sarm_jax.train import backbone_config
+    c = configlib.load_config(str(REPO / "configs/tshirt_sarm.py"))
+    assert backbone_config(c, 0)["attention"] == "xla" and backbone_config(c, 0)["attention_keys"] == "mask"
+    c.model.attention_keys = "lengths"
+    assert backbone_config(c, 0)["attention_keys"] == "lengths"
+    c.model.attention = "flash"
+    with pytest.raises(ConfigError, match=r"model.attention must be one of \('xla', 'cudnn'\), got 'flash'"):
+        backbone_config(c, 0)
 
 
 def test_labelling_during_a_cache_build_reraises_its_thread_error():

@@ -13,11 +13,16 @@ def test_train_benchmark_runs_each_configuration(capsys):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32",
-                         "--layout=flat,flat_unpaired,paired_tree,packed,tree_flatopt", "--mu_dtype=bfloat16", "--grad_dtype=bfloat16+copy", "--gt_prob=0.5",
-                         "--prepass=subset", "--fuse=1"])
+                         "--layout=flat,flat_unpaired,paired_tree,packed,tree_flatopt", "--mu_dtype=bfloat16",
+                         "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset", "--fuse=1"])
     out = capsys.readouterr().out
     assert len(rates) == 5 and all(math.isfinite(r) and r > 0 for r in rates), out
     assert "failed" not in out
-    assert out.count("samples/s") == 5 and "params flat," in out and "params tree_flatopt" in out
+    assert out.count("samples/s") == 5 and out.count("keys mask") == 5
+    assert "params flat," in out and "params tree_flatopt" in out
     assert "params flat_unpaired" in out and "params paired_tree" in out and "params packed" in out and "prepass subset" in out
     assert "mu_dtype bfloat16" in out and "grad_dtype bfloat16+copy" in out and "gt_prob 0.5" in out
+    rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32", "--layout=packed",
+                         "--gt_prob=0.5", "--attention_keys=lengths"])
+    out = capsys.readouterr().out
+    assert len(rates) == 1 and math.isfinite(rates[0]) and rates[0] > 0 and "keys lengths, params packed" in out, out
