@@ -57,6 +57,10 @@ bf16, dropout 0.1, gt_prob 0.75, fused backbones, 60 steps, `gpu_round.sh all`):
   Earlier sessions (per-tensor + optax.flatten): fused 5,728, separate models 4,810 at batch
   64; separate 5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (other H100s).
 
+Every configuration starts from the same parameters and batch, so each line's step-0 loss and
+gradient norm agree across implementations of the same arithmetic (storage layouts, attention
+implementations; to bf16 precision in bf16): a check that each computes it.  Key lengths
+agree with masking without dropout (they reorder the tokens, and so where dropout falls).
 `--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
 device's busy fraction, kernels per step and the costliest kernel families; `--dropout` and
 `--prng` take comma-separated lists, run as separate configurations in one process.
@@ -88,14 +92,14 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
-def run_config(args, mesh, rng, attention, keys, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass,
+def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass,
                b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=max(1, args.d_model // 64),
                     mlp_dim=4 * args.d_model, dropout=dropout, dtype=dtype,
                     attention=attention, attention_keys=keys)
-    batch = random_batch(rng, b)
+    batch = random_batch(np.random.default_rng(0), b)  # the same batch in every configuration
     learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
                                  pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
                                  make_optimizer(5e-5, 1e-3, 10_000, 100, 1.0, flat=layout == "tree_flatopt",
@@ -121,6 +125,9 @@ def run_config(args, mesh, rng, attention, keys, fuse, prng, dropout, layout, mu
     learner, info = step(learner, data)
     jax.block_until_ready(info)
     compile_s = time.perf_counter() - t0
+    # The same parameters and batch in every configuration: the first step's figures agree across
+    # implementations of one arithmetic (attention, storage, keys), a check that each computes it.
+    first = f"step-0 loss {float(np.ravel(info['loss'])[0]):.5f} grad norm {float(np.ravel(info['grad_norm'])[0]):.5f}"
     for _ in range(3):
         learner, info = step(learner, data)
     jax.block_until_ready(info)
@@ -134,8 +141,8 @@ def run_config(args, mesh, rng, attention, keys, fuse, prng, dropout, layout, mu
     print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
           f"compile {compile_s:.1f}s, params/model {count_params(learner.param_tree()['stage']) / 1e6:.1f}M, "
           f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {gt_prob}, "
-          f"attention {attention}, keys {keys}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, prepass {prepass})",
-          flush=True)
+          f"attention {attention}, keys {keys}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, "
+          f"prepass {prepass}; {first})", flush=True)
     if args.profile:
         logdir = os.path.join(args.profile,
                               f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{keys}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}"
@@ -182,8 +189,8 @@ def main(argv=None) -> list[float]:
     args = ap.parse_args(argv)
     mesh = parallel.make_mesh()
     print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
-    rng = np.random.default_rng(0)
-    grid = itertools.product(args.attention.split(","), args.attention_keys.split(","), [int(x) for x in args.fuse.split(",")], args.prng.split(","),
+    grid = itertools.product(args.attention.split(","), args.attention_keys.split(","),
+                             [int(x) for x in args.fuse.split(",")], args.prng.split(","),
                              [float(x) for x in args.dropout.split(",")], args.layout.split(","),
                              args.mu_dtype.split(","), args.grad_dtype.split(","),
                              [float(x) for x in args.gt_prob.split(",")],
@@ -192,7 +199,7 @@ def main(argv=None) -> list[float]:
     rates = []
     for config in grid:
         try:
-            rates.append(run_config(args, mesh, rng, *config))
+            rates.append(run_config(args, mesh, *config))
         except Exception as e:  # one failing configuration (e.g. a cuDNN shape) must not end the sweep
             print(f"{config}: failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
             rates.append(float("nan"))

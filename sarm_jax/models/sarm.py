@@ -29,6 +29,15 @@ ATTENTION = ("xla", "cudnn")
 ATTENTION_KEYS = ("mask", "lengths")
 
 
+def batched_like(x, ref):
+    """`x` carrying the vmap batching of `ref` (unchanged values; a no-op outside vmap).
+
+    jax's batching rule for cuDNN attention folds the vmapped axis (the fused backbone pair) into
+    the batch of the queries and reshapes the mask and lengths to that batch, which an operand
+    without the vmapped axis (the window's mask is the same for both backbones) does not have."""
+    return jnp.where(True, x, ref.reshape(-1)[0].astype(x.dtype))
+
+
 class EncoderBlock(nn.Module):
     d_model: int
     num_heads: int
@@ -51,8 +60,10 @@ class EncoderBlock(nn.Module):
         if key_lengths is None:
             attn = self._dot_product_attention(q, k, v, key_mask)
         else:
-            attn = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=key_lengths,
-                                                implementation=self.attention)
+            # Both lengths given (queries: all), batched like the queries: see `batched_like`.
+            attn = jax.nn.dot_product_attention(
+                q, k, v, query_seq_lengths=batched_like(jnp.full_like(key_lengths, q.shape[1]), q),
+                key_value_seq_lengths=batched_like(key_lengths, q), implementation=self.attention)
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
@@ -70,7 +81,7 @@ class EncoderBlock(nn.Module):
             tp = t + t % 2
             q, k, v = (jnp.pad(a, ((0, 0), (0, tp - t), (0, 0), (0, 0))) for a in (q, k, v))
             key_mask = jnp.pad(key_mask, ((0, 0), (0, tp - t)))
-            mask = jnp.broadcast_to(key_mask[:, None, None, :], (q.shape[0], self.num_heads, tp, tp))
+            mask = batched_like(jnp.broadcast_to(key_mask[:, None, None, :], (q.shape[0], self.num_heads, tp, tp)), q)
         else:
             mask = key_mask[:, None, None, :]
         return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.attention)[:, :t]

@@ -489,3 +489,17 @@ def test_fused_step_with_key_lengths_matches_masking():
     (l1, g1), (l2, g2) = out["mask"], out["lengths"]
     assert l2 == pytest.approx(l1, rel=2e-2)
     assert float(jnp.linalg.norm(g2 - g1) / jnp.linalg.norm(g1)) < 5e-2
+
+
+def test_batched_like_carries_the_vmap_batching_and_keeps_the_values():
+    """The mask/lengths handed to cuDNN attention inside the fused (vmapped) backbone pair must be
+    batched like the queries (jax's batching rule reshapes them to the queries' folded batch)."""
+    from sarm_jax.models.sarm import batched_like
+    lengths = jnp.array([3, 1, 4], jnp.int32)
+    ref = jnp.full((2, 5), jnp.nan)  # the other branch's values never show, NaN included
+    np.testing.assert_array_equal(batched_like(lengths, ref[0]), lengths)
+    out = jax.vmap(lambda r: batched_like(lengths, r))(ref)
+    np.testing.assert_array_equal(out, np.stack([lengths, lengths]))
+    jax.vmap(lambda r: lengths, out_axes=None)(ref)  # unbatched: may leave the vmapped axis out
+    with pytest.raises(ValueError, match="out_axes"):
+        jax.vmap(lambda r: batched_like(lengths, r), out_axes=None)(ref)  # batched: may not

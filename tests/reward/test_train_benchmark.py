@@ -2,7 +2,10 @@
 
 import importlib.util
 import math
+import re
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -14,7 +17,8 @@ def test_train_benchmark_runs_each_configuration(capsys):
     spec.loader.exec_module(module)
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32",
                          "--layout=flat,flat_unpaired,paired_tree,packed,tree_flatopt", "--mu_dtype=bfloat16",
-                         "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset", "--fuse=1"])
+                         "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset", "--fuse=1",
+                         "--dropout=0"])
     out = capsys.readouterr().out
     assert len(rates) == 5 and all(math.isfinite(r) and r > 0 for r in rates), out
     assert "failed" not in out
@@ -22,7 +26,13 @@ def test_train_benchmark_runs_each_configuration(capsys):
     assert "params flat," in out and "params tree_flatopt" in out
     assert "params flat_unpaired" in out and "params paired_tree" in out and "params packed" in out and "prepass subset" in out
     assert "mu_dtype bfloat16" in out and "grad_dtype bfloat16+copy" in out and "gt_prob 0.5" in out
+    # Every storage computes the same first step (same parameters and batch).
+    first = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
+    assert len(first) == 5 and first[0][1] > 0
+    assert all(f == pytest.approx(first[0], rel=1e-4) for f in first), first
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32", "--layout=packed",
-                         "--gt_prob=0.5", "--attention_keys=lengths"])
+                         "--gt_prob=0.5", "--attention_keys=lengths", "--dropout=0"])
     out = capsys.readouterr().out
     assert len(rates) == 1 and math.isfinite(rates[0]) and rates[0] > 0 and "keys lengths, params packed" in out, out
+    (lengths,) = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
+    assert lengths == pytest.approx(first[0], rel=1e-4)
