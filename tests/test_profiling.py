@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from sarm_jax.profiling import summarize_trace
+from sarm_jax.profiling import op_path, summarize_trace
 
 
 def write_trace(root, events):
@@ -36,3 +36,38 @@ def test_busy_time_is_the_union_of_kernel_intervals_and_families_are_grouped(tmp
 def test_a_directory_without_a_trace_names_what_is_missing(tmp_path):
     with pytest.raises(FileNotFoundError, match="create_perfetto_trace=True"):
         summarize_trace(str(tmp_path))
+
+
+HLO = """
+ENTRY %main {
+  %loop_add_fusion.1 = f32[4]{0} fusion(%p), kind=kLoop, metadata={op_name="jit(step)/transpose(jvp(vmap(M.encode)))/backbone/block0/qkv/reduce_sum" source_file="x"}
+  ROOT %gemm_fusion_dot.3 = bf16[4]{0} fusion(%a), kind=kCustom, metadata={op_name="jit(step)/jvp(vmap(M.encode))/backbone/block1/mlp_in/dot_general"}
+  %loop_add_fusion.12 = f32[4]{0} fusion(%q), kind=kLoop, metadata={op_name="jit(step)/transpose(jvp(vmap(M.encode)))/backbone/block7/qkv/reduce_sum"}
+}
+"""
+
+
+def test_kernels_are_grouped_by_the_model_operation_of_their_instruction(tmp_path):
+    x = lambda ts, dur, name, hlo_op: {"ph": "X", "pid": 7, "tid": 1, "ts": ts, "dur": dur, "name": name,
+                                       "args": {"hlo_op": hlo_op}}
+    write_trace(tmp_path, [
+        x(0, 10, "loop_add_fusion_1", "command_buffer_2"),  # inside a CUDA graph: named by the kernel
+        x(10, 5, "loop_add_fusion_12", "loop_add_fusion.12"),  # another layer's same operation
+        x(20, 30, "gemm_fusion_dot_3", "gemm_fusion_dot.3"),
+        x(60, 7, "nvjet_sm90_tst_128x160", "command_buffer_2"),  # a library GEMM the module does not name
+    ])
+    (gpu,) = summarize_trace(str(tmp_path), hlo_text=HLO)
+    assert gpu.by_op == [("fwd M.encode/backbone/blockN/mlp_in/dot_general", 30, 1),
+                         ("bwd M.encode/backbone/blockN/qkv/reduce_sum", 15, 2),
+                         ("nvjet_sm90_tst_128x160", 7, 1)]
+    assert "by model operation:" in gpu.report(ops=3) and "by model operation:" not in gpu.report()
+    (plain,) = summarize_trace(str(tmp_path))
+    assert plain.by_op == []
+
+
+def test_op_path_drops_the_wrappers_and_folds_layer_indices():
+    assert op_path("jit(<lambda>)/transpose(jvp(vmap(StageModel.encode)))/backbone/block7/qkv/reduce_sum") == \
+        "bwd StageModel.encode/backbone/blockN/qkv/reduce_sum"
+    assert op_path("jit(f)/jvp(vmap(M.encode))/block3/attn/vmap(jit(_where))/select_n") == \
+        "fwd M.encode/blockN/attn/jit(_where)/select_n"
+    assert op_path("jit(f)/add") == "fwd add" and op_path("") == ""

@@ -62,8 +62,9 @@ gradient norm agree across implementations of the same arithmetic (storage layou
 implementations; to bf16 precision in bf16): a check that each computes it.  Key lengths
 agree with masking without dropout (they reorder the tokens, and so where dropout falls).
 `--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
-device's busy fraction, kernels per step and the costliest kernel families; `--dropout` and
-`--prng` take comma-separated lists, run as separate configurations in one process.
+device's busy fraction, kernels per step, the costliest kernel families and the costliest model
+operations (kernels grouped by their instruction's op_name, `profiling.op_path`).  The option
+flags take comma-separated lists, run as separate configurations in one process.
 """
 
 import argparse
@@ -151,8 +152,9 @@ def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtyp
             for _ in range(args.profile_steps):
                 learner, info = step(learner, data)
             jax.block_until_ready(info)
-        for summary in profiling.summarize_trace(logdir):
-            print(summary.report(steps=args.profile_steps * k), flush=True)
+        hlo = step.lower(learner, data).compile().as_text()  # the executable just run (cached)
+        for summary in profiling.summarize_trace(logdir, hlo_text=hlo):
+            print(summary.report(steps=args.profile_steps * k, ops=30), flush=True)
     return n / dt
 
 

@@ -10,7 +10,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
-def test_train_benchmark_runs_each_configuration(capsys):
+def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     spec = importlib.util.spec_from_file_location(
         "sarm_train_throughput", REPO / "experiments" / "benchmarks" / "sarm_train_throughput.py")
     module = importlib.util.module_from_spec(spec)
@@ -31,8 +31,10 @@ def test_train_benchmark_runs_each_configuration(capsys):
     assert len(first) == 5 and first[0][1] > 0
     assert all(f == pytest.approx(first[0], rel=1e-4) for f in first), first
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32", "--layout=packed",
-                         "--gt_prob=0.5", "--attention_keys=lengths", "--dropout=0"])
+                         "--gt_prob=0.5", "--attention_keys=lengths", "--dropout=0", f"--profile={tmp_path}",
+                         "--profile_steps=1"])
     out = capsys.readouterr().out
     assert len(rates) == 1 and math.isfinite(rates[0]) and rates[0] > 0 and "keys lengths, params packed" in out, out
     (lengths,) = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
+    assert list(tmp_path.glob("*_lengths_packed_*/plugins/profile/*/perfetto_trace.json.gz"))  # the profiled steps
     assert lengths == pytest.approx(first[0], rel=1e-4)
