@@ -47,10 +47,10 @@ Modes
   write, including the CLIP image function's trace/compile).
   Each cached call runs `--cached-repeats` times and each encode call (warm-up and main, and
   per variant) `--encode-repeats` times from no cache; the fastest counts, and the steady rate
-  from the median wall clocks is printed beside it (one run each moved the figure by +-30%).  `--decode-threads`
-  first times decoding alone with each thread count (`--decode-processes`: worker-process
-  count); `--clip-probe` times the CLIP image function alone; `--cprofile` writes the main
-  thread's profile of the encode call.  `--variants="decode_workers=8;assemble=device"` runs
+  from the median wall clocks is printed beside it (one run each moved the figure by +-30%).
+  `--decode-threads` first times decoding alone with each thread count (`--decode-processes`:
+  worker-process count); `--clip-probe` times the CLIP image function alone; `--cprofile`
+  writes the main thread's profile of the (first) encode call.  `--variants="decode_workers=8;assemble=device"` runs
   the encode case again (warm-up and main datasets, caches removed first) under each set of
   `config.data` fields, in the same process, after the main plan.
 Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
