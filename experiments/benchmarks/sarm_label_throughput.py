@@ -510,14 +510,21 @@ def parse_variants(text: str) -> list[dict]:
     """"decode_workers=8;assemble=device" -> [{"decode_workers": 8}, {"assemble": "device"}]:
     `config.data` fields the cache build reads, one set per variant (commas join fields)."""
     known = {"decode_workers": int, "assemble": str, "decode": str}
+    choices = {"assemble": ("auto", "host", "device"), "decode": ("auto", "threads", "processes")}
     out = []
     for part in filter(None, (p.strip() for p in text.split(";"))):
         fields = {}
         for item in part.split(","):
             key, sep, value = item.partition("=")
-            if not sep or key.strip() not in known:
+            key, value = key.strip(), value.strip()
+            if not sep or key not in known:
                 raise SystemExit(f"--variants: {item!r} is not FIELD=VALUE with FIELD one of {sorted(known)}")
-            fields[key.strip()] = known[key.strip()](value.strip())
+            if key in choices and value not in choices[key]:
+                raise SystemExit(f"--variants: {item!r}: {key} must be one of {choices[key]}")
+            try:
+                fields[key] = known[key](value)
+            except ValueError:
+                raise SystemExit(f"--variants: {item!r}: {key} must be an integer") from None
         out.append(fields)
     return out
 
@@ -781,7 +788,7 @@ def _batches(args) -> list[int]:
     return out
 
 
-def main(argv=None) -> dict:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--source", choices=("arrays", "dataset"), default="arrays")
     ap.add_argument("--batch", default="", help="arrays: comma list (1024,4096); dataset: one (1024)")
@@ -831,6 +838,12 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if args.source == "dataset" and args.episodes <= args.warmup_episodes:
         raise SystemExit(f"--episodes ({args.episodes}) must exceed --warmup-episodes ({args.warmup_episodes})")
+    parse_variants(args.variants)  # a malformed setting fails here, before anything is written
+    return args
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
     import jax
 
     budget = Budget(args.budget_s)

@@ -77,7 +77,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel, profiling
-from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
+from sarm_jax.models.sarm import ATTENTION, ATTENTION_KEYS
+from sarm_jax.models.sarm_learner import PREPASS_MODES, SARMLearner, count_params, make_optimizer, pad_priors
 
 
 def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
@@ -158,7 +159,14 @@ def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtyp
     return n / dt
 
 
-def main(argv=None) -> list[float]:
+LAYOUTS = ("packed", "paired_tree", "flat", "flat_unpaired", "tree", "tree_flatopt")
+# Values of the list options (checked before anything compiles: a typo costs no GPU time).
+CHOICES = {"layout": LAYOUTS, "attention": ATTENTION, "attention_keys": ATTENTION_KEYS,
+           "mu_dtype": ("float32", "bfloat16"), "grad_dtype": ("float32", "bfloat16", "bfloat16+copy"),
+           "prepass": PREPASS_MODES, "fuse": ("0", "1")}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", default="64,256,1024")
     ap.add_argument("--layers", type=int, default=8)
@@ -189,6 +197,20 @@ def main(argv=None) -> list[float]:
     ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
     ap.add_argument("--profile_steps", type=int, default=5)
     args = ap.parse_args(argv)
+    for name, choices in CHOICES.items():
+        for value in getattr(args, name).split(","):
+            if value not in choices:
+                ap.error(f"--{name}: unknown {value!r}; expected a comma-separated list of {', '.join(choices)}")
+    for name, kind in (("batch", int), ("dropout", float), ("gt_prob", float)):
+        try:
+            [kind(x) for x in getattr(args, name).split(",")]
+        except ValueError:
+            ap.error(f"--{name}: expected a comma-separated list of {kind.__name__}s, got {getattr(args, name)!r}")
+    return args
+
+
+def main(argv=None) -> list[float]:
+    args = parse_args(argv)
     mesh = parallel.make_mesh()
     print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
     grid = itertools.product(args.attention.split(","), args.attention_keys.split(","),
