@@ -49,8 +49,8 @@ class EncoderBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, key_mask, deterministic: bool, key_lengths=None):
-        """`key_lengths` [B] (optional): the valid keys are each sample's first key_lengths[b]
-        (`key_mask` is that prefix), and the attention takes the lengths instead of a mask."""
+        """`key_lengths` [B] (optional): the valid keys are each sample's first key_lengths[b], and
+        the attention takes the lengths instead of a mask (`key_mask` is then not read)."""
         head_dim = self.d_model // self.num_heads
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
@@ -176,7 +176,6 @@ class Backbone(nn.Module):
             order = jnp.argsort(~key_mask, axis=1, stable=True)
             x = jnp.take_along_axis(seq, order[..., None], axis=1)
             key_lengths = key_mask.sum(axis=1, dtype=jnp.int32)
-            key_mask = jnp.arange(key_mask.shape[1])[None, :] < key_lengths[:, None]
         for i in range(self.num_layers):
             x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype, self.attention,
                              name=f"block{i}")(
