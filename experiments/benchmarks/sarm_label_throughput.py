@@ -537,7 +537,7 @@ def encode_variants(args, budget: Budget, model, learner, warm: Path, main: Path
 
     data = model.config.data
     res = {}
-    for fields in parse_variants(args.variants):
+    for fields in args.variants:
         tag = ",".join(f"{k}={v}" for k, v in fields.items())
         if not budget.allows(f"variant {tag}"):
             continue
@@ -838,7 +838,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if args.source == "dataset" and args.episodes <= args.warmup_episodes:
         raise SystemExit(f"--episodes ({args.episodes}) must exceed --warmup-episodes ({args.warmup_episodes})")
-    parse_variants(args.variants)  # a malformed setting fails here, before anything is written
+    args.variants = parse_variants(args.variants)  # a malformed setting fails here, before anything is written
     return args
 
 

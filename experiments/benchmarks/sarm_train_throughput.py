@@ -160,10 +160,12 @@ def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtyp
 
 
 LAYOUTS = ("packed", "paired_tree", "flat", "flat_unpaired", "tree", "tree_flatopt")
-# Values of the list options (checked before anything compiles: a typo costs no GPU time).
-CHOICES = {"layout": LAYOUTS, "attention": ATTENTION, "attention_keys": ATTENTION_KEYS,
-           "mu_dtype": ("float32", "bfloat16"), "grad_dtype": ("float32", "bfloat16", "bfloat16+copy"),
-           "prepass": PREPASS_MODES, "fuse": ("0", "1")}
+# The list options in `run_config`'s order: (name, type, allowed values or None).  parse_args
+# turns each into a typed list, checked before anything compiles (a typo costs no GPU time).
+GRID = (("attention", str, ATTENTION), ("attention_keys", str, ATTENTION_KEYS), ("fuse", int, (0, 1)),
+        ("prng", str, None), ("dropout", float, None), ("layout", str, LAYOUTS),
+        ("mu_dtype", str, ("float32", "bfloat16")), ("grad_dtype", str, ("float32", "bfloat16", "bfloat16+copy")),
+        ("gt_prob", float, None), ("prepass", str, PREPASS_MODES), ("batch", int, None))
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -197,15 +199,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--profile", default="", help="directory for jax.profiler traces (one per configuration)")
     ap.add_argument("--profile_steps", type=int, default=5)
     args = ap.parse_args(argv)
-    for name, choices in CHOICES.items():
-        for value in getattr(args, name).split(","):
-            if value not in choices:
-                ap.error(f"--{name}: unknown {value!r}; expected a comma-separated list of {', '.join(choices)}")
-    for name, kind in (("batch", int), ("dropout", float), ("gt_prob", float)):
+    for name, kind, choices in GRID:
+        text = getattr(args, name)
         try:
-            [kind(x) for x in getattr(args, name).split(",")]
+            values = [kind(x) for x in text.split(",")]
         except ValueError:
-            ap.error(f"--{name}: expected a comma-separated list of {kind.__name__}s, got {getattr(args, name)!r}")
+            ap.error(f"--{name}: expected a comma-separated list of {kind.__name__}s, got {text!r}")
+        for value in values:
+            if choices is not None and value not in choices:
+                ap.error(f"--{name}: unknown {value!r}; expected a comma-separated list of "
+                         f"{', '.join(map(str, choices))}")
+        setattr(args, name, values)
     return args
 
 
@@ -213,13 +217,7 @@ def main(argv=None) -> list[float]:
     args = parse_args(argv)
     mesh = parallel.make_mesh()
     print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
-    grid = itertools.product(args.attention.split(","), args.attention_keys.split(","),
-                             [int(x) for x in args.fuse.split(",")], args.prng.split(","),
-                             [float(x) for x in args.dropout.split(",")], args.layout.split(","),
-                             args.mu_dtype.split(","), args.grad_dtype.split(","),
-                             [float(x) for x in args.gt_prob.split(",")],
-                             args.prepass.split(","),
-                             [int(x) for x in args.batch.split(",")])
+    grid = itertools.product(*(getattr(args, name) for name, _, _ in GRID))
     rates = []
     for config in grid:
         try:
