@@ -4,22 +4,13 @@ GPU calls are scarce (minutes of a session's budget each): an unknown flag or va
 script must fail here, not on the GPU machine.
 """
 
-import importlib.util
 import re
 import shlex
-from pathlib import Path
 
 import pytest
+from scripts import REPO, load_script
 
-REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "experiments" / "benchmarks" / "gpu_round.sh"
-
-
-def _module(name):
-    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _commands(text: str) -> dict[str, list[list[str]]]:
@@ -40,7 +31,8 @@ def _commands(text: str) -> dict[str, list[list[str]]]:
 def test_every_benchmark_command_of_the_script_parses(capsys):
     commands = _commands(SCRIPT.read_text())
     assert len(commands["train"]) >= 5 and len(commands["label"]) >= 2, commands
-    train, label = _module("sarm_train_throughput"), _module("sarm_label_throughput")
+    train = load_script("experiments/benchmarks/sarm_train_throughput.py")
+    label = load_script("experiments/benchmarks/sarm_label_throughput.py")
     for argv in commands["train"]:
         train.parse_args(argv)
     for argv in commands["label"]:

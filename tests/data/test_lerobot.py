@@ -2,7 +2,6 @@
 AV1 via SVT-AV1; both in PyAV's bundled FFmpeg) round-trips LeRobot -> RLDS -> LeRobot; bad
 input fails with the file and episode named and leaves nothing behind."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import lerobot_fixture as fx
+from sarm_jax import configlib
 from sarm_jax.configlib import MissingDataError
 from sarm_jax.data import lerobot, rlds
 from sarm_jax.data.annotations import Subtask
@@ -246,10 +246,7 @@ def test_camera_and_feature_errors(fresh, tmp_path):
 
 
 def test_import_job_smoke_config(fresh, tmp_path):
-    spec = importlib.util.spec_from_file_location("import_lerobot_config", REPO / "configs/import_lerobot.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config("smoke")
+    config = configlib.load_config(str(REPO / "configs/import_lerobot.py") + ":smoke")
     assert config.job == "sarm_jax.dataset_jobs:import_and_cache_job"
     config.source = str(fresh)
     config.resize = "16x16"

@@ -4,27 +4,22 @@ Tiny sizes (a tiny random CLIP, a 1-layer x 32 SARM, 3 episodes of 20 frames at 
 runs on the CPU; the figures themselves are only checked for sanity, the behaviour exactly.
 """
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts import load_script
 
 pytest.importorskip("torch")
 
-REPO = Path(__file__).resolve().parents[2]
 EPISODES, FRAMES = 3, 20
 TINY_MODEL = ["--layers=1", "--d_model=32", "--heads=2", "--head_dim=32"]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location(
-        "sarm_label_throughput", REPO / "experiments" / "benchmarks" / "sarm_label_throughput.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("experiments/benchmarks/sarm_label_throughput.py")
 
 
 def _positive(x) -> bool:

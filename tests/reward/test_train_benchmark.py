@@ -1,20 +1,14 @@
 """experiments/benchmarks/sarm_train_throughput.py runs every layout/option it offers (tiny sizes, CPU)."""
 
-import importlib.util
 import math
 import re
-from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[2]
+from scripts import load_script
 
 
 def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
-    spec = importlib.util.spec_from_file_location(
-        "sarm_train_throughput", REPO / "experiments" / "benchmarks" / "sarm_train_throughput.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("experiments/benchmarks/sarm_train_throughput.py")
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32",
                          "--layout=flat,flat_unpaired,paired_tree,packed,tree_flatopt", "--mu_dtype=bfloat16",
                          "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset", "--fuse=1",
