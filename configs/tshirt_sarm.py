@@ -107,6 +107,7 @@ def get_config(arg=None):
     c.model.stage_prepass = "subset"  # a fixed count per batch sees the predicted stage; "full": Bernoulli
     c.model.attention = "xla"  # or "cudnn" (GPUs, bf16): jax.nn.dot_product_attention's implementation
     c.model.attention_keys = "mask"  # or "lengths": valid tokens first, key lengths instead of a mask
+    c.model.attention_biases = "qkv"  # or "q": no key/value biases (the same functions; see ATTENTION_BIASES)
 
     c.train = ml_collections.ConfigDict()
     c.train.optimizer = "adamw"  # [paper]

@@ -36,7 +36,7 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.data.sampling import WindowSampler, WindowSpec, full_window
 from sarm_jax.evaluation import demo_mse
 from sarm_jax.fileio import atomic_write_json, atomic_write_text
-from sarm_jax.models.sarm import ATTENTION, ATTENTION_KEYS
+from sarm_jax.models.sarm import ATTENTION, ATTENTION_BIASES, ATTENTION_KEYS
 from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 from sarm_jax.reward_data import PROTOCOL_ORDER, RewardData, WindowInputs, load_reward_data
 
@@ -112,7 +112,8 @@ def gradient_dtype(name, dtype):
 
 def backbone_config(config, text_vocab: int) -> dict:
     m = config.model
-    for field, choices in (("attention", ATTENTION), ("attention_keys", ATTENTION_KEYS)):
+    for field, choices in (("attention", ATTENTION), ("attention_keys", ATTENTION_KEYS),
+                           ("attention_biases", ATTENTION_BIASES)):
         if field in m and m[field] not in choices:
             raise ConfigError(f"model.{field} must be one of {choices}, got {m[field]!r}")
     return dict(
@@ -120,6 +121,7 @@ def backbone_config(config, text_vocab: int) -> dict:
         dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
         text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
         attention=m.get("attention", "xla"), attention_keys=m.get("attention_keys", "mask"),
+        attention_biases=m.get("attention_biases", "qkv"),
     )
 
 

@@ -4,7 +4,7 @@
 # what finished).  GPU machines are scarce: one call should bring back everything.
 #
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
-#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [all|label|train|profile|flags]", carry=[".whl"])
+#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [all|label|train|train_grid|profile|flags]", carry=[".whl"])
 #
 # all (about 10 min; what does not fit the call's 600 s is cut, last first):
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
@@ -12,13 +12,13 @@
 #                again in the same process with host staging and with 15 processes (--variants);
 #   train_*      the training step (packed storage, subset pre-pass): cuDNN's fused attention
 #                against XLA's (the default), keys masked or as lengths; the default with a bf16
-#                first moment; float32 gradients (the former default) and bf16 ones with their
-#                cast kept (the default), with and without dropout;
+#                first moment, with and without the key/value biases;
 #   train_profile  device traces (kernel families, busy fraction) and the optimized HLO of the
 #                cuDNN-attention steps;
 #   label_probes CLIP alone and host-to-device copies;
 #   flags_*      the training step under XLA GPU options, one process each.
-# label / train / profile / flags: those parts alone.
+# label / train / profile / flags: those parts alone; train_grid: float32 gradients (the former
+#                default) and bf16 ones with their cast kept (the default), with and without dropout.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -46,17 +46,18 @@ if has label; then
   # (session 9: single runs of 12,000 frames moved the steady figure by +-30%, 7,290-14,222).
   step label 280 $L --episodes=48 --budget-s=240 --variants="assemble=host;decode_workers=15"
 fi
-if has train; then
+if has train || [[ $what == train_grid ]]; then
   # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
   # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
   # of 7.4 ms on the H100 in session 9) against the default, with the mask as a bias (padded to
   # an even length) and as key lengths (valid tokens first: no bias); then a bf16 first moment
-  # (train.adam_mu_dtype; not the default: numerics); the former default (float32 gradients)
-  # against the current one, with and without dropout, in one process (between processes the
-  # figures move by about 1%).
+  # (train.adam_mu_dtype; not the default: numerics), with and without the key and value biases
+  # (model.attention_biases="q": the same functions, a third of the bias gradients).  The grid of
+  # float32 gradients (the former default) and dropout was taken in sessions 8 and 9; it runs
+  # alone as "train_grid".
   step train_attention 170 python3 $T $B --attention=xla,cudnn --attention_keys=mask,lengths
-  step train_mu 80 python3 $T $B --mu_dtype=float32,bfloat16
-  step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
+  step train_biases 170 python3 $T $B --attention_biases=qkv,q --mu_dtype=float32,bfloat16
+  [[ $what == train_grid ]] && step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
 fi
 if has train || [[ $what == profile ]]; then
   step train_profile 120 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \

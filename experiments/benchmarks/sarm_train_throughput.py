@@ -77,7 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel, profiling
-from sarm_jax.models.sarm import ATTENTION, ATTENTION_KEYS
+from sarm_jax.models.sarm import ATTENTION, ATTENTION_BIASES, ATTENTION_KEYS
 from sarm_jax.models.sarm_learner import PREPASS_MODES, SARMLearner, count_params, make_optimizer, pad_priors
 
 
@@ -94,13 +94,13 @@ def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
     }
 
 
-def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass,
+def run_config(args, mesh, attention, keys, biases, fuse, prng, dropout, layout, mu_dtype, grad_dtype, gt_prob, prepass,
                b):
     jax.config.update("jax_default_prng_impl", prng)
     dtype = jnp.dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=max(1, args.d_model // 64),
                     mlp_dim=4 * args.d_model, dropout=dropout, dtype=dtype,
-                    attention=attention, attention_keys=keys)
+                    attention=attention, attention_keys=keys, attention_biases=biases)
     batch = random_batch(np.random.default_rng(0), b)  # the same batch in every configuration
     learner = SARMLearner.create(jax.random.PRNGKey(0), batch, [5, 8],
                                  pad_priors([np.full(5, 0.2), np.full(8, 0.125)]), backbone,
@@ -143,11 +143,11 @@ def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtyp
     print(f"batch {b:5d}: {n / dt:10.0f} samples/s  ({dt / (calls * k) * 1e3:.2f} ms/step, "
           f"compile {compile_s:.1f}s, params/model {count_params(learner.param_tree()['stage']) / 1e6:.1f}M, "
           f"steps/call {k}, dropout {dropout}, prng {prng}, fused {fuse}, gt_prob {gt_prob}, "
-          f"attention {attention}, keys {keys}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, "
+          f"attention {attention}, keys {keys}, biases {biases}, params {layout}, mu_dtype {mu_dtype}, grad_dtype {grad_dtype}, "
           f"prepass {prepass}; {first})", flush=True)
     if args.profile:
         logdir = os.path.join(args.profile,
-                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{keys}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}"
+                              f"b{b}_d{dropout}_{prng}_f{fuse}_{attention}_{keys}_{biases}_{layout}_{mu_dtype}_{grad_dtype}_g{gt_prob}_{prepass}"
                               .replace("+", "_"))  # plain names: the device tool returns no others
         with jax.profiler.trace(logdir, create_perfetto_trace=True):
             for _ in range(args.profile_steps):
@@ -162,7 +162,8 @@ def run_config(args, mesh, attention, keys, fuse, prng, dropout, layout, mu_dtyp
 LAYOUTS = ("packed", "paired_tree", "flat", "flat_unpaired", "tree", "tree_flatopt")
 # The list options in `run_config`'s order: (name, type, allowed values or None).  parse_args
 # turns each into a typed list, checked before anything compiles (a typo costs no GPU time).
-GRID = (("attention", str, ATTENTION), ("attention_keys", str, ATTENTION_KEYS), ("fuse", int, (0, 1)),
+GRID = (("attention", str, ATTENTION), ("attention_keys", str, ATTENTION_KEYS),
+        ("attention_biases", str, ATTENTION_BIASES), ("fuse", int, (0, 1)),
         ("prng", str, None), ("dropout", float, None), ("layout", str, LAYOUTS),
         ("mu_dtype", str, ("float32", "bfloat16")), ("grad_dtype", str, ("float32", "bfloat16", "bfloat16+copy")),
         ("gt_prob", float, None), ("prepass", str, PREPASS_MODES), ("batch", int, None))
@@ -193,6 +194,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--attention", default="xla", help="list of xla, cudnn")
     ap.add_argument("--attention_keys", default="mask", help="list of mask (invalid keys masked in place), lengths "
                                                            "(valid tokens first, per-sample key lengths: no bias)")
+    ap.add_argument("--attention_biases", default="qkv",
+                    help="list of qkv, qv, q: which projections carry a bias (the same functions: see "
+                         "sarm_jax.models.sarm.ATTENTION_BIASES)")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")
     ap.add_argument("--prepass", default="subset", help="stage pre-pass list: full (whole batch), subset (only the "
                                                       "rows conditioned on the prediction, inference mode)")

@@ -27,6 +27,12 @@ NEG_INF = -1e9
 
 ATTENTION = ("xla", "cudnn")
 ATTENTION_KEYS = ("mask", "lengths")
+# Which of the query/key/value projections carry a bias.  A key bias adds q.b_k to every score of
+# a query, a constant that the softmax removes (its gradient is exactly zero); a value bias adds
+# b_v to every attention output (the weights sum to 1, and the text token is always a valid key),
+# which the output projection's bias absorbs.  So "q" spans the same functions as "qkv", with
+# two thirds fewer bias gradients to reduce per layer.
+ATTENTION_BIASES = ("qkv", "qv", "q")
 
 
 def batched_like(x, ref):
@@ -46,6 +52,7 @@ class EncoderBlock(nn.Module):
     dtype: jnp.dtype = jnp.float32
     # jax.nn.dot_product_attention's "xla" or "cudnn" (GPU, bf16).
     attention: str = "xla"
+    attention_biases: str = "qkv"  # one of ATTENTION_BIASES
 
     @nn.compact
     def __call__(self, x, key_mask, deterministic: bool, key_lengths=None):
@@ -53,10 +60,17 @@ class EncoderBlock(nn.Module):
         the attention takes the lengths instead of a mask (`key_mask` is then not read)."""
         head_dim = self.d_model // self.num_heads
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
-        qkv = nn.DenseGeneral((3, self.num_heads, head_dim), dtype=self.dtype, name="qkv")(h)
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.attention not in ATTENTION:
             raise ValueError(f"unknown attention {self.attention!r}; expected one of {ATTENTION}")
+        if self.attention_biases not in ATTENTION_BIASES:
+            raise ValueError(f"unknown attention_biases {self.attention_biases!r}; expected one of {ATTENTION_BIASES}")
+        qkv = nn.DenseGeneral((3, self.num_heads, head_dim), use_bias=self.attention_biases == "qkv", dtype=self.dtype,
+                              name="qkv")(h)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if self.attention_biases != "qkv":
+            q = q + self.param("q_bias", nn.initializers.zeros, (self.num_heads, head_dim)).astype(self.dtype)
+        if self.attention_biases == "qv":
+            v = v + self.param("v_bias", nn.initializers.zeros, (self.num_heads, head_dim)).astype(self.dtype)
         if key_lengths is None:
             attn = self._dot_product_attention(q, k, v, key_mask)
         else:
@@ -138,6 +152,7 @@ class Backbone(nn.Module):
     # equivariant (positions are carried by token content only), so the outputs, put back in
     # order, are the same.
     attention_keys: str = "mask"
+    attention_biases: str = "qkv"  # see ATTENTION_BIASES
 
     @nn.compact
     def __call__(self, inputs: dict, slot_condition=None, deterministic: bool = True):
@@ -178,7 +193,7 @@ class Backbone(nn.Module):
             key_lengths = key_mask.sum(axis=1, dtype=jnp.int32)
         for i in range(self.num_layers):
             x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype, self.attention,
-                             name=f"block{i}")(
+                             self.attention_biases, name=f"block{i}")(
                 x, key_mask, deterministic, key_lengths
             )
         x = nn.LayerNorm(dtype=self.dtype, name="ln_final")(x)

@@ -471,6 +471,48 @@ def test_attention_keys_lengths_equals_masking_in_place():
         Backbone(**BACKBONE, encoder="clip", attention_keys="bias").init(jax.random.PRNGKey(0), inputs)
 
 
+def test_attention_without_key_and_value_biases_spans_the_same_functions():
+    """attention_biases="q"/"qv": a model with key and value biases equals one without them, its
+    query bias kept and its value bias folded into the output projection's bias (the key bias's
+    gradient is exactly zero); an unknown value is refused with the choices."""
+    from sarm_jax.models.sarm import ATTENTION_BIASES, Backbone
+    batch = make_batch()
+    batch["mask"][0, :3] = False
+    inputs = {k: jnp.asarray(batch[k]) for k in ("frames", "text", "state", "mask")}
+    full = Backbone(**BACKBONE, encoder="clip")
+    params = full.init(jax.random.PRNGKey(0), inputs)
+    # Non-zero biases (they start at zero): the equivalence must not rest on them being zero.
+    noisy = jax.tree_util.tree_map_with_path(
+        lambda path, x: x + 0.5 * jax.random.normal(jax.random.PRNGKey(len(path)), x.shape)
+        if "qkv" in str(path) and "bias" in str(path) else x, params)
+    want = full.apply(noisy, inputs)
+
+    def loss(p, x):
+        return jnp.sum(jnp.where(x["mask"][..., None], full.apply(p, x), 0.0) ** 2)
+    key_grads = [np.asarray(g["qkv"]["bias"][1]) for name, g in jax.grad(loss)(noisy, inputs)["params"].items()
+                 if name.startswith("block")]
+    assert key_grads and all(np.abs(g).max() < 1e-4 for g in key_grads)
+    assert ATTENTION_BIASES == ("qkv", "qv", "q")
+    for biases in ("qv", "q"):
+        model = Backbone(**BACKBONE, encoder="clip", attention_biases=biases)
+        moved = jax.tree.map(lambda x: x, noisy["params"])
+        for name, block in moved.items():
+            if not name.startswith("block"):
+                continue
+            b = block["qkv"].pop("bias")
+            block["q_bias"] = b[0]
+            if biases == "qv":
+                block["v_bias"] = b[2]
+            else:
+                block["out"]["bias"] = block["out"]["bias"] + jnp.einsum("hd,hde->e", b[2], block["out"]["kernel"])
+        got = model.apply({"params": moved}, inputs)
+        assert jax.tree.structure({"params": moved}) == jax.tree.structure(model.init(jax.random.PRNGKey(0), inputs))
+        np.testing.assert_allclose(np.asarray(got)[batch["mask"]], np.asarray(want)[batch["mask"]],
+                                   rtol=2e-4, atol=2e-5)
+    with pytest.raises(ValueError, match=r"unknown attention_biases 'k'; expected one of \('qkv', 'qv', 'q'\)"):
+        Backbone(**BACKBONE, encoder="clip", attention_biases="k").init(jax.random.PRNGKey(0), inputs)
+
+
 def test_fused_step_with_key_lengths_matches_masking():
     """The fused training step (vmapped backbones, bf16, packed storage, stage pre-pass) with
     attention_keys="lengths" has the masking step's loss and gradient to bf16 precision."""

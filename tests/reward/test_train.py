@@ -189,6 +189,11 @@ def test_param_storage_reads_the_config_field():
     c.model.attention = "flash"
     with pytest.raises(ConfigError, match=r"model.attention must be one of \('xla', 'cudnn'\), got 'flash'"):
         backbone_config(c, 0)
+    c.model.attention = "xla"
+    assert backbone_config(c, 0)["attention_biases"] == "qkv"
+    c.model.attention_biases = "k"
+    with pytest.raises(ConfigError, match=r"model.attention_biases must be one of \('qkv', 'qv', 'q'\), got 'k'"):
+        backbone_config(c, 0)
 
 
 def test_labelling_during_a_cache_build_reraises_its_thread_error():

@@ -25,10 +25,13 @@ def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     assert len(first) == 5 and first[0][1] > 0
     assert all(f == pytest.approx(first[0], rel=1e-4) for f in first), first
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32", "--layout=packed",
-                         "--gt_prob=0.5", "--attention_keys=lengths", "--dropout=0", f"--profile={tmp_path}",
-                         "--profile_steps=1"])
+                         "--gt_prob=0.5", "--attention_keys=lengths", "--attention_biases=qkv,q", "--dropout=0",
+                         f"--profile={tmp_path}", "--profile_steps=1"])
     out = capsys.readouterr().out
-    assert len(rates) == 1 and math.isfinite(rates[0]) and rates[0] > 0 and "keys lengths, params packed" in out, out
-    (lengths,) = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
-    assert list(tmp_path.glob("*_lengths_packed_*/plugins/profile/*/perfetto_trace.json.gz"))  # the profiled steps
+    assert len(rates) == 2 and all(math.isfinite(r) and r > 0 for r in rates), out
+    assert "keys lengths, biases qkv, params packed" in out and "keys lengths, biases q, params packed" in out, out
+    lengths, no_kv = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
+    assert list(tmp_path.glob("*_lengths_qkv_packed_*/plugins/profile/*/perfetto_trace.json.gz"))  # the profiled steps
     assert lengths == pytest.approx(first[0], rel=1e-4)
+    # Without key/value biases (zero at initialization): the same loss, and no value-bias gradient.
+    assert no_kv[0] == pytest.approx(first[0][0], rel=1e-4) and no_kv[1] < first[0][1]
