@@ -4,21 +4,22 @@
 # what finished).  GPU machines are scarce: one call should bring back everything.
 #
 #   here:    ../shared/tools/device-wheels zstandard tqdm        # fills .whl/ (git-ignored)
-#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [all|label|train|train_grid|profile|flags]", carry=[".whl"])
+#   device:  run(command="bash experiments/benchmarks/gpu_round.sh [PARTS]", carry=[".whl"])
 #
-# all (about 10 min; what does not fit the call's 600 s is cut, last first):
+# PARTS: a comma-separated list of the parts below, run in this order; "all" (the default, about
+# 10 min: what does not fit the call's 600 s is cut, last first) is every part but train_grid.
+#   train        the training step (packed storage, subset pre-pass): cuDNN's fused attention
+#                against XLA's (the default), keys masked or as lengths; the default with a bf16
+#                first moment, with and without the key/value biases;
+#   train_grid   float32 gradients (the former default) and bf16 ones with their cast kept (the
+#                default), with and without dropout;
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
 #                processes here, encoder batches joined on the device), then the encode case
 #                again in the same process with host staging and with 15 processes (--variants);
-#   train_*      the training step (packed storage, subset pre-pass): cuDNN's fused attention
-#                against XLA's (the default), keys masked or as lengths; the default with a bf16
-#                first moment, with and without the key/value biases;
-#   train_profile  device traces (kernel families, busy fraction) and the optimized HLO of the
-#                cuDNN-attention steps;
-#   label_probes CLIP alone and host-to-device copies;
-#   flags_*      the training step under XLA GPU options, one process each.
-# label / train / profile / flags: those parts alone; train_grid: float32 gradients (the former
-#                default) and bf16 ones with their cast kept (the default), with and without dropout.
+#   profile      device traces (kernel families, busy fraction, costliest model operations) and
+#                the optimized HLO of the cuDNN-attention steps;
+#   probes       CLIP alone and host-to-device copies;
+#   flags        the training step under XLA GPU options, one process each.
 set -uo pipefail
 what=${1:-all}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
@@ -35,31 +36,33 @@ step() {  # step NAME SECONDS command...
   echo "== $name (limit ${limit}s): $*"
   timeout "$limit" "$@" 2>&1 | grep -v -i -E "warn|shards" | tee "$OUT/$name.log"
 }
-has() { [[ $what == all || $what == "$1" ]]; }
+has() { [[ ",$what," == *",$1,"* || ( $what == all && $1 != train_grid ) ]]; }
 
 T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
+if has train; then
+  # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
+  # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
+  # of 7.4 ms on the H100 in session 9) against the default, with the mask as a bias (padded to
+  # an even length) and as key lengths (valid tokens first: no bias); then a bf16 first moment
+  # (train.adam_mu_dtype; not the default: numerics), with and without the key and value biases
+  # (model.attention_biases="q": the same functions, a third of the bias gradients).
+  step train_attention 170 python3 $T $B --attention=xla,cudnn --attention_keys=mask,lengths
+  step train_biases 170 python3 $T $B --attention_biases=qkv,q --mu_dtype=float32,bfloat16
+fi
+if has train_grid; then
+  # Taken in sessions 8 and 9: float32 gradients (the former default) against bf16 ones with
+  # their cast kept (the default), with and without dropout, in one process.
+  step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
+fi
 if has label; then
   # The defaults (here: 8 decode processes, batches joined on the device), then host staging and
   # 15 processes again in the same process; 24,000 frames and the fastest of 3 runs per dataset
   # (session 9: single runs of 12,000 frames moved the steady figure by +-30%, 7,290-14,222).
   step label 280 $L --episodes=48 --budget-s=240 --variants="assemble=host;decode_workers=15"
 fi
-if has train || [[ $what == train_grid ]]; then
-  # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
-  # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
-  # of 7.4 ms on the H100 in session 9) against the default, with the mask as a bias (padded to
-  # an even length) and as key lengths (valid tokens first: no bias); then a bf16 first moment
-  # (train.adam_mu_dtype; not the default: numerics), with and without the key and value biases
-  # (model.attention_biases="q": the same functions, a third of the bias gradients).  The grid of
-  # float32 gradients (the former default) and dropout was taken in sessions 8 and 9; it runs
-  # alone as "train_grid".
-  step train_attention 170 python3 $T $B --attention=xla,cudnn --attention_keys=mask,lengths
-  step train_biases 170 python3 $T $B --attention_biases=qkv,q --mu_dtype=float32,bfloat16
-  [[ $what == train_grid ]] && step train_grid 150 python3 $T $B --grad_dtype=float32,bfloat16+copy --dropout=0.1,0
-fi
-if has train || [[ $what == profile ]]; then
+if has profile; then
   step train_profile 120 env XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" \
     python3 $T $B --attention=cudnn --attention_keys=mask,lengths --profile="$OUT/prof" --profile_steps=5
   # The training steps' optimized HLO (the two largest modules; module numbers follow the
@@ -73,7 +76,7 @@ if has train || [[ $what == profile ]]; then
   done
   rm -rf "$OUT/prof"
 fi
-if has label; then
+if has probes; then
   # CLIP alone and host-to-device copies (the budget stops it before labelling; session 6 timed
   # decoding alone with --decode-threads=4,15 --decode-processes=4,8,15).
   step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
@@ -84,7 +87,7 @@ if has flags; then
   # 8,617, graph_min_graph_size=1 8,625, triton_gemm_any 8,580, command buffers off 8,409;
   # --xla_gpu_enable_triton_gemm=false fails (cublasLtMatmul: "the requested functionality is
   # not supported", with or without command buffers), so it is not run.
-  [[ $what == flags ]] && step flags_default 80 python3 $T $B
+  [[ $what != all ]] && step flags_default 80 python3 $T $B
   for f in --xla_gpu_enable_cublaslt=true --xla_gpu_graph_min_graph_size=1 --xla_gpu_enable_command_buffer= \
            --xla_gpu_triton_gemm_any=true; do
     name=$(printf %s "${f#--xla_gpu_}" | tr -c 'a-zA-Z0-9_' '_')
