@@ -71,13 +71,7 @@ class EncoderBlock(nn.Module):
             q = q + self.param("q_bias", nn.initializers.zeros, (self.num_heads, head_dim)).astype(self.dtype)
         if self.attention_biases == "qv":
             v = v + self.param("v_bias", nn.initializers.zeros, (self.num_heads, head_dim)).astype(self.dtype)
-        if key_lengths is None:
-            attn = self._dot_product_attention(q, k, v, key_mask)
-        else:
-            # Both lengths given (queries: all), batched like the queries: see `batched_like`.
-            attn = jax.nn.dot_product_attention(
-                q, k, v, query_seq_lengths=batched_like(jnp.full_like(key_lengths, q.shape[1]), q),
-                key_value_seq_lengths=batched_like(key_lengths, q), implementation=self.attention)
+        attn = self._dot_product_attention(q, k, v, key_mask, key_lengths)
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
@@ -85,16 +79,22 @@ class EncoderBlock(nn.Module):
         h = nn.Dense(self.d_model, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
         return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
 
-    def _dot_product_attention(self, q, k, v, key_mask):
+    def _dot_product_attention(self, q, k, v, key_mask, key_lengths):
         t = q.shape[1]
-        if self.attention == "cudnn":
-            # cuDNN's fused training kernels with a bias (the mask becomes one) take even sequence
-            # lengths, and the bias in the full [heads, T, T] shape (its vmap rule, for fused
-            # backbones, needs the heads too): pad queries, keys (masked) and values by one token
-            # where T is odd, drop the padded query row.
-            tp = t + t % 2
+        tp = t + t % 2 if self.attention == "cudnn" else t
+        if tp != t:
+            # cuDNN's fused training kernels take even sequence lengths (jax checks it for every
+            # training call, with or without a bias): pad queries, keys (masked, or past the key
+            # lengths) and values by one token, drop the padded query row.
             q, k, v = (jnp.pad(a, ((0, 0), (0, tp - t), (0, 0), (0, 0))) for a in (q, k, v))
             key_mask = jnp.pad(key_mask, ((0, 0), (0, tp - t)))
+        if key_lengths is not None:
+            # Both lengths given (queries: all), batched like the queries: see `batched_like`.
+            return jax.nn.dot_product_attention(
+                q, k, v, query_seq_lengths=batched_like(jnp.full_like(key_lengths, tp), q),
+                key_value_seq_lengths=batched_like(key_lengths, q), implementation=self.attention)[:, :t]
+        if self.attention == "cudnn":
+            # A bias in the full [heads, T, T] shape: its vmap rule (fused backbones) needs the heads.
             mask = batched_like(jnp.broadcast_to(key_mask[:, None, None, :], (q.shape[0], self.num_heads, tp, tp)), q)
         else:
             mask = key_mask[:, None, None, :]
