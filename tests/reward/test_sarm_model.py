@@ -536,13 +536,14 @@ def test_fused_step_with_key_lengths_matches_masking():
     assert float(jnp.linalg.norm(g2 - g1) / jnp.linalg.norm(g1)) < 5e-2
 
 
-@pytest.mark.parametrize("keys", ["mask", "lengths"])
-def test_cudnn_training_step_lowers_for_cuda(monkeypatch, keys):
-    """The fused bf16 training step with cuDNN attention passes jax's cuDNN checks and lowers for
-    CUDA here (no GPU: jax's cuDNN version and compute-capability probes answer as an H100's
-    would).  One fused attention call per layer and pass (stage pre-pass, forward, backward), the
-    two backbones folded into one.  Session 10 found here that jax checks even lengths for every
-    training call (with or without a bias), which the key lengths did not pad to."""
+@pytest.mark.parametrize("kind, keys", [("sarm", "mask"), ("sarm", "lengths"), ("rewind", "mask")])
+def test_cudnn_training_step_lowers_for_cuda(monkeypatch, kind, keys):
+    """The bf16 training step and the labelling pass with cuDNN attention pass jax's cuDNN checks
+    and lower for CUDA here (no GPU: jax's cuDNN version and compute-capability probes answer as
+    an H100's would).  One fused attention call per layer and pass: SARM's fused step has the
+    stage pre-pass, forward and backward, the two backbones folded into one call; labelling has
+    the stage and subtask forwards.  Session 10 found here that jax checks even lengths for every
+    cuDNN training call (with or without a bias), which the key lengths did not pad to."""
     fa = pytest.importorskip("jax._src.cudnn.fused_attention_stablehlo")
     for name in ("cuda_versions", "check_compute_capability", "is_cuda_compute_capability_equal"):
         if not hasattr(fa, name):
@@ -550,22 +551,33 @@ def test_cudnn_training_step_lowers_for_cuda(monkeypatch, keys):
     monkeypatch.setattr(fa, "cuda_versions", types.SimpleNamespace(cudnn_get_version=lambda: 91000))
     monkeypatch.setattr(fa, "check_compute_capability", lambda capability: True)
     monkeypatch.setattr(fa, "is_cuda_compute_capability_equal", lambda capability: False)
+    from sarm_jax.models.rewind import ReWiNDLearner
     batch = make_batch()
     assert (1 + W * (C + 1)) % 2 == 1  # an odd sequence length: the padding is exercised
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
     backbone = {**BACKBONE, "d_model": 64, "num_heads": 2, "dropout": 0.1, "dtype": jnp.bfloat16,
                 "attention": "cudnn", "attention_keys": keys}
+    tx = make_optimizer(1e-3, 1e-3, 100, 1, 1.0)
     # Shapes only: running the model here (its initialization included) would need the GPU.
-    learner = jax.eval_shape(lambda: SARMLearner.create(
-        jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, make_optimizer(1e-3, 1e-3, 100, 1, 1.0),
-        head_dim=16, fuse_models=True, flat_params="packed", gt_stage_prob=0.5, grad_dtype=jnp.bfloat16,
-        keep_compute_copy=True))
-    text = jax.jit(lambda l, b: l.update(b)).trace(learner, batch).lower(lowering_platforms=("cuda",)).as_text()
-    calls = re.findall(r"custom_call @(__cudnn\$fmha\w*)\(", text)
+    if kind == "sarm":
+        learner = jax.eval_shape(lambda: SARMLearner.create(
+            jax.random.PRNGKey(0), batch, NUM_STAGES, priors, backbone, tx, head_dim=16, fuse_models=True,
+            flat_params="packed", gt_stage_prob=0.5, grad_dtype=jnp.bfloat16, keep_compute_copy=True))
+    else:
+        learner = jax.eval_shape(lambda: ReWiNDLearner.create(jax.random.PRNGKey(0), batch, backbone, tx, 16))
     fwd, bwd = (("fmhaScaleBiasSoftmax", "fmhaScaleBiasSoftmaxBackward") if keys == "mask"
                 else ("fmhaSoftmax", "fmhaSoftmaxBackward"))
     layers = BACKBONE["num_layers"]
-    assert sorted(calls) == sorted(["__cudnn$" + fwd] * 2 * layers + ["__cudnn$" + bwd] * layers), calls
+    forwards = 2 if kind == "sarm" else 1
+
+    def cudnn_calls(fn, *args):
+        text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        return sorted(re.findall(r"custom_call @__cudnn\$(fmha\w*)\(", text))
+
+    assert cudnn_calls(lambda l, b: l.update(b), learner, batch) == sorted(
+        [fwd] * forwards * layers + [bwd] * layers)
+    inputs = {k: v for k, v in batch.items() if k in ("frames", "text", "state", "mask", "protocol")}
+    assert cudnn_calls(lambda l, x: l.predict_heads(x), learner, inputs) == [fwd] * forwards * layers
 
 
 def test_batched_like_carries_the_vmap_batching_and_keeps_the_values():
