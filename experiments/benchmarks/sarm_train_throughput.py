@@ -61,6 +61,8 @@ Every configuration starts from the same parameters and batch, so each line's st
 gradient norm agree across implementations of the same arithmetic (storage layouts, attention
 implementations; to bf16 precision in bf16): a check that each computes it.  Key lengths
 agree with masking without dropout (they reorder the tokens, and so where dropout falls).
+After the sweep, a "step-0 agreement" line per group of configurations that differ only in
+attention implementation or storage gives their largest relative step-0 differences.
 `--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
 device's busy fraction, kernels per step, the costliest kernel families and the costliest model
 operations (kernels grouped by their instruction's op_name, `profiling.op_path`).  The option
@@ -129,7 +131,8 @@ def run_config(args, mesh, attention, keys, biases, fuse, prng, dropout, layout,
     compile_s = time.perf_counter() - t0
     # The same parameters and batch in every configuration: the first step's figures agree across
     # implementations of one arithmetic (attention, storage, keys), a check that each computes it.
-    first = f"step-0 loss {float(np.ravel(info['loss'])[0]):.5f} grad norm {float(np.ravel(info['grad_norm'])[0]):.5f}"
+    step0 = (float(np.ravel(info["loss"])[0]), float(np.ravel(info["grad_norm"])[0]))
+    first = f"step-0 loss {step0[0]:.5f} grad norm {step0[1]:.5f}"
     for _ in range(3):
         learner, info = step(learner, data)
     jax.block_until_ready(info)
@@ -156,7 +159,7 @@ def run_config(args, mesh, attention, keys, biases, fuse, prng, dropout, layout,
         hlo = step.lower(learner, data).compile().as_text()  # the executable just run (cached)
         for summary in profiling.summarize_trace(logdir, hlo_text=hlo):
             print(summary.report(steps=args.profile_steps * k, ops=30), flush=True)
-    return n / dt
+    return n / dt, step0
 
 
 LAYOUTS = ("packed", "paired_tree", "flat", "flat_unpaired", "tree", "tree_flatopt")
@@ -222,14 +225,45 @@ def main(argv=None) -> list[float]:
     mesh = parallel.make_mesh()
     print(f"devices: {jax.devices()}  dtype={args.dtype} layers={args.layers}")
     grid = itertools.product(*(getattr(args, name) for name, _, _ in GRID))
-    rates = []
+    rates, step0 = [], {}
     for config in grid:
         try:
-            rates.append(run_config(args, mesh, *config))
+            rate, step0[config] = run_config(args, mesh, *config)
+            rates.append(rate)
         except Exception as e:  # one failing configuration (e.g. a cuDNN shape) must not end the sweep
             print(f"{config}: failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
             rates.append(float("nan"))
+    for line in step0_agreement(step0):
+        print(line, flush=True)
     return rates
+
+
+# Options that change how the step is computed, not what: configurations differing only in them
+# start from the same parameters and batch and must agree on the first step (to bf16 precision).
+IMPLEMENTATION = ("attention", "layout")
+
+
+def step0_agreement(step0: dict) -> list[str]:
+    """One line per group of configurations that differ only in IMPLEMENTATION options: the
+    largest relative difference of their step-0 loss and gradient norm."""
+    names = [name for name, _, _ in GRID]
+    # The other options that the sweep varies name each group.
+    varied = [i for i, name in enumerate(names)
+              if name not in IMPLEMENTATION and len({config[i] for config in step0}) > 1]
+    groups: dict[tuple, list] = {}
+    for config, values in step0.items():
+        rest = tuple(v for name, v in zip(names, config) if name not in IMPLEMENTATION)
+        groups.setdefault(rest, []).append((config, values))
+    lines = []
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        ref = members[0][1]
+        diff = [max(abs(v[i] - ref[i]) / max(abs(ref[i]), 1e-12) for _, v in members) for i in (0, 1)]
+        shown = "".join(f", {names[i]} {members[0][0][i]}" for i in varied)
+        lines.append(f"step-0 agreement over {len(members)} configurations differing in {'/'.join(IMPLEMENTATION)}"
+                     f"{shown}: loss rel diff {diff[0]:.2e}, grad norm rel diff {diff[1]:.2e}")
+    return lines
 
 
 if __name__ == "__main__":

@@ -24,12 +24,26 @@ def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     first = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
     assert len(first) == 5 and first[0][1] > 0
     assert all(f == pytest.approx(first[0], rel=1e-4) for f in first), first
+    (agree,) = re.findall(r"step-0 agreement over 5 configurations differing in attention/layout: "
+                          r"loss rel diff (\S+), grad norm rel diff (\S+)", out)
+    assert 0 <= float(agree[0]) < 1e-4 and 0 <= float(agree[1]) < 1e-4
+    # Groups: the options other than attention/storage; the varied ones name the group.
+    def config(attention, keys):
+        return (attention, keys) + (None,) * (len(module.GRID) - 2)
+    step0 = {config("xla", "mask"): (1.0, 2.0), config("cudnn", "mask"): (1.01, 2.0),
+             config("xla", "lengths"): (1.0, 2.0), config("cudnn", "lengths"): (1.0, 1.0)}
+    assert module.step0_agreement(step0) == [
+        "step-0 agreement over 2 configurations differing in attention/layout, attention_keys mask: "
+        "loss rel diff 1.00e-02, grad norm rel diff 0.00e+00",
+        "step-0 agreement over 2 configurations differing in attention/layout, attention_keys lengths: "
+        "loss rel diff 0.00e+00, grad norm rel diff 5.00e-01"]
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=2", "--dtype=float32", "--layout=packed",
                          "--gt_prob=0.5", "--attention_keys=lengths", "--attention_biases=qkv,q", "--dropout=0",
                          f"--profile={tmp_path}", "--profile_steps=1"])
     out = capsys.readouterr().out
     assert len(rates) == 2 and all(math.isfinite(r) and r > 0 for r in rates), out
     assert "keys lengths, biases qkv, params packed" in out and "keys lengths, biases q, params packed" in out, out
+    assert "step-0 agreement" not in out  # the biases change the arithmetic: nothing to compare
     lengths, no_kv = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
     assert list(tmp_path.glob("*_lengths_qkv_packed_*/plugins/profile/*/perfetto_trace.json.gz"))  # the profiled steps
     assert lengths == pytest.approx(first[0], rel=1e-4)
