@@ -509,8 +509,11 @@ def persistent_compile_cache(directory: Path | None):
 def parse_variants(text: str) -> list[dict]:
     """"decode_workers=8;assemble=device" -> [{"decode_workers": 8}, {"assemble": "device"}]:
     `config.data` fields the cache build reads, one set per variant (commas join fields)."""
+    from sarm_jax.data.decode_pool import DECODE_MODES
+    from sarm_jax.data.embeddings import ASSEMBLE_MODES
+
     known = {"decode_workers": int, "assemble": str, "decode": str}
-    choices = {"assemble": ("auto", "host", "device"), "decode": ("auto", "threads", "processes")}
+    choices = {"assemble": ASSEMBLE_MODES, "decode": DECODE_MODES}
     out = []
     for part in filter(None, (p.strip() for p in text.split(";"))):
         fields = {}
