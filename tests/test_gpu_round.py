@@ -23,7 +23,9 @@ def _commands(text: str) -> dict[str, list[list[str]]]:
             continue
         for kind, marker, prefix in (("train", "$T $B", vars_["B"]), ("label", "$L", vars_["L"][2:])):
             if marker in line:
-                rest = line.split(marker, 1)[1].replace('"$OUT/prof"', "/tmp/prof").replace("$OUT", "/tmp")
+                # $best: options the script picks from an earlier sweep (none if that found nothing).
+                rest = (line.split(marker, 1)[1].replace('"$OUT/prof"', "/tmp/prof").replace("$OUT", "/tmp")
+                        .replace("$best", ""))
                 out[kind].append(prefix + shlex.split(rest))
     return out
 
@@ -48,3 +50,27 @@ def test_every_benchmark_command_of_the_script_parses(capsys):
         label.parse_args(["--variants=assemble=gpu"])
     with pytest.raises(SystemExit, match="decode_workers must be an integer"):
         label.parse_args(["--variants=decode_workers=eight"])
+
+
+def _line(rate: int, attention: str, keys: str) -> str:
+    return (f"batch    64: {rate:10d} samples/s  (7.41 ms/step, compile 20.1s, dropout 0.1, fused 1, "
+            f"attention {attention}, keys {keys}, biases qkv, params packed; step-0 loss 1.2 grad norm 3.4)")
+
+
+@pytest.mark.parametrize("log, expected", [
+    ([_line(8638, "xla", "mask"), _line(10038, "cudnn", "lengths"), _line(9638, "cudnn", "mask"),
+      "('cudnn', 'mask'): failed: XlaRuntimeError: ..."], "--attention=cudnn --attention_keys=lengths"),
+    ([_line(8638, "xla", "lengths"), _line(958, "cudnn", "mask")], "--attention=xla --attention_keys=lengths"),
+    (["('cudnn', 'mask'): failed: XlaRuntimeError: ..."], ""),
+    (None, ""),
+])
+def test_train_part_carries_the_fastest_attention_into_its_second_sweep(tmp_path, log, expected):
+    import subprocess
+
+    text = SCRIPT.read_text()
+    snippet = re.search(r"^\s*best=\$\(.*?\n\s*\[\[ \$best .*?$", text, re.S | re.M).group(0)
+    if log is not None:
+        (tmp_path / "train_attention.log").write_text("\n".join(log) + "\n")
+    out = subprocess.run(["bash", "-c", f'OUT="{tmp_path}"\n{snippet}\nprintf %s "$best"'],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout == expected and out.stderr == ""

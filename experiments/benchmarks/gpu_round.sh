@@ -9,8 +9,8 @@
 # PARTS: a comma-separated list of the parts below, run in this order; "all" (the default, about
 # 10 min: what does not fit the call's 600 s is cut, last first) is every part but train_grid.
 #   train        the training step (packed storage, subset pre-pass): cuDNN's fused attention
-#                against XLA's (the default), keys masked or as lengths; the default with a bf16
-#                first moment, with and without the key/value biases;
+#                against XLA's (the default), keys masked or as lengths; then the fastest of
+#                those with a bf16 first moment, with and without the key/value biases;
 #   train_grid   float32 gradients (the former default) and bf16 ones with their cast kept (the
 #                default), with and without dropout;
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
@@ -49,7 +49,11 @@ if has train; then
   # (train.adam_mu_dtype; not the default: numerics), with and without the key and value biases
   # (model.attention_biases="q": the same functions, a third of the bias gradients).
   step train_attention 170 python3 $T $B --attention=xla,cudnn --attention_keys=mask,lengths
-  step train_biases 170 python3 $T $B --attention_biases=qkv,q --mu_dtype=float32,bfloat16
+  # The fastest attention and keys of that sweep (XLA with masks if none ran) in the rest.
+  best=$(grep -hs "samples/s" "$OUT/train_attention.log" | sort -k3,3nr | head -1 \
+    | sed -E 's/.*attention ([a-z]+), keys ([a-z]+),.*/--attention=\1 --attention_keys=\2/')
+  [[ $best == --attention=* ]] || best=""
+  step train_biases 170 python3 $T $B $best --attention_biases=qkv,q --mu_dtype=float32,bfloat16
 fi
 if has train_grid; then
   # Taken in sessions 8 and 9: float32 gradients (the former default) against bf16 ones with
