@@ -10,7 +10,8 @@
 # 10 min: what does not fit the call's 600 s is cut, last first) is every part but train_grid.
 #   train        the training step (packed storage, subset pre-pass): cuDNN's fused attention
 #                against XLA's (the default), keys masked or as lengths; then the fastest of
-#                those with a bf16 first moment, with and without the key/value biases;
+#                those with a bf16 first moment, with and without the key/value biases, and
+#                with four steps per dispatch;
 #   train_grid   float32 gradients (the former default) and bf16 ones with their cast kept (the
 #                default), with and without dropout;
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
@@ -54,6 +55,9 @@ if has train; then
     | sed -E 's/.*attention ([a-z]+), keys ([a-z]+),.*/--attention=\1 --attention_keys=\2/')
   [[ $best == --attention=* ]] || best=""
   step train_biases 170 python3 $T $B $best --attention_biases=qkv,q --mu_dtype=float32,bfloat16
+  # Four optimizer steps per dispatch (a scan over four batches): what the device's idle time
+  # between steps (2% of the step in session 9's profile) is worth.
+  step train_scan 100 python3 $T $B $best --attention_biases=q --mu_dtype=bfloat16 --steps_per_call=4
 fi
 if has train_grid; then
   # Taken in sessions 8 and 9: float32 gradients (the former default) against bf16 ones with
