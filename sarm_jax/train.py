@@ -83,14 +83,21 @@ def param_storage(value, fused_sarm: bool) -> bool | str:
         raise ConfigError(f"model.flat_params must be 'auto', True, False or 'packed', got {value!r}") from None
 
 
-def adam_mu_dtype(name: str):
-    """`train.adam_mu_dtype`: float32 (default) or bfloat16, AdamW's first moment stored at half
-    precision (less optimizer memory traffic; on an H100 at the paper's size 8,338 vs 8,161
-    samples/s, paired per-tensor storage; on an H200 with packed storage and grad_dtype auto
-    9,573 vs 9,325)."""
-    if str(name) not in ("float32", "bfloat16"):
-        raise ConfigError(f"train.adam_mu_dtype must be 'float32' or 'bfloat16', got {name!r}")
-    return None if str(name) == "float32" else jnp.bfloat16
+def adam_mu_dtype(name: str, dtype=jnp.float32):
+    """`train.adam_mu_dtype`: "auto" (default), float32 or bfloat16: AdamW's first moment stored
+    at half precision (less optimizer memory traffic).  "auto" is bfloat16 where the model
+    computes in bfloat16 (the GPU default) and float32 otherwise.
+
+    At the paper's size: on an H100 8,775 vs 8,638 samples/s (packed storage, grad_dtype auto),
+    on an H200 9,573 vs 9,325 (`experiments/benchmarks/sarm_train_throughput.py`).  On the CPU
+    demo (`configs/sim_sarm.py:demo`, float32 compute, one seed) bfloat16 gave Demo MSE 0.0359
+    against 0.0365, the same rollout rho (0.17) and classes."""
+    text = str(name)
+    if text == "auto":
+        return jnp.bfloat16 if jnp.dtype(dtype) == jnp.bfloat16 else None
+    if text not in ("float32", "bfloat16"):
+        raise ConfigError(f"train.adam_mu_dtype must be 'auto', 'float32' or 'bfloat16', got {name!r}")
+    return None if text == "float32" else jnp.bfloat16
 
 
 def gradient_dtype(name, dtype):
@@ -148,10 +155,11 @@ class RewardModel:
 
     def create_learner(self, example: dict, total_steps: int):
         t = self.config.train
+        backbone = backbone_config(self.config, len(self.texts))
+        # Runs configured before "auto" existed name no dtype: they resume as they were written.
         tx = make_optimizer(t.learning_rate, t.weight_decay, total_steps,
                             int(t.warmup_fraction * total_steps), t.grad_clip_norm,
-                            mu_dtype=adam_mu_dtype(t.get("adam_mu_dtype", "float32")))
-        backbone = backbone_config(self.config, len(self.texts))
+                            mu_dtype=adam_mu_dtype(t.get("adam_mu_dtype", "float32"), backbone["dtype"]))
         key = jax.random.PRNGKey(self.config.seed)
         fuse = gpu_default(self.config.model.get("fuse_models", "auto"), "fuse_models")
         flat = param_storage(self.config.model.get("flat_params", "auto"), fused_sarm=self.kind != "rewind" and fuse)

@@ -8,6 +8,10 @@ Paper size by default: two models of 8 layers x 768 (about 59M parameters each),
 Inputs are random: the step's cost does not depend on their values.  Prints one line per
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
+The defaults are the GPU training step's (packed storage, bf16 gradients with their cast kept,
+and since session 11 a bf16 first moment, train.adam_mu_dtype "auto"); in the figures below,
+"the default" is the float32 first moment that was the default then.
+
 Measured on one NVIDIA H100 80GB HBM3 (16 CPU cores, device tool, jax 0.11.2; session 9, at
 9853fdc + gpu_round.sh reordered; packed storage, batch 64, bf16, dropout 0.1, gt_prob 0.75,
 subset pre-pass, 60 steps; each line one process): the default (bf16 gradients, cast kept)
@@ -186,7 +190,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                          "(the same without the vector), flat (one vector; fused: the backbones stacked), "
                          "flat_unpaired (one vector in tree order), tree (per tensor), tree_flatopt (per tensor, "
                          "optax.flatten around AdamW)")
-    ap.add_argument("--mu_dtype", default="float32", help="dtype list of Adam's first moment (float32, bfloat16)")
+    ap.add_argument("--mu_dtype", default="bfloat16",
+                    help="dtype list of Adam's first moment (float32, bfloat16: the GPU training default, "
+                         "train.adam_mu_dtype='auto')")
     ap.add_argument("--grad_dtype", default="bfloat16+copy",
                     help="dtype list of the large matrices' gradients (float32, bfloat16: differentiated at their "
                          "bfloat16 cast, half the gradient bytes; bfloat16+copy: that cast kept between steps, "

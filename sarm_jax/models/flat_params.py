@@ -48,11 +48,12 @@ class FlatLayout:
     def size(self) -> int:
         return int(sum(int(np.prod(s)) for s in self.shapes))
 
-    def ravel(self, tree) -> jax.Array:
+    def ravel(self, tree, dtype=None) -> jax.Array:
+        """The vector of `tree`, in `dtype` (default: the parameters')."""
         leaves, treedef = jax.tree.flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"parameter tree does not match the flat layout: got {treedef}, expected {self.treedef}")
-        return jnp.concatenate([jnp.ravel(jnp.asarray(x, self.dtype)) for x in leaves])
+        return jnp.concatenate([jnp.ravel(jnp.asarray(x, dtype or self.dtype)) for x in leaves])
 
     def is_stored(self, x) -> bool:
         """Whether `x` (a leaf of the optimizer state, say) is a vector of this layout, in any
@@ -94,13 +95,16 @@ class PackedLayout:
     def small_size(self) -> int:
         return int(sum(int(np.prod(s)) for s, p in zip(self.shapes, self.small) if p))
 
-    def ravel(self, tree) -> dict:
+    def ravel(self, tree, dtype=None) -> dict:
+        """The stored form of `tree`: its large tensors unchanged, the small ones in a vector of
+        `dtype` (default: the parameters')."""
         leaves, treedef = jax.tree.flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"parameter tree does not match the packed layout: got {treedef}, expected {self.treedef}")
-        small = [jnp.ravel(jnp.asarray(x, self.dtype)) for x, p in zip(leaves, self.small) if p]
+        dtype = dtype or self.dtype
+        small = [jnp.ravel(jnp.asarray(x, dtype)) for x, p in zip(leaves, self.small) if p]
         return {"large": tuple(jnp.asarray(x) for x, p in zip(leaves, self.small) if not p),
-                "small": jnp.concatenate(small) if small else jnp.zeros((0,), self.dtype)}
+                "small": jnp.concatenate(small) if small else jnp.zeros((0,), dtype)}
 
     def is_stored(self, x) -> bool:
         if not (isinstance(x, dict) and set(x) == {"large", "small"} and isinstance(x["large"], tuple)):
@@ -155,13 +159,14 @@ class PairedLayout:
         return {"pair": jax.tree.map(lambda x, y: jnp.stack([jnp.asarray(x), jnp.asarray(y)]), pa, pb),
                 names[0]: a, names[1]: b}
 
-    def ravel(self, tree):
-        """The stored form (flat vector or stacked tree) of the ordinary tree."""
+    def ravel(self, tree, dtype=None):
+        """The stored form (flat vector or stacked tree) of the ordinary tree; `dtype` as the
+        inner layout's."""
         if jax.tree.structure(tree) != self.treedef:
             raise ValueError(f"parameter tree does not match the flat layout: got {jax.tree.structure(tree)}, "
                              f"expected {self.treedef}")
         paired = self._pair(tree, self.names, self.key)
-        return paired if self.inner is None else self.inner.ravel(paired)
+        return paired if self.inner is None else self.inner.ravel(paired, dtype)
 
     def unravel_pair(self, stored):
         """(the ordinary tree without `key` in either sub-model, the stacked [2, ...] `key` tree)."""
@@ -262,6 +267,12 @@ def as_tree_layout(learner):
     return learner.replace(params=layout.unravel(learner.params), opt_state=opt_state, layout=None, **copy)
 
 
+def _one_dtype(tree):
+    """The dtype of all of `tree`'s leaves, or None when they have several."""
+    dtypes = {jnp.asarray(x).dtype for x in jax.tree.leaves(tree)}
+    return dtypes.pop() if len(dtypes) == 1 else None
+
+
 def as_layout(learner, layout: FlatLayout | PackedLayout | PairedLayout | None):
     """A per-tensor `learner` (as `as_tree_layout` gives) stored in `layout` (None: unchanged)."""
     if layout is None:
@@ -269,7 +280,10 @@ def as_layout(learner, layout: FlatLayout | PackedLayout | PairedLayout | None):
     if getattr(learner, "layout", None) is not None:
         raise ValueError("as_layout expects a per-tensor learner (see as_tree_layout)")
     is_params = lambda x: jax.tree.structure(x) == layout.treedef  # noqa: E731
-    opt_state = jax.tree.map(lambda x: layout.ravel(x) if is_params(x) else x, learner.opt_state, is_leaf=is_params)
+    # A moment keeps its own dtype in its vector: Adam's first moment may be bfloat16
+    # (train.adam_mu_dtype), and a float32 vector would change the resumed run's arithmetic.
+    opt_state = jax.tree.map(lambda x: layout.ravel(x, _one_dtype(x)) if is_params(x) else x, learner.opt_state,
+                             is_leaf=is_params)
     stored = learner.replace(params=layout.ravel(learner.params), opt_state=opt_state, layout=layout)
     if getattr(learner, "keep_compute_copy", False):
         stored = stored.replace(compute_copy=compute_copy(stored.params, layout, stored.grad_dtype))

@@ -311,6 +311,10 @@ def test_bfloat16_first_moment_converts_to_the_checkpoint_layout(flat):
     assert {x.dtype for x in jax.tree.leaves(adam.nu)} == {jnp.dtype(jnp.float32)}
     back = as_layout(per_tensor, learner.layout)
     jax.tree.map(np.testing.assert_array_equal, back.opt_state, learner.opt_state)
+    # The stored moments keep their dtypes (a float32 first moment after a resume would change
+    # the run's arithmetic: the resumed run would differ from the uninterrupted one).
+    assert [x.dtype for x in jax.tree.leaves(back.opt_state)] == [x.dtype for x in jax.tree.leaves(learner.opt_state)]
+    assert jnp.dtype(jnp.bfloat16) in {x.dtype for x in jax.tree.leaves(back.opt_state)}
 
 
 def test_flat_layout_rejects_mismatched_trees_and_vectors():

@@ -173,7 +173,10 @@ def test_param_storage_reads_the_config_field():
         param_storage("half", fused_sarm=True)
     from sarm_jax.train import adam_mu_dtype
     assert adam_mu_dtype("float32") is None and adam_mu_dtype("bfloat16") == jax.numpy.bfloat16
-    with pytest.raises(ConfigError, match="train.adam_mu_dtype must be 'float32' or 'bfloat16', got 'fp8'"):
+    assert adam_mu_dtype("bfloat16", jax.numpy.float32) == jax.numpy.bfloat16
+    assert adam_mu_dtype("auto", jax.numpy.bfloat16) == jax.numpy.bfloat16
+    assert adam_mu_dtype("auto", jax.numpy.float32) is None and adam_mu_dtype("float32", jax.numpy.bfloat16) is None
+    with pytest.raises(ConfigError, match="train.adam_mu_dtype must be 'auto', 'float32' or 'bfloat16', got 'fp8'"):
         adam_mu_dtype("fp8")
     from sarm_jax.train import gradient_dtype
     bf16 = jax.numpy.dtype(jax.numpy.bfloat16)
@@ -228,6 +231,13 @@ def test_resume_with_the_kept_bfloat16_copy_gives_the_uninterrupted_result(data_
     train_and_evaluate(config(), str(tmp_path / "full"))
     assert created and created[0].keep_compute_copy and created[0].grad_dtype == np.dtype(jax.numpy.bfloat16)
     assert len(created[0].compute_copy) >= 2 and all(x.dtype == jax.numpy.bfloat16 for x in created[0].compute_copy)
+    # train.adam_mu_dtype "auto": the first moment in bf16 (as the model computes), the second in float32.
+    import optax
+    adam = [s for s in jax.tree.leaves(created[0].opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+            if isinstance(s, optax.ScaleByAdamState)]
+    assert len(adam) == 1
+    assert {x.dtype for x in jax.tree.leaves(adam[0].mu)} == {np.dtype(jax.numpy.bfloat16)}
+    assert {x.dtype for x in jax.tree.leaves(adam[0].nu)} == {np.dtype(np.float32)}
     train_and_evaluate(config(halt_after_steps=2), str(tmp_path / "cut"))
     train_and_evaluate(config(), str(tmp_path / "cut"))
     (s1, a), (s2, b) = params_of(tmp_path / "full"), params_of(tmp_path / "cut")
