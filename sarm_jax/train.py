@@ -156,7 +156,7 @@ class RewardModel:
     def create_learner(self, example: dict, total_steps: int):
         t = self.config.train
         backbone = backbone_config(self.config, len(self.texts))
-        # Runs configured before "auto" existed name no dtype: they resume as they were written.
+        # A config older than the field (none named it) keeps the float32 moment it trained with.
         tx = make_optimizer(t.learning_rate, t.weight_decay, total_steps,
                             int(t.warmup_fraction * total_steps), t.grad_clip_norm,
                             mu_dtype=adam_mu_dtype(t.get("adam_mu_dtype", "float32"), backbone["dtype"]))
