@@ -10,8 +10,8 @@
 # 10 min: what does not fit the call's 600 s is cut, last first) is every part but train_grid.
 #   train        the training step (packed storage, subset pre-pass): cuDNN's fused attention
 #                against XLA's (the default), keys masked or as lengths; then the fastest of
-#                those with a bf16 first moment, with and without the key/value biases, and
-#                with four steps per dispatch;
+#                those with a float32 and a bf16 first moment, with and without the key/value
+#                biases, and with four steps per dispatch;
 #   train_grid   float32 gradients (the former default) and bf16 ones with their cast kept (the
 #                default), with and without dropout;
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
@@ -46,9 +46,10 @@ if has train; then
   # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
   # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
   # of 7.4 ms on the H100 in session 9) against the default, with the mask as a bias (padded to
-  # an even length) and as key lengths (valid tokens first: no bias); then a bf16 first moment
-  # (train.adam_mu_dtype; not the default: numerics), with and without the key and value biases
-  # (model.attention_biases="q": the same functions, a third of the bias gradients).
+  # an even length) and as key lengths (valid tokens first: no bias); then a float32 and a bf16
+  # first moment (train.adam_mu_dtype; bf16 the GPU default since session 11), with and without
+  # the key and value biases (model.attention_biases="q": the same functions, a third of the bias
+  # gradients).
   step train_attention 170 python3 $T $B --attention=xla,cudnn --attention_keys=mask,lengths
   # The fastest attention and keys of that sweep (XLA with masks if none ran) in the rest.
   best=$(grep -hs "samples/s" "$OUT/train_attention.log" | sort -k3,3nr | head -1 \
