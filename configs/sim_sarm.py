@@ -81,7 +81,7 @@ def get_config(arg=None):
     c.train = ml_collections.ConfigDict(dict(
         learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
         grad_clip_norm=1.0, adam_mu_dtype="auto", grad_dtype="auto", log_every_steps=50, eval_every_steps=500,
-        checkpoint_every_steps=1000, halt_after_steps=-1, progress=True))
+        checkpoint_every_steps=1000, halt_after_steps=-1, steps_per_call=1, progress=True))
     c.eval = ml_collections.ConfigDict(dict(
         mode="sparse", batch_size=256, num_plots=6, holdout_from=(), brightness=0.0, checkpoint=""))
     c.eval.rollouts = ml_collections.ConfigDict({

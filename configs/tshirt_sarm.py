@@ -124,6 +124,7 @@ def get_config(arg=None):
     c.train.max_steps = -1  # -1: `epochs` decides
     c.train.log_every_steps = 50
     c.train.halt_after_steps = -1
+    c.train.steps_per_call = 1  # optimizer steps per dispatch (a scan); log/eval/checkpoint periods its multiples
     c.train.progress = True
 
     c.eval = ml_collections.ConfigDict()

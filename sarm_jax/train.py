@@ -117,6 +117,31 @@ def gradient_dtype(name, dtype):
     return None if text == "float32" else jnp.dtype(jnp.bfloat16)
 
 
+def steps_per_call(t) -> int:
+    """`train.steps_per_call`: optimizer steps per dispatch of the jitted update (a `lax.scan`
+    over that many batches; default 1).  The log, evaluation and checkpoint periods must be
+    multiples of it; steps before a halt or the end that do not fill a group run one by one."""
+    k = t.get("steps_per_call", 1)
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+        raise ConfigError(f"train.steps_per_call must be a positive integer, got {k!r}")
+    for field in ("log_every_steps", "eval_every_steps", "checkpoint_every_steps"):
+        if field in t and int(t[field]) % k:
+            raise ConfigError(f"train.{field} ({t[field]}) must be a multiple of train.steps_per_call ({k})")
+    return k
+
+
+def multi_step(learner, batches):
+    """Steps of `learner.update` over batches stacked on axis 1 ([B, k, ...]: the data-parallel
+    axis stays first); every step's metrics, stacked.  Each step folds its own step number into
+    the dropout key, so this equals k single steps."""
+    return jax.lax.scan(lambda l, b: l.update(b), learner, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batches))
+
+
+def _last_of_steps(learner, batches):
+    learner, info = multi_step(learner, batches)
+    return learner, jax.tree.map(lambda x: x[-1], info)
+
+
 def backbone_config(config, text_vocab: int) -> dict:
     m = config.model
     for field, choices in (("attention", ATTENTION), ("attention_keys", ATTENTION_KEYS),
@@ -286,6 +311,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
 
     t = config.train
     batch_size = int(t.batch_size)
+    per_call = steps_per_call(t)
     steps_per_epoch = sampler.steps_per_epoch(batch_size)
     total_steps = int(t.max_steps) if t.get("max_steps", -1) > 0 else int(t.epochs * steps_per_epoch)
     mesh = parallel.make_mesh()
@@ -306,6 +332,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
         print(f"resumed from the checkpoint at step {start}")
     learner = parallel.replicate(learner, mesh)
     update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
+    update_many = jax.jit(_last_of_steps, donate_argnums=0) if per_call > 1 else None
     eval_step = jax.jit(lambda l, b: l.evaluate(b))
 
     # A fixed set of hold-out windows (no augmentation) for the periodic evaluation.
@@ -328,11 +355,23 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     last_good = ckpt.latest_step()
     halt = int(t.get("halt_after_steps", -1))
     t0, info = time.time(), None
-    bar = tqdm(range(start, total_steps), initial=start, total=total_steps, desc="train", disable=not t.get("progress", True))
-    for step in bar:
-        batch = inputs_fn(sampler.sample(step, local, offset))
-        learner, info = update(learner, parallel.shard_batch(batch, mesh))
-        done = step + 1
+    stop = min(total_steps, halt) if halt > 0 else total_steps
+    bar = tqdm(total=total_steps, initial=start, desc="train", disable=not t.get("progress", True))
+    done = start
+    while done < stop:
+        step = done
+        # Several steps per dispatch only on whole aligned groups (the log and checkpoint periods
+        # are multiples of it), so every logged, evaluated or saved step is one a group ends at.
+        n = per_call if update_many is not None and step % per_call == 0 and step + per_call <= stop else 1
+        if n > 1:
+            batches = [inputs_fn(sampler.sample(s, local, offset)) for s in range(step, step + n)]
+            stacked = {k: np.stack([b[k] for b in batches], 1) for k in batches[0]}
+            learner, info = update_many(learner, parallel.shard_batch(stacked, mesh))
+        else:
+            batch = inputs_fn(sampler.sample(step, local, offset))
+            learner, info = update(learner, parallel.shard_batch(batch, mesh))
+        done = step + n
+        bar.update(n)
         if done % log_every == 0 or done == total_steps or done % t.checkpoint_every_steps == 0:
             scalars = {k: float(v) for k, v in jax.device_get(info).items()}
             if not all(math.isfinite(v) for v in scalars.values()):
@@ -358,6 +397,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
         if halt > 0 and done >= halt:
             print(f"halting after step {done} as configured (train.halt_after_steps)")
             break
+    bar.close()
     writer.close()
     atomic_write_json(history_path, history)
     _curve_plot(workdir, history)

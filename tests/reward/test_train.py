@@ -246,3 +246,24 @@ def test_resume_with_the_kept_bfloat16_copy_gives_the_uninterrupted_result(data_
     assert big and all(np.asarray(x).dtype == np.float32 for x in big)
     for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_several_steps_per_call_give_the_single_step_result(data_dir, tmp_path):
+    """train.steps_per_call scans the update over stacked batches: the same steps, keys and
+    batches as one call each (a 5-step run: two groups of 2, then one step alone)."""
+    def run(name, k):
+        c = tiny_config(data_dir, max_steps=5, checkpoint_every_steps=2, log_every_steps=2, eval_every_steps=2,
+                        steps_per_call=k)
+        return train_and_evaluate(c, str(tmp_path / name))
+    one, two = run("one", 1), run("two", 2)
+    (s1, a), (s2, b) = params_of(tmp_path / "one"), params_of(tmp_path / "two")
+    assert s1 == s2 == 5 and one["steps"] == two["steps"] == 5
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    assert two["loss"] == pytest.approx(one["loss"], rel=1e-5)
+    logged = [h["step"] for h in json.loads((tmp_path / "two/train_history.json").read_text())]
+    assert logged == [2, 4, 5]
+    with pytest.raises(configlib.ConfigError, match=r"train.log_every_steps \(3\) must be a multiple of train.steps_per_call \(2\)"):
+        train_and_evaluate(tiny_config(data_dir, max_steps=4, checkpoint_every_steps=2, log_every_steps=3,
+                                       eval_every_steps=2, steps_per_call=2), str(tmp_path / "bad"))
+    assert not (tmp_path / "bad/checkpoints").exists()

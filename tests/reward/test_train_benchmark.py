@@ -49,3 +49,11 @@ def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     assert lengths == pytest.approx(first[0], rel=1e-4)
     # Without key/value biases (zero at initialization): the same loss, and no value-bias gradient.
     assert no_kv[0] == pytest.approx(first[0][0], rel=1e-4) and no_kv[1] < first[0][1]
+    # Two steps per dispatch (train.multi_step's scan): the first of them is the same step 0.
+    rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=4", "--dtype=float32", "--layout=packed",
+                         "--mu_dtype=bfloat16", "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset",
+                         "--fuse=1", "--dropout=0", "--steps_per_call=2"])
+    out = capsys.readouterr().out
+    assert len(rates) == 1 and math.isfinite(rates[0]) and rates[0] > 0 and "steps/call 2" in out, out
+    (scan0,) = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
+    assert scan0 == pytest.approx(first[0], rel=1e-4)
