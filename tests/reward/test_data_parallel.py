@@ -14,20 +14,28 @@ SCRIPT = textwrap.dedent('''
     from test_sarm_model import BACKBONE, NUM_STAGES, make_batch
     from sarm_jax import parallel
     from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
+    from sarm_jax.train import multi_step
 
     batch = make_batch(b=4)
-    def run(devices, fuse=False):
+    def run(devices, fuse=False, scan=False):
         mesh = parallel.make_mesh(devices)
         lrn = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES,
                                  pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]), BACKBONE,
                                  make_optimizer(1e-3, 1e-3, 100, 5, 1.0), head_dim=16,
                                  fuse_models=fuse)
         lrn = parallel.replicate(lrn, mesh)
-        step = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
-        norms = []
-        for i in range(3):
-            lrn, info = step(lrn, parallel.shard_batch(make_batch(seed=i, b=4), mesh))
-            norms.append(float(info["grad_norm"]))
+        if scan:  # the three steps in one dispatch (train.steps_per_call's scan)
+            bs = [make_batch(seed=i, b=4) for i in range(3)]
+            stacked = {{k: np.stack([np.asarray(b[k]) for b in bs], 1) for k in bs[0]}}
+            lrn, info = jax.jit(multi_step, donate_argnums=0)(lrn, parallel.shard_batch(stacked, mesh))
+            norms = [float(x) for x in info["grad_norm"]]
+            info = jax.tree.map(lambda x: x[-1], info)
+        else:
+            step = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
+            norms = []
+            for i in range(3):
+                lrn, info = step(lrn, parallel.shard_batch(make_batch(seed=i, b=4), mesh))
+                norms.append(float(info["grad_norm"]))
         shardings = {{v.sharding.spec == jax.sharding.PartitionSpec("data")
                       for v in parallel.shard_batch(batch, mesh).values()}}
         # Per-model tree: the fused learner's flat vector orders the tensors differently.
@@ -47,6 +55,12 @@ SCRIPT = textwrap.dedent('''
     print("fused_max_param_diff", diff3)
     np.testing.assert_allclose(n1, n3, rtol=1e-5)
     assert abs(l1 - l3) < 1e-5 and diff3 < 2e-4
+    # The three steps as one scanned dispatch, batches sharded over both devices: the same too.
+    p4, l4, _, n4 = run(jax.devices(), fuse=True, scan=True)
+    diff4 = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p4)))
+    print("scan_max_param_diff", diff4)
+    np.testing.assert_allclose(n1, n4, rtol=1e-5)
+    assert abs(l1 - l4) < 1e-5 and diff4 < 2e-4
 ''')
 
 
@@ -56,4 +70,4 @@ def test_two_devices_equal_one():
     r = subprocess.run([sys.executable, "-c", SCRIPT.format(tests=tests)], env=env, capture_output=True,
                        text=True, timeout=600, cwd=Path(__file__).resolve().parents[2])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "max_param_diff" in r.stdout and "fused_max_param_diff" in r.stdout
+    assert "max_param_diff" in r.stdout and "fused_max_param_diff" in r.stdout and "scan_max_param_diff" in r.stdout
