@@ -117,23 +117,31 @@ def gradient_dtype(name, dtype):
     return None if text == "float32" else jnp.dtype(jnp.bfloat16)
 
 
-def steps_per_call(t) -> int:
+def steps_per_call(t, log_every: int) -> int:
     """`train.steps_per_call`: optimizer steps per dispatch of the jitted update (a `lax.scan`
-    over that many batches; default 1).  The log, evaluation and checkpoint periods must be
-    multiples of it; steps before a halt or the end that do not fill a group run one by one."""
+    over that many batches; default 1).  The log (`log_every`, as the loop uses it), evaluation
+    and checkpoint periods must be multiples of it; steps before a halt or the end that do not
+    fill a group run one by one."""
     k = t.get("steps_per_call", 1)
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise ConfigError(f"train.steps_per_call must be a positive integer, got {k!r}")
-    for field in ("log_every_steps", "eval_every_steps", "checkpoint_every_steps"):
-        if field in t and int(t[field]) % k:
-            raise ConfigError(f"train.{field} ({t[field]}) must be a multiple of train.steps_per_call ({k})")
+    periods = {"log_every_steps": log_every, **{f: t[f] for f in ("eval_every_steps", "checkpoint_every_steps") if f in t}}
+    for field, every in periods.items():
+        if int(every) % k:
+            raise ConfigError(f"train.{field} ({every}) must be a multiple of train.steps_per_call ({k})")
     return k
 
 
+def stack_steps(batches) -> dict:
+    """k host batches as `multi_step` takes them: each field stacked on axis 1 ([B, k, ...]), so
+    the data-parallel axis stays first and `parallel.shard_batch` splits it as usual."""
+    return {key: np.stack([np.asarray(b[key]) for b in batches], 1) for key in batches[0]}
+
+
 def multi_step(learner, batches):
-    """Steps of `learner.update` over batches stacked on axis 1 ([B, k, ...]: the data-parallel
-    axis stays first); every step's metrics, stacked.  Each step folds its own step number into
-    the dropout key, so this equals k single steps."""
+    """Steps of `learner.update` over batches stacked by `stack_steps`; every step's metrics,
+    stacked.  Each step folds its own step number into the dropout key, so this equals k single
+    steps."""
     return jax.lax.scan(lambda l, b: l.update(b), learner, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batches))
 
 
@@ -311,7 +319,8 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
 
     t = config.train
     batch_size = int(t.batch_size)
-    per_call = steps_per_call(t)
+    log_every = max(1, int(t.get("log_every_steps", 50)))
+    per_call = steps_per_call(t, log_every)
     steps_per_epoch = sampler.steps_per_epoch(batch_size)
     total_steps = int(t.max_steps) if t.get("max_steps", -1) > 0 else int(t.epochs * steps_per_epoch)
     mesh = parallel.make_mesh()
@@ -351,7 +360,6 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     history_path = workdir / "train_history.json"
     history = json.loads(history_path.read_text()) if history_path.exists() and start else []
     history = [h for h in history if h["step"] <= start]
-    log_every = max(1, int(t.get("log_every_steps", 50)))
     last_good = ckpt.latest_step()
     halt = int(t.get("halt_after_steps", -1))
     t0, info = time.time(), None
@@ -364,9 +372,8 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
         # are multiples of it), so every logged, evaluated or saved step is one a group ends at.
         n = per_call if update_many is not None and step % per_call == 0 and step + per_call <= stop else 1
         if n > 1:
-            batches = [inputs_fn(sampler.sample(s, local, offset)) for s in range(step, step + n)]
-            stacked = {k: np.stack([b[k] for b in batches], 1) for k in batches[0]}
-            learner, info = update_many(learner, parallel.shard_batch(stacked, mesh))
+            batches = stack_steps([inputs_fn(sampler.sample(s, local, offset)) for s in range(step, step + n)])
+            learner, info = update_many(learner, parallel.shard_batch(batches, mesh))
         else:
             batch = inputs_fn(sampler.sample(step, local, offset))
             learner, info = update(learner, parallel.shard_batch(batch, mesh))
@@ -394,9 +401,8 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
             ckpt.save(done, jax.device_get(learner))
             last_good = done
             atomic_write_json(history_path, history)
-        if halt > 0 and done >= halt:
+        if halt > 0 and done >= halt:  # the loop ends here (`stop`)
             print(f"halting after step {done} as configured (train.halt_after_steps)")
-            break
     bar.close()
     writer.close()
     atomic_write_json(history_path, history)

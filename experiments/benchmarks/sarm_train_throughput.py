@@ -85,7 +85,7 @@ import numpy as np
 from sarm_jax import parallel, profiling
 from sarm_jax.models.sarm import ATTENTION, ATTENTION_BIASES, ATTENTION_KEYS
 from sarm_jax.models.sarm_learner import PREPASS_MODES, SARMLearner, count_params, make_optimizer, pad_priors
-from sarm_jax.train import multi_step
+from sarm_jax.train import multi_step, stack_steps
 
 
 def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):
@@ -121,7 +121,7 @@ def run_config(args, mesh, attention, keys, biases, fuse, prng, dropout, layout,
     learner = parallel.replicate(learner, mesh)
     k = args.steps_per_call
     if k > 1:  # several optimizer steps per dispatch (k copies of the batch)
-        data = parallel.shard_batch({key: np.stack([v] * k, 1) for key, v in batch.items()}, mesh)
+        data = parallel.shard_batch(stack_steps([batch] * k), mesh)
         step = jax.jit(multi_step, donate_argnums=0)  # train.steps_per_call's scan
     else:
         step = jax.jit(lambda l, bt: l.update(bt), donate_argnums=0)

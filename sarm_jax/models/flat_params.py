@@ -53,7 +53,7 @@ class FlatLayout:
         leaves, treedef = jax.tree.flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"parameter tree does not match the flat layout: got {treedef}, expected {self.treedef}")
-        return jnp.concatenate([jnp.ravel(jnp.asarray(x, dtype or self.dtype)) for x in leaves])
+        return jnp.concatenate([jnp.ravel(jnp.asarray(x, self.dtype if dtype is None else dtype)) for x in leaves])
 
     def is_stored(self, x) -> bool:
         """Whether `x` (a leaf of the optimizer state, say) is a vector of this layout, in any
@@ -101,7 +101,7 @@ class PackedLayout:
         leaves, treedef = jax.tree.flatten(tree)
         if treedef != self.treedef:
             raise ValueError(f"parameter tree does not match the packed layout: got {treedef}, expected {self.treedef}")
-        dtype = dtype or self.dtype
+        dtype = self.dtype if dtype is None else dtype
         small = [jnp.ravel(jnp.asarray(x, dtype)) for x, p in zip(leaves, self.small) if p]
         return {"large": tuple(jnp.asarray(x) for x, p in zip(leaves, self.small) if not p),
                 "small": jnp.concatenate(small) if small else jnp.zeros((0,), dtype)}

@@ -14,7 +14,7 @@ SCRIPT = textwrap.dedent('''
     from test_sarm_model import BACKBONE, NUM_STAGES, make_batch
     from sarm_jax import parallel
     from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
-    from sarm_jax.train import multi_step
+    from sarm_jax.train import multi_step, stack_steps
 
     batch = make_batch(b=4)
     def run(devices, fuse=False, scan=False):
@@ -25,8 +25,7 @@ SCRIPT = textwrap.dedent('''
                                  fuse_models=fuse)
         lrn = parallel.replicate(lrn, mesh)
         if scan:  # the three steps in one dispatch (train.steps_per_call's scan)
-            bs = [make_batch(seed=i, b=4) for i in range(3)]
-            stacked = {{k: np.stack([np.asarray(b[k]) for b in bs], 1) for k in bs[0]}}
+            stacked = stack_steps([make_batch(seed=i, b=4) for i in range(3)])
             lrn, info = jax.jit(multi_step, donate_argnums=0)(lrn, parallel.shard_batch(stacked, mesh))
             norms = [float(x) for x in info["grad_norm"]]
             info = jax.tree.map(lambda x: x[-1], info)
