@@ -150,17 +150,35 @@ def _last_of_steps(learner, batches):
     return learner, jax.tree.map(lambda x: x[-1], info)
 
 
+def attention_implementation(name: str, dtype) -> str:
+    """`model.attention`: "xla", "cudnn", or "auto": cuDNN's fused attention where it runs (CUDA
+    GPUs of compute capability 8.0 or more, computing in bf16), XLA's elsewhere.  Resolved per
+    machine, like `compute_dtype`, so a checkpoint trained on a GPU still labels on a CPU."""
+    if name != "auto":
+        return name
+    if jax.default_backend() != "gpu" or jnp.dtype(dtype) != jnp.bfloat16:
+        return "xla"
+    capability = getattr(jax.devices()[0], "compute_capability", None)  # absent on ROCm
+    try:
+        major = int(str(capability).split(".")[0])
+    except ValueError:
+        return "xla"
+    return "cudnn" if major >= 8 else "xla"
+
+
 def backbone_config(config, text_vocab: int) -> dict:
     m = config.model
-    for field, choices in (("attention", ATTENTION), ("attention_keys", ATTENTION_KEYS),
+    for field, choices in (("attention", ATTENTION + ("auto",)), ("attention_keys", ATTENTION_KEYS),
                            ("attention_biases", ATTENTION_BIASES)):
         if field in m and m[field] not in choices:
             raise ConfigError(f"model.{field} must be one of {choices}, got {m[field]!r}")
+    dtype = compute_dtype(m.get("dtype", "auto"))
     return dict(
         d_model=m.d_model, num_layers=m.num_layers, num_heads=m.num_heads, mlp_dim=m.mlp_dim,
         dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
-        text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
-        attention=m.get("attention", "xla"), attention_keys=m.get("attention_keys", "mask"),
+        text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=dtype,
+        attention=attention_implementation(m.get("attention", "xla"), dtype),
+        attention_keys=m.get("attention_keys", "mask"),
         attention_biases=m.get("attention_biases", "qkv"),
     )
 

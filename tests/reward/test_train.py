@@ -190,13 +190,43 @@ def test_param_storage_reads_the_config_field():
     c.model.attention_keys = "lengths"
     assert backbone_config(c, 0)["attention_keys"] == "lengths"
     c.model.attention = "flash"
-    with pytest.raises(ConfigError, match=r"model.attention must be one of \('xla', 'cudnn'\), got 'flash'"):
+    with pytest.raises(ConfigError, match=r"model.attention must be one of \('xla', 'cudnn', 'auto'\), got 'flash'"):
         backbone_config(c, 0)
     c.model.attention = "xla"
     assert backbone_config(c, 0)["attention_biases"] == "qkv"
     c.model.attention_biases = "k"
     with pytest.raises(ConfigError, match=r"model.attention_biases must be one of \('qkv', 'qv', 'q'\), got 'k'"):
         backbone_config(c, 0)
+
+
+def test_auto_attention_is_cudnn_only_on_cuda_gpus_in_bf16(monkeypatch):
+    from types import SimpleNamespace
+
+    from sarm_jax import train
+    bf16, f32 = jax.numpy.bfloat16, jax.numpy.float32
+    assert train.attention_implementation("xla", bf16) == "xla" and train.attention_implementation("cudnn", f32) == "cudnn"
+    assert train.attention_implementation("auto", bf16) == ("cudnn" if jax.default_backend() == "gpu" else "xla")
+
+    def machine(backend, capability):
+        monkeypatch.setattr(train.jax, "default_backend", lambda: backend)
+        monkeypatch.setattr(train.jax, "devices", lambda: [SimpleNamespace(compute_capability=capability)])
+
+    machine("gpu", "9.0")
+    assert train.attention_implementation("auto", bf16) == "cudnn"
+    assert train.attention_implementation("auto", f32) == "xla"  # cuDNN's fused attention takes bf16/fp16 only
+    machine("gpu", "7.5")
+    assert train.attention_implementation("auto", bf16) == "xla"
+    machine("gpu", None)  # a GPU that reports no CUDA compute capability (ROCm)
+    assert train.attention_implementation("auto", bf16) == "xla"
+    machine("cpu", None)
+    assert train.attention_implementation("auto", bf16) == "xla"
+    c = configlib.load_config(str(REPO / "configs/tshirt_sarm.py"))
+    c.model.attention, c.model.dtype = "auto", "bfloat16"
+    assert train.backbone_config(c, 0)["attention"] == "xla"
+    machine("gpu", "8.0")
+    assert train.backbone_config(c, 0)["attention"] == "cudnn"
+    c.model.dtype = "auto"  # bf16 on GPUs
+    assert train.backbone_config(c, 0)["attention"] == "cudnn"
 
 
 def test_labelling_during_a_cache_build_reraises_its_thread_error():
