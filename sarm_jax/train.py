@@ -380,7 +380,9 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     history = [h for h in history if h["step"] <= start]
     last_good = ckpt.latest_step()
     halt = int(t.get("halt_after_steps", -1))
-    t0, info = time.time(), None
+    # Where the logged throughput counts from: (step, time) once the first dispatch has run, so
+    # no interval includes compilation, and reset after each log, evaluation and save.
+    timed, info = None, None
     stop = min(total_steps, halt) if halt > 0 else total_steps
     bar = tqdm(total=total_steps, initial=start, desc="train", disable=not t.get("progress", True))
     done = start
@@ -397,6 +399,9 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
             learner, info = update(learner, parallel.shard_batch(batch, mesh))
         done = step + n
         bar.update(n)
+        if timed is None:
+            jax.block_until_ready(info)
+            timed = (done, time.time())
         if done % log_every == 0 or done == total_steps or done % t.checkpoint_every_steps == 0:
             scalars = {k: float(v) for k, v in jax.device_get(info).items()}
             if not all(math.isfinite(v) for v in scalars.values()):
@@ -405,7 +410,9 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
                     f"non-finite training loss at step {done} ({scalars}); stopped. The last good checkpoint "
                     f"(step {last_good}) is kept in {ckpt.directory}. Lower train.learning_rate or check the data."
                 )
-            entry = {"step": done, **scalars, "samples_per_s": batch_size * log_every / max(1e-9, time.time() - t0)}
+            entry = {"step": done, **scalars}
+            if done > timed[0]:  # not when the first logged step is the first step run
+                entry["samples_per_s"] = batch_size * (done - timed[0]) / max(1e-9, time.time() - timed[1])
             if eval_batch is not None and (done % t.eval_every_steps == 0 or done == total_steps):
                 ev = {k: float(v) for k, v in jax.device_get(eval_step(learner, eval_batch)).items()}
                 entry.update({f"eval_{k}": v for k, v in ev.items()})
@@ -414,11 +421,12 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
                     writer.add_scalar(k, v, done)
             history.append(entry)
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
-            t0 = time.time()
+            timed = (done, time.time())
         if done % t.checkpoint_every_steps == 0 or done == total_steps:
             ckpt.save(done, jax.device_get(learner))
             last_good = done
             atomic_write_json(history_path, history)
+            timed = (done, time.time())
         if halt > 0 and done >= halt:  # the loop ends here (`stop`)
             print(f"halting after step {done} as configured (train.halt_after_steps)")
     bar.close()

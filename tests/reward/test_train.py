@@ -293,6 +293,35 @@ def test_several_steps_per_call_give_the_single_step_result(data_dir, tmp_path):
     assert two["loss"] == pytest.approx(one["loss"], rel=1e-5)
     logged = [h["step"] for h in json.loads((tmp_path / "two/train_history.json").read_text())]
     assert logged == [2, 4, 5]
+
+
+def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path, monkeypatch):
+    """samples_per_s: the samples of the steps since the last log or save over their time, from
+    the end of the first dispatch on (its compilation is in no interval).  A fake clock advances
+    1 s per dispatch's batch placement; intervals of 1, 2 and 1 steps (one call each), and of 2 steps
+    in one call (two steps per call)."""
+    from sarm_jax import parallel
+    from sarm_jax import train as train_module
+
+    clock = [0.0]
+    place = parallel.shard_batch
+
+    def placed(batch, mesh):
+        clock[0] += 1.0
+        return place(batch, mesh)
+    monkeypatch.setattr(parallel, "shard_batch", placed)
+    monkeypatch.setattr(train_module, "time", types.SimpleNamespace(time=lambda: clock[0]))
+
+    def rates(name, k):
+        c = tiny_config(data_dir, max_steps=5, checkpoint_every_steps=4, log_every_steps=2, eval_every_steps=2,
+                        steps_per_call=k)
+        train_and_evaluate(c, str(tmp_path / name))
+        history = json.loads((tmp_path / name / "train_history.json").read_text())
+        assert [h["step"] for h in history] == [2, 4, 5]
+        return [h.get("samples_per_s") for h in history], c.train.batch_size
+    (one, b), (two, _) = rates("one", 1), rates("two", 2)
+    assert one == [b, b, b]  # steps 2 (timed from 1), 3-4, 5 (after the save at 4): one second a step
+    assert two == [None, 2 * b, b]  # the first group ends at the first log; then 2 steps a call, then 1
     with pytest.raises(configlib.ConfigError, match=r"train.log_every_steps \(3\) must be a multiple of train.steps_per_call \(2\)"):
         train_and_evaluate(tiny_config(data_dir, max_steps=4, checkpoint_every_steps=2, log_every_steps=3,
                                        eval_every_steps=2, steps_per_call=2), str(tmp_path / "bad"))
