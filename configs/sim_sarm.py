@@ -77,7 +77,7 @@ def get_config(arg=None):
         kind="rewind" if arg.rewind else "sarm", d_model=256, num_layers=4, num_heads=8, mlp_dim=1024,
         head_layers=2, head_dim=256, dropout=0.1, stage_conditioning_gt_prob=0.75, dtype="auto",
         fuse_models="auto", flat_params="auto", stage_prepass="subset", attention="xla", attention_keys="mask",
-        attention_biases="qkv"))
+        attention_biases="q"))
     c.train = ml_collections.ConfigDict(dict(
         learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
         grad_clip_norm=1.0, adam_mu_dtype="auto", grad_dtype="auto", log_every_steps=50, eval_every_steps=500,

@@ -59,7 +59,7 @@ def get_config(arg=None):
         kind="rewind" if arg.rewind else "sarm", d_model=128, num_layers=2, num_heads=4, mlp_dim=256,
         head_layers=2, head_dim=128, dropout=0.0, stage_conditioning_gt_prob=0.75, dtype="auto",
         fuse_models="auto", flat_params="auto", stage_prepass="subset", attention="xla", attention_keys="mask",
-        attention_biases="qkv"))
+        attention_biases="q"))
     c.train = ml_collections.ConfigDict(dict(
         learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
         grad_clip_norm=1.0, adam_mu_dtype="auto", grad_dtype="auto", log_every_steps=25, eval_every_steps=200,

@@ -107,7 +107,9 @@ def get_config(arg=None):
     c.model.stage_prepass = "subset"  # a fixed count per batch sees the predicted stage; "full": Bernoulli
     c.model.attention = "xla"  # or "cudnn" (GPUs, bf16): jax.nn.dot_product_attention's implementation
     c.model.attention_keys = "mask"  # or "lengths": valid tokens first, key lengths instead of a mask
-    c.model.attention_biases = "qkv"  # or "q": no key/value biases (the same functions; see ATTENTION_BIASES)
+    # A query bias only: the same functions as "qkv" (see ATTENTION_BIASES), fewer bias gradients
+    # (10,052 against 9,670 samples/s on an H200).  A config or checkpoint without the field: "qkv".
+    c.model.attention_biases = "q"
 
     c.train = ml_collections.ConfigDict()
     c.train.optimizer = "adamw"  # [paper]

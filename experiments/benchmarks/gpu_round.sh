@@ -8,10 +8,11 @@
 #
 # PARTS: a comma-separated list of the parts below, run in this order; "all" (the default, about
 # 10 min: what does not fit the call's 600 s is cut, last first) is every part but train_grid.
-#   train        the training step (packed storage, subset pre-pass): cuDNN's fused attention
-#                against XLA's (the default), keys masked or as lengths; then the fastest of
-#                those with a float32 and a bf16 first moment, with and without the key/value
-#                biases, and with four steps per dispatch;
+#   train        the training step (packed storage, subset pre-pass): the defaults against qkv
+#                biases over 300 steps (issue 5's figure); then cuDNN's fused attention against
+#                XLA's (the default), keys masked or as lengths; then the fastest of those with a
+#                float32 and a bf16 first moment, with and without the key/value biases, and
+#                with four steps per dispatch;
 #   train_grid   float32 gradients (the former default) and bf16 ones with their cast kept (the
 #                default), with and without dropout;
 #   label        the labelling default with and without the CLIP cache (8 decoding worker
@@ -43,7 +44,10 @@ T=experiments/benchmarks/sarm_train_throughput.py
 B="--batch=64 --steps=60 --fuse=1"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
 if has train; then
-  # Most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
+  # The figure first: the defaults (query biases only since session 13) and the former qkv
+  # biases, 300 steps each, in one process (H200, session 13: 10,052 against 9,670).
+  step train_default 120 python3 $T $B --steps=300 --attention_biases=q,qkv
+  # Then, most wanted first (a machine taken back mid-call still returns what finished): cuDNN's fused
   # attention (BTNH operands: none of the dq/dk/dv transposes of XLA's per-head products, 0.53
   # of 7.4 ms on the H100 in session 9) against the default, with the mask as a bias (padded to
   # an even length) and as key lengths (valid tokens first: no bias); then a float32 and a bf16

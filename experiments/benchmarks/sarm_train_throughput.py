@@ -9,8 +9,21 @@ Inputs are random: the step's cost does not depend on their values.  Prints one 
 configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
 
 The defaults are the GPU training step's (packed storage, bf16 gradients with their cast kept,
-and since session 11 a bf16 first moment, train.adam_mu_dtype "auto"); in the figures below,
-"the default" is the float32 first moment that was the default then.
+since session 11 a bf16 first moment, train.adam_mu_dtype "auto", and since session 13 a query
+bias only, model.attention_biases "q"); in the older figures below, "the default" is the float32
+first moment and the qkv biases that were the defaults then.
+
+Measured on one NVIDIA H200 (16 CPU cores, device tool, jax 0.11.2; session 13, at 45448b0; packed
+storage, batch 64, bf16, dropout 0.1, gt_prob 0.75, subset pre-pass):
+  `--steps=300 --attention_biases=q,qkv --prng=threefry2x32,rbg,unsafe_rbg` (one process):
+  biases q 10,052 samples/s (6.37 ms/step; threefry keys, the default), 10,094 (rbg), 10,084
+  (unsafe_rbg); biases qkv 9,670, 9,712, 9,711.  The 10,000 target is met with "q" biases.
+  `gpu_round.sh train` (60 steps, each sweep one process): attention xla/cudnn x keys
+  mask/lengths (qkv biases): xla+mask 9,608 (6.66 ms), xla+lengths 9,363, cudnn+mask 9,223,
+  cudnn+lengths 9,337 (step-0 loss/grad norm agree within 8e-5/1.6e-4 with masks, 2.5e-4/3.4e-4
+  with lengths): XLA's attention stays the default.  Biases x first moment: qkv 9,440 (float32)
+  / 9,584 (bf16); q 9,817 / 9,950 (6.43 ms).  Four steps per call (q, bf16 moment): 9,558, so
+  `train.steps_per_call` stays 1.
 
 Measured on one NVIDIA H100 80GB HBM3 (16 CPU cores, device tool, jax 0.11.2; session 9, at
 9853fdc + gpu_round.sh reordered; packed storage, batch 64, bf16, dropout 0.1, gt_prob 0.75,
@@ -200,7 +213,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--attention", default="xla", help="list of xla, cudnn")
     ap.add_argument("--attention_keys", default="mask", help="list of mask (invalid keys masked in place), lengths "
                                                            "(valid tokens first, per-sample key lengths: no bias)")
-    ap.add_argument("--attention_biases", default="qkv",
+    ap.add_argument("--attention_biases", default="q",
                     help="list of qkv, qv, q: which projections carry a bias (the same functions: see "
                          "sarm_jax.models.sarm.ATTENTION_BIASES)")
     ap.add_argument("--gt_prob", default="0.75", help="stage_conditioning_gt_prob (1: no stage pre-pass)")

@@ -193,6 +193,8 @@ def test_param_storage_reads_the_config_field():
     with pytest.raises(ConfigError, match=r"model.attention must be one of \('xla', 'cudnn', 'auto'\), got 'flash'"):
         backbone_config(c, 0)
     c.model.attention = "xla"
+    assert backbone_config(c, 0)["attention_biases"] == "q"  # the configs' default (session 13's H200 figures)
+    del c.model["attention_biases"]  # a checkpoint's config from before the field: the biases it was trained with
     assert backbone_config(c, 0)["attention_biases"] == "qkv"
     c.model.attention_biases = "k"
     with pytest.raises(ConfigError, match=r"model.attention_biases must be one of \('qkv', 'qv', 'q'\), got 'k'"):
