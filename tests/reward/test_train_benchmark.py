@@ -20,6 +20,7 @@ def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     assert "params flat," in out and "params tree_flatopt" in out
     assert "params flat_unpaired" in out and "params paired_tree" in out and "params packed" in out and "prepass subset" in out
     assert "mu_dtype bfloat16" in out and "grad_dtype bfloat16+copy" in out and "gt_prob 0.5" in out
+    assert out.count("biases q,") == 5  # the training configs' default
     # Every storage computes the same first step (same parameters and batch).
     first = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
     assert len(first) == 5 and first[0][1] > 0
@@ -46,9 +47,9 @@ def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     assert "step-0 agreement" not in out  # the biases change the arithmetic: nothing to compare
     lengths, no_kv = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
     assert list(tmp_path.glob("*_lengths_qkv_packed_*/plugins/profile/*/perfetto_trace.json.gz"))  # the profiled steps
-    assert lengths == pytest.approx(first[0], rel=1e-4)
-    # Without key/value biases (zero at initialization): the same loss, and no value-bias gradient.
-    assert no_kv[0] == pytest.approx(first[0][0], rel=1e-4) and no_kv[1] < first[0][1]
+    assert no_kv == pytest.approx(first[0], rel=1e-4)  # the default "q" biases, keys as lengths: the same step
+    # With key/value biases (zero at initialization): the same loss, and a value-bias gradient too.
+    assert lengths[0] == pytest.approx(first[0][0], rel=1e-4) and lengths[1] > first[0][1]
     # Two steps per dispatch (train.multi_step's scan): the first of them is the same step 0.
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=4", "--dtype=float32", "--layout=packed",
                          "--mu_dtype=bfloat16", "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset",
