@@ -381,7 +381,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     last_good = ckpt.latest_step()
     halt = int(t.get("halt_after_steps", -1))
     # Where the logged throughput counts from: (step, time) once the first dispatch has run, so
-    # no interval includes compilation, and reset after each log, evaluation and save.
+    # no interval includes compilation, and reset after each log (with its evaluation and save).
     timed, info = None, None
     stop = min(total_steps, halt) if halt > 0 else total_steps
     bar = tqdm(total=total_steps, initial=start, desc="train", disable=not t.get("progress", True))
@@ -402,7 +402,8 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
         if timed is None:
             jax.block_until_ready(info)
             timed = (done, time.time())
-        if done % log_every == 0 or done == total_steps or done % t.checkpoint_every_steps == 0:
+        save = done % t.checkpoint_every_steps == 0 or done == total_steps
+        if done % log_every == 0 or save:
             scalars = {k: float(v) for k, v in jax.device_get(info).items()}
             if not all(math.isfinite(v) for v in scalars.values()):
                 writer.close()
@@ -421,11 +422,10 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
                     writer.add_scalar(k, v, done)
             history.append(entry)
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
-            timed = (done, time.time())
-        if done % t.checkpoint_every_steps == 0 or done == total_steps:
-            ckpt.save(done, jax.device_get(learner))
-            last_good = done
-            atomic_write_json(history_path, history)
+            if save:
+                ckpt.save(done, jax.device_get(learner))
+                last_good = done
+                atomic_write_json(history_path, history)
             timed = (done, time.time())
         if halt > 0 and done >= halt:  # the loop ends here (`stop`)
             print(f"halting after step {done} as configured (train.halt_after_steps)")

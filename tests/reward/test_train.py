@@ -295,6 +295,10 @@ def test_several_steps_per_call_give_the_single_step_result(data_dir, tmp_path):
     assert two["loss"] == pytest.approx(one["loss"], rel=1e-5)
     logged = [h["step"] for h in json.loads((tmp_path / "two/train_history.json").read_text())]
     assert logged == [2, 4, 5]
+    with pytest.raises(configlib.ConfigError, match=r"train.log_every_steps \(3\) must be a multiple of train.steps_per_call \(2\)"):
+        train_and_evaluate(tiny_config(data_dir, max_steps=4, checkpoint_every_steps=2, log_every_steps=3,
+                                       eval_every_steps=2, steps_per_call=2), str(tmp_path / "bad"))
+    assert not (tmp_path / "bad/checkpoints").exists()
 
 
 def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path, monkeypatch):
@@ -324,7 +328,3 @@ def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path,
     (one, b), (two, _) = rates("one", 1), rates("two", 2)
     assert one == [b, b, b]  # steps 2 (timed from 1), 3-4, 5 (after the save at 4): one second a step
     assert two == [None, 2 * b, b]  # the first group ends at the first log; then 2 steps a call, then 1
-    with pytest.raises(configlib.ConfigError, match=r"train.log_every_steps \(3\) must be a multiple of train.steps_per_call \(2\)"):
-        train_and_evaluate(tiny_config(data_dir, max_steps=4, checkpoint_every_steps=2, log_every_steps=3,
-                                       eval_every_steps=2, steps_per_call=2), str(tmp_path / "bad"))
-    assert not (tmp_path / "bad/checkpoints").exists()

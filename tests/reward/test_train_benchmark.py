@@ -45,11 +45,11 @@ def test_train_benchmark_runs_each_configuration(capsys, tmp_path):
     assert len(rates) == 2 and all(math.isfinite(r) and r > 0 for r in rates), out
     assert "keys lengths, biases qkv, params packed" in out and "keys lengths, biases q, params packed" in out, out
     assert "step-0 agreement" not in out  # the biases change the arithmetic: nothing to compare
-    lengths, no_kv = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
+    with_kv, no_kv = [tuple(map(float, m)) for m in re.findall(r"step-0 loss ([\d.]+) grad norm ([\d.]+)", out)]
     assert list(tmp_path.glob("*_lengths_qkv_packed_*/plugins/profile/*/perfetto_trace.json.gz"))  # the profiled steps
     assert no_kv == pytest.approx(first[0], rel=1e-4)  # the default "q" biases, keys as lengths: the same step
     # With key/value biases (zero at initialization): the same loss, and a value-bias gradient too.
-    assert lengths[0] == pytest.approx(first[0][0], rel=1e-4) and lengths[1] > first[0][1]
+    assert with_kv[0] == pytest.approx(first[0][0], rel=1e-4) and with_kv[1] > first[0][1]
     # Two steps per dispatch (train.multi_step's scan): the first of them is the same step 0.
     rates = module.main(["--batch=2", "--layers=1", "--d_model=64", "--steps=4", "--dtype=float32", "--layout=packed",
                          "--mu_dtype=bfloat16", "--grad_dtype=bfloat16+copy", "--gt_prob=0.5", "--prepass=subset",
