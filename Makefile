@@ -1,6 +1,7 @@
 # The two commands of the README: `make demo` (main job) and `make test` (test suite).
-# Each sets up everything it needs on a fresh machine (system packages, .venv, installs) and
-# is idempotent: the venv is rebuilt only when pyproject.toml changes.
+# Each sets up everything it needs on a fresh machine (system packages, .venv, the exact
+# versions of requirements.lock) and is idempotent: the venv is reinstalled only when the lock
+# or pyproject.toml changes.  `make lock` re-resolves the lock from pyproject.toml's ranges.
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -10,7 +11,7 @@ WORKDIR ?= workdirs/demo
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: demo test setup system-deps clean
+.PHONY: demo test setup lock system-deps clean
 
 # Main job (about 15-20 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
 # SARM and ReWiND trained and evaluated (table + pictures); per-frame progress labels.
@@ -35,12 +36,19 @@ system-deps:
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libegl1 libgl1-mesa-dri libgles2 >/dev/null; \
 	fi
 
-$(STAMP): pyproject.toml | system-deps
+$(STAMP): requirements.lock pyproject.toml | system-deps
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), f"Python >= 3.11 needed, {sys.version.split()[0]} found"'
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# The lock: exact versions of everything, test extras included, resolved by pip-tools from
+# pyproject.toml (pip's resolver, so torch's CPU wheel on the local find-links path is chosen).
+lock:
+	test -x $(VENV)-lock/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-lock && $(VENV)-lock/bin/pip install -q pip-tools==7.7.0)
+	$(VENV)-lock/bin/pip-compile -q --upgrade --allow-unsafe --extra test --strip-extras --no-emit-find-links \
+	    --no-emit-index-url -o requirements.lock pyproject.toml
+
 clean:
-	rm -rf $(VENV) workdirs
+	rm -rf $(VENV) $(VENV)-lock workdirs

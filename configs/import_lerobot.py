@@ -37,7 +37,7 @@ from sarm_jax.configlib import parse_arg
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False)
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.dataset_jobs:import_and_cache_job"
+    c.job = "sarm_jax.jobs.import_lerobot:run"
     c.source = ""
     c.output = ""
     c.name = ""

@@ -16,7 +16,7 @@ from sarm_jax.configlib import parse_arg
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False)
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.label_progress:run"
+    c.job = "sarm_jax.jobs.label_progress:run"
     c.checkpoint = ""  # a training workdir (or its checkpoints/ directory)
     c.dataset = ""  # an RLDS dataset directory of this project; several: comma-separated
     c.output = ""  # default: <dataset>/progress/; several datasets: <output>/<dataset name>/

@@ -66,7 +66,7 @@ def get_config(arg=None):
         if a.large_eval:
             sets.append(_set(f"{short}_eval_large", task, 300, {"expert": 1}, both, failures=_eval_failures(task, 100)))
     return ml_collections.ConfigDict(dict(
-        job="sarm_jax.envs.generate:generate",
+        job="sarm_jax.jobs.make_sim_dataset:run",
         task=task,
         seed=a.seed,
         resolution=32 if a.smoke else a.resolution,

@@ -56,7 +56,7 @@ def get_config(arg=None):
     resolution = 32 if arg.smoke else arg.resolution
     env = {"n_cubes": 2} if (task == "unload" and (arg.smoke or arg.demo)) else {}
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.reward_pipeline:run"
+    c.job = "sarm_jax.jobs.train_reward:run"
     c.seed = 0
     c.data = ml_collections.ConfigDict()
     c.data.datasets = ml_collections.ConfigDict({

@@ -40,7 +40,7 @@ def _dataset(protocol, subtasks, portions, num_episodes):
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False, state=False, rewind=False)
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.reward_pipeline:run"
+    c.job = "sarm_jax.jobs.train_reward:run"
     c.seed = 0
     c.data = ml_collections.ConfigDict()
     c.data.datasets = ml_collections.ConfigDict({

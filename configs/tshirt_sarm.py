@@ -46,7 +46,7 @@ DENSE_REPORTED_PORTIONS = (0.09, 0.26, 0.15, 0.13, 0.08, 0.09, 0.09, 0.11)  # [p
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False)
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.train:train_and_evaluate"  # the reward-model trainer
+    c.job = "sarm_jax.jobs.train_reward:run"  # the reward-model trainer
     c.seed = 0
 
     c.data = ml_collections.ConfigDict()

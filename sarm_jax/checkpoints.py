@@ -19,7 +19,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from sarm_jax.fileio import atomic_write_json
-from sarm_jax.models.flat_params import as_layout, as_tree_layout
+from sarm_jax.models.param_storage import as_layout, as_tree_layout
 
 METADATA = "model_metadata.json"
 

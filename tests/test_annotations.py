@@ -3,10 +3,7 @@ import numpy as np
 import pytest
 
 from sarm_jax.data import annotations as ann
-from sarm_jax.data.annotations import (
-    AnnotationError, Subtask, check_trajectory, frame_targets, progress_from_stage_tau,
-    temporal_proportions, validate_trajectories,
-)
+from sarm_jax.data.annotations import AnnotationError, Subtask, check_trajectory, frame_targets, progress_from_stage_tau, temporal_proportions, validate_trajectories
 
 AB = ["A", "B"]
 EP1 = [("A", 0, 3), ("B", 4, 9)]

@@ -2,9 +2,7 @@ import numpy as np
 import pytest
 
 from sarm_jax.data.labels import EpisodeLabels
-from sarm_jax.data.sampling import (
-    SamplerError, WindowSampler, WindowSpec, full_window, rewind_indices, uniform, window_indices,
-)
+from sarm_jax.data.sampling import SamplerError, WindowSampler, WindowSpec, full_window, rewind_indices, uniform, window_indices
 
 SPEC = WindowSpec()  # N=8, G=30, R=4, p_rewind=0.8, p_perturb=0.2
 

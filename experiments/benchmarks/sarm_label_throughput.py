@@ -1,18 +1,17 @@
 r"""SARM progress-labelling throughput (frames/s), through the project's real labelling path.
 
-GPU command (one H100/H200; about 2-3 minutes; the GPU machine lacks tensorflow-datasets,
-array_record, ml-collections and matplotlib, so carry [".whl"] and install them first):
+Command (one GPU, about 2-3 minutes; the project installed with its GPU extra,
+`pip install -e '.[cuda]'`):
 
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-      --target "$HOME/site" .whl/*.whl .whl/extra/*.whl && export PYTHONPATH="$HOME/site:$PYTHONPATH" || exit; \
-  PYTHONPATH=$PWD:$PYTHONPATH python3 experiments/benchmarks/sarm_label_throughput.py \
-      --source=dataset --clip=vit-b32 --episodes=40 --frames=500 --budget-s=420; \
-  PYTHONPATH=$PWD:$PYTHONPATH python3 experiments/benchmarks/sarm_label_throughput.py --source=arrays
+  PYTHONPATH=. python experiments/benchmarks/sarm_label_throughput.py \
+      --source=dataset --clip=vit-b32 --episodes=48 --frames=500
+  PYTHONPATH=. python experiments/benchmarks/sarm_label_throughput.py --source=arrays
 
 Targets (issue 5), paper-size model: >= 20,000 frames/s labelled from cached embeddings and
 >= 10,000 frames/s including CLIP ViT-B/32 encoding of each frame once.  The verdict lines
-compare *dataset* frames/s with both heads labelled (the strict reading); per-head figures
-(one head's pass, the unit of `--source=arrays` and of earlier reports) are printed beside.
+compare *dataset* frames/s with both heads labelled (the strict reading).  Per-head figures
+(one head's pass, the unit of `--source=arrays`) are printed beside them.  Measured figures,
+with their machine, command and commit, are in experiments/benchmarks/RESULTS.md.
 
 Modes
 - `--source=arrays`: the jitted stage + subtask forward alone (`learner.predict`, one head) on
@@ -47,62 +46,15 @@ Modes
   write, including the CLIP image function's trace/compile).
   Each cached call runs `--cached-repeats` times and each encode call (warm-up and main, and
   per variant) `--encode-repeats` times from no cache; the fastest counts, and the steady rate
-  from the median wall clocks is printed beside it (one run each moved the figure by +-30%).
+  from the median wall clocks is printed beside it (single runs vary widely).
   `--decode-threads` first times decoding alone with each thread count (`--decode-processes`:
   worker-process count); `--clip-probe` times the CLIP image function alone; `--cprofile`
   writes the main thread's profile of the (first) encode call.  `--variants="decode_workers=8;assemble=device"` runs
   the encode case again (warm-up and main datasets, caches removed first) under each set of
   `config.data` fields, in the same process, after the main plan.
-Measured (one NVIDIA H100 80GB HBM3, 16 CPU cores, jax 0.11.2; `--source=dataset --clip=vit-b32
---episodes=24 --frames=500 --budget-s=130`, every head in one pass):
-  session 9, at 9853fdc (the current defaults: 8 decode processes, device assembly), encode
-  steady, dataset frames/s: `gpu_round.sh label` (24 episodes, 12,000 frames): the default 7,290
-  (target NOT met; end-to-end 2,641), then in the same process 15 processes + host 7,177, 8 +
-  host 13,818, 15 + device 13,996, threads 5,644.  With `--episodes=48` (24,000 frames, the
-  fixed cost weighs half as much) `--budget-s=330 --variants="assemble=device;assemble=host;
-  assemble=device"`: the default 10,441 (met; end-to-end 4,329), then 10,183 (device), 10,939
-  (host), 14,222 (device).  So the default meets 10,000 in 3 of its 4 runs of 24,000 frames
-  but not in its one run of 12,000: the steady figure subtracts a ~3 s fixed cost from a 4.5-5.5
-  s call and moves by +-30% between runs of one setting; the settings differ less than that.
-  Cached steady 46,173 / 45,429 (target 20,000 met), the labelling loop alone 45,267 / 45,806.
-  `--clip-probe`: bf16 CLIP alone 42,148 frames/s on device-resident input at batch 1024.
-  session 7, one call of `gpu_round.sh label` at f3bd8ca (labelling overlapped with the cache
-  build; a slow host: setup 58 s, first call 33.5 s, against about 30 s and 27-29 s before),
-  `--budget-s=200 --variants="decode_workers=8;assemble=device;decode_workers=8,assemble=device"`,
-  encode steady, dataset frames/s: 15 decode processes + host staging (then the default) 3,901;
-  8 processes + host 4,943; 15 + device assembly 8,208; **8 + device 12,526** (target 10,000
-  met; end-to-end 1,939), now the default on GPUs (`default_decode_workers`, assemble "auto").
-  One run each: the steady figures are two-point differences of a few seconds.  In every run
-  the labelling thread labelled 11,264 of the 12,000 frames during the build (0.50-0.66 s),
-  leaving 0.04-0.05 s after it.  Cached: 52,357 steady, the labelling loop alone 41,820.
-  session 6, one call of `gpu_round.sh label` at 582ff6a (decode workers forked from a fork
-  server): encode steady 6,900 dataset frames/s with `--decode=processes` (now the default on
-  this host, "auto") against 5,413 with threads in the same call (target 10,000 NOT met);
-  end-to-end 2,068 / 1,927; cached steady 39,019-57,465, the labelling loop alone 44,100-45,100.
-  The processes build: main thread waited 0.86 s for decoded episodes (pool start included) and
-  spent 0.98 s in encoder calls for 12,000 frames.  `--clip-probe`: the bf16 CLIP image function
-  alone runs 40,016 / 41,957 frames/s at batch 512 / 1024 on device-resident input, 17,481 /
-  20,271 from numpy, 33,329 / 34,111 called as the build calls it; the build's encoder calls run
-  about 12,000 frames/s, so the host side of the encoder calls (copies, transfers, contention
-  with the decode workers) is now the limit.  Decoding alone (12 episodes): 4 / 15 threads
-  3,943 / 5,118 frames/s; 4 / 8 / 15 processes 4,569 / 7,980 / 7,873 counting the pool start,
-  10,185 / 18,692 / 26,827 after the first episode.  Spawned workers that re-imported a script
-  importing JAX (before 582ff6a) decoded at 2,922-3,051 frames/s, and the labelling call at 4,367.
-  session 5 (decode threads return contiguous frames): encode 5,634 dataset frames/s steady
-  (target 10,000 NOT met), 2,190 end-to-end; cache build 2,771 frames/s incl. tracing, main
-  thread waited 1.13 s for decoded episodes and spent 1.26 s in encoder calls.  Decoding alone
-  (`--episodes=12 --decode-threads=1,4,15`): 1,917 / 4,592 / 5,718 frames/s: the decode threads
-  are the limit, and they stop scaling (see `data/allocator.py`).  cached: the labelling loop
-  alone 44,700 (target 20,000 met); the two-point steady figure was lost to noise (one run per
-  call then), end-to-end 5,965.
-  Session 4 (records indexed instead of parsed, decode buffers kept in the heap, 15 decode
-  threads): encode 5,233 steady, 1,939 end-to-end; cached 56,653 steady (from a 0.2 s
-  wall-clock difference), the labelling loop alone 44,712.
-  Session 3 (protobuf parsing, 4 decode threads): encode 3,715 steady, cache build 2,218;
-  cached 30,569 steady.
 Everything is written under `<workdir>/sarm_label_bench/` (default: a temporary directory) and
 removed at the end unless `--keep`.  `--budget-s` skips the phases that would start after that
-many seconds (they are listed), so a device call cannot overrun.
+many seconds (they are listed), so a run fits a time limit.
 `main(argv)` returns the figures as a dict (tests/reward/test_label_benchmark.py).
 """
 
@@ -242,7 +194,7 @@ def make_reward_model(args, clip_dir: Path):
     """The paper recipe (configs/tshirt_sarm.py) with its CLIP at `clip_dir`; sizes from args."""
     from sarm_jax.data.sampling import WindowSpec
     from sarm_jax.models import clip
-    from sarm_jax.train import RewardModel
+    from sarm_jax.reward.model import RewardModel
 
     tshirt = _tshirt_module()
     c = tshirt.get_config()
@@ -282,7 +234,7 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
     cumulative time); the decode threads are not profiled, their cost shows as waits.
     """
     from sarm_jax.data.embeddings import EmbeddingCache, default_cache_root
-    from sarm_jax.label_progress import label_dataset
+    from sarm_jax.reward.labelling import label_dataset
 
     root = default_cache_root(dataset)
     before = {p: p.stat().st_mtime_ns for p in root.glob("*/index.json")} if root.exists() else {}
@@ -606,7 +558,7 @@ def bench_dataset(args, budget: Budget) -> dict:
         t0 = time.perf_counter()
         clip_dir = write_clip_dir(work / "clip", args.clip, args.seed)
         model, learner = make_reward_model(args, clip_dir)
-        from sarm_jax.models.sarm_learner import count_params
+        from sarm_jax.reward.sarm_learner import count_params
 
         n_params = count_params(learner.params)
         print(f"setup: random {args.clip} CLIP at {clip_dir} + SARM {args.layers} layers x {args.d_model}"
@@ -754,8 +706,8 @@ def bench_arrays(args, budget: Budget) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
-    from sarm_jax.train import compute_dtype
+    from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
+    from sarm_jax.reward.model import compute_dtype
 
     dtype = compute_dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=args.heads, mlp_dim=4 * args.d_model,

@@ -1,89 +1,37 @@
 r"""SARM training throughput from cached embeddings: samples/s of the jitted AdamW step.
 
-Command (GPU machine):
-  python experiments/benchmarks/sarm_train_throughput.py --batch=64,256,1024 --layers=8
+Command (one GPU; the project installed with its GPU extra, `pip install -e '.[cuda]'`):
 
-Paper size by default: two models of 8 layers x 768 (about 59M parameters each), windows of
-9 + 4 slots, top camera (512-d CLIP embeddings) + joint state, twin heads (5 and 8 stages).
-Inputs are random: the step's cost does not depend on their values.  Prints one line per
-configuration.  Target (issue 5): >= 10,000 samples/s at batch 64 on one H100/H200.
+  PYTHONPATH=. python experiments/benchmarks/sarm_train_throughput.py --batch=64 --steps=300 --fuse=1
 
-The defaults are the GPU training step's (packed storage, bf16 gradients with their cast kept,
-since session 11 a bf16 first moment, train.adam_mu_dtype "auto", and since session 13 a query
-bias only, model.attention_biases "q"); in the older figures below, "the default" is the float32
-first moment and the qkv biases that were the defaults then.
+The target figure (issue 5) is at least 10,000 samples/s at batch 64 with the paper's size
+on one H100/H200.  Measured figures, with their machine, command and commit, are in
+experiments/benchmarks/RESULTS.md.
 
-Measured on one NVIDIA H200 (16 CPU cores, device tool, jax 0.11.2; session 13, at 45448b0; packed
-storage, batch 64, bf16, dropout 0.1, gt_prob 0.75, subset pre-pass):
-  `--steps=300 --attention_biases=q,qkv --prng=threefry2x32,rbg,unsafe_rbg` (one process):
-  biases q 10,052 samples/s (6.37 ms/step; threefry keys, the default), 10,094 (rbg), 10,084
-  (unsafe_rbg); biases qkv 9,670, 9,712, 9,711.  The 10,000 target is met with "q" biases.
-  `gpu_round.sh train` (60 steps, each sweep one process): attention xla/cudnn x keys
-  mask/lengths (qkv biases): xla+mask 9,608 (6.66 ms), xla+lengths 9,363, cudnn+mask 9,223,
-  cudnn+lengths 9,337 (step-0 loss/grad norm agree within 8e-5/1.6e-4 with masks, 2.5e-4/3.4e-4
-  with lengths): XLA's attention stays the default.  Biases x first moment: qkv 9,440 (float32)
-  / 9,584 (bf16); q 9,817 / 9,950 (6.43 ms).  Four steps per call (q, bf16 moment): 9,558, so
-  `train.steps_per_call` stays 1.
+What it measures: the paper-size step by default.  That is two SARM models of 8 layers x 768
+(about 59M parameters each), windows of 9 + 4 slots, the top camera (512-d CLIP embeddings)
+plus joint state, and twin heads (5 and 8 stages).  The options use the GPU training step's
+defaults, and the
+step is built from the same learner and optimizer as training (`SARMLearner`, `make_optimizer`).  Inputs are random, since the step's cost does
+not depend on their values.  Each configuration is compiled, then `--steps` steps are timed
+and one line is printed: samples/s, ms/step, compile time, the configuration, and the step-0
+loss and gradient norm.
 
-Measured on one NVIDIA H100 80GB HBM3 (16 CPU cores, device tool, jax 0.11.2; session 9, at
-9853fdc + gpu_round.sh reordered; packed storage, batch 64, bf16, dropout 0.1, gt_prob 0.75,
-subset pre-pass, 60 steps; each line one process): the default (bf16 gradients, cast kept)
-8,638 samples/s (7.41 ms/step), 8,599, 8,591 and 8,620 (profiled) in four processes; with
-`--mu_dtype=bfloat16` 8,775 (7.29 ms); `--grad_dtype=float32,bfloat16+copy --dropout=0.1,0`:
-8,420 (float32 gradients, the former default), 8,567, and without dropout 8,176 / 8,418 (again
-slower than with it).  The heads-in-rows attention (all heads in one product per sample, other
-heads' scores masked; since removed) ran 7,009 (9.13 ms): its 12x score arithmetic and
-softmax took more than the transposes it removed, and XLA still transposed dq/dk/dv.  XLA
-options (gpu_round.sh flags) moved nothing beyond 2%.  The 10,000 target is not met.  Profile
-of the default (5 steps): 836 kernels/step, busy 7.44 of 7.60 ms; the AdamW fusions (writing
-the kept bf16 copy) 1.17 ms; the dq/dk/dv transposes 0.53 ms; the qkv bias gradients 0.29 ms.
-
-Measured on one NVIDIA H200 (16 CPU cores, device tool, jax 0.11.2; session 8, at 4f74afa,
-`gpu_round.sh train`; packed storage, batch 64, bf16, dropout 0.1, gt_prob 0.75, subset
-pre-pass, 60 steps): `--grad_dtype=float32,bfloat16,bfloat16+copy` (one process): 9,205
-samples/s (6.95 ms/step; the former default), 9,200 (6.96 ms), 9,325 (6.86 ms; now the
-default); in separate processes, bfloat16+copy with `--mu_dtype=bfloat16` 9,573 (6.69 ms),
-the former default without dropout 8,961 (7.14 ms, slower than with it) and the former
-default again 9,290 (the profiled process).  Taken before f05a178 upcast the bf16 gradients
-for clipping and AdamW (the float32 path's own pattern; not re-measured).  The 10,000 target
-is not met.  Profile of the former default (5 steps): 859 kernels/step, busy 6.89 of 7.06 ms;
-GEMMs 2.87 ms (cuBLAS 1.26, Triton GEMM fusions 1.61); the AdamW update fusions 0.83 ms
-(memory-bound: 28 bytes per parameter); the qkv bias gradients 0.29 ms (16 reductions of the
-attention's dq/dk/dv through a transposed layout) and the transposes of dq/dk/dv back to the
-projection's layout 0.47 ms; the parameter casts 0.27 ms (what the kept copy removes); all
-dropout masks in one threefry fusion 0.17 ms.
-
-Measured before (one NVIDIA H100 80GB HBM3, 16 CPU cores, device tool, jax 0.11.2; batch 64,
-bf16, dropout 0.1, gt_prob 0.75, fused backbones, 60 steps, `gpu_round.sh all`):
-  session 6 (same command, at d8af342): packed 8,355 (7.66 ms), paired_tree 8,128 (7.87 ms).
-  session 5, prepass subset, threefry keys: `--layout=paired_tree,packed,flat`: packed 8,398
-  samples/s (7.62 ms/step, now the default), paired_tree 8,161 (7.84 ms), flat 7,871 (8.13 ms);
-  `--layout=paired_tree --mu_dtype=bfloat16` 8,338 (7.68 ms), adding `--prng=rbg` 8,346 (7.67
-  ms): the bf16 first moment gains ~2%, rbg keys nothing.  The 10,000 target is not met.
-  session 4: storage (prepass full): paired_tree 7,669 samples/s (8.35 ms/step), flat 7,475
-  (8.56 ms; the backbones stacked in the vector), flat_unpaired 6,937 (9.23 ms; session 3's
-  default).  Stage pre-pass (flat): gt_prob 1 (no pre-pass) 8,510 (7.52 ms); subset 7,863 (8.14
-  ms); full 7,475 (8.56 ms).  Attention: cudnn (sequence padded to 64) 7,086 (9.03 ms) vs xla
-  8,308 (7.70 ms), both `--layout=paired_tree --prepass=subset --prng=rbg --mu_dtype=bfloat16`:
-  XLA's stays default.
-  Profiles (session 4, `--profile`): paired_tree 1,094 kernels/step, device busy 84% of the
-  profiled step (7.66 of 9.14 ms); flat 784 kernels, busy 98%, of which the gradient concatenate
-  0.56 ms, slices of the vector 0.39 ms and the AdamW kernel 0.94 ms.  Packing the 92 tensors
-  below 2^20 elements (of 124) leaves 32 large ones per-tensor with no large concatenate.
-  Session 3 (flat_unpaired, prepass full): 6,921; `--prng=rbg --mu_dtype=bfloat16` 7,098.
-  Earlier sessions (per-tensor + optax.flatten): fused 5,728, separate models 4,810 at batch
-  64; separate 5,654 / 12,772 / 15,105 at batch 64 / 256 / 1024 (other H100s).
-
-Every configuration starts from the same parameters and batch, so each line's step-0 loss and
-gradient norm agree across implementations of the same arithmetic (storage layouts, attention
-implementations; to bf16 precision in bf16): a check that each computes it.  Key lengths
-agree with masking without dropout (they reorder the tokens, and so where dropout falls).
-After the sweep, a "step-0 agreement" line per group of configurations that differ only in
-attention implementation or storage gives their largest relative step-0 differences.
-`--profile=DIR` also records a few steps of each configuration with jax.profiler and prints the
-device's busy fraction, kernels per step, the costliest kernel families and the costliest model
-operations (kernels grouped by their instruction's op_name, `profiling.op_path`).  The option
-flags take comma-separated lists, run as separate configurations in one process.
+Options (`--help` lists all):
+  --batch=64,256,1024   batch sizes, one configuration each
+  --steps=N             timed steps per configuration (after compilation)
+  --layers, --d_model   model size (8 x 768: the paper's; heads of 64, MLP 4x)
+  --dtype               compute dtype (bfloat16 by default)
+  --dropout, --gt_prob  dropout rate and stage-conditioning ground-truth probability (lists)
+  --fuse=1              both backbones in one vmapped step (0/1 list)
+  --profile=DIR         also records `--profile_steps` steps of each configuration with
+                        jax.profiler.  It prints the device's busy fraction, the kernels per
+                        step, the costliest kernel families and the costliest model operations
+                        (kernels grouped by their instruction's op_name, `profiling.op_path`).
+Options that take lists accept comma-separated values.  Each combination runs as a separate
+configuration in one process.  Every configuration starts from the same parameters and batch,
+so configurations that compute the same arithmetic must print the same step-0 loss and
+gradient norm (to bf16 precision in bf16).  This checks that each one computes it.
 """
 
 import argparse
@@ -96,9 +44,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel, profiling
-from sarm_jax.models.sarm import ATTENTION, ATTENTION_BIASES, ATTENTION_KEYS
-from sarm_jax.models.sarm_learner import PREPASS_MODES, SARMLearner, count_params, make_optimizer, pad_priors
-from sarm_jax.train import multi_step, stack_steps
+from sarm_jax.reward.sarm import ATTENTION, ATTENTION_BIASES, ATTENTION_KEYS
+from sarm_jax.reward.sarm_learner import PREPASS_MODES, SARMLearner, count_params, make_optimizer, pad_priors
+from sarm_jax.reward.train import multi_step, stack_steps
 
 
 def random_batch(rng, b, w=13, cams=1, embed=512, state_dim=14):

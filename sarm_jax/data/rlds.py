@@ -49,13 +49,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from sarm_jax.data.annotations import (
-    AnnotationError,
-    Subtask,
-    check_protocol,
-    temporal_proportions,
-    validate_trajectories,
-)
+from sarm_jax.data.annotations import AnnotationError, Subtask, check_protocol, temporal_proportions, validate_trajectories
 from sarm_jax.data import example_wire
 from sarm_jax.data.episode import PROTOCOLS, Episode, EpisodeError
 

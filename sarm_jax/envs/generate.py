@@ -146,26 +146,3 @@ def generate_set(config, spec, root: pathlib.Path, progress=None) -> dict[str, f
            f"{spec.name}/sim_s": t_sim, f"{spec.name}/render_s": t_render}
     out.update({f"{spec.name}/{k}": float(v) for k, v in counts.items()})
     return out
-
-
-def generate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, float]:
-    """Job of configs/make_sim_dataset.py: writes every set of `config.sets` under workdir."""
-    from tqdm import tqdm
-
-    root = pathlib.Path(workdir)
-    root.mkdir(parents=True, exist_ok=True)
-    sets = list(config.sets)
-    names = [s.name for s in sets]
-    if len(set(names)) != len(names):
-        raise GeneratorError(f"config.sets has duplicate set names: {names}")
-    metrics: dict[str, Any] = {}
-    t0 = time.perf_counter()
-    with tqdm(total=sum(int(s.episodes) for s in sets), desc="episodes", unit="ep") as bar:
-        for spec in sets:
-            bar.set_postfix_str(spec.name)
-            m = generate_set(config, spec, root, progress=bar)
-            if f"{spec.name}/skipped" in m:
-                bar.update(int(spec.episodes))
-            metrics.update(m)
-    metrics["total_s"] = time.perf_counter() - t0
-    return metrics

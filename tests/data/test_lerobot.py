@@ -247,7 +247,7 @@ def test_camera_and_feature_errors(fresh, tmp_path):
 
 def test_import_job_smoke_config(fresh, tmp_path):
     config = configlib.load_config(str(REPO / "configs/import_lerobot.py") + ":smoke")
-    assert config.job == "sarm_jax.dataset_jobs:import_and_cache_job"
+    assert config.job == "sarm_jax.jobs.import_lerobot:run"
     config.source = str(fresh)
     config.resize = "16x16"
     metrics = lerobot.import_lerobot_job(config, str(tmp_path / "wd"))

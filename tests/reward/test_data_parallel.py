@@ -13,8 +13,8 @@ SCRIPT = textwrap.dedent('''
     import sys; sys.path.insert(0, sys_path)
     from test_sarm_model import BACKBONE, NUM_STAGES, make_batch
     from sarm_jax import parallel
-    from sarm_jax.models.sarm_learner import SARMLearner, make_optimizer, pad_priors
-    from sarm_jax.train import multi_step, stack_steps
+    from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
+    from sarm_jax.reward.train import multi_step, stack_steps
 
     batch = make_batch(b=4)
     def run(devices, fuse=False, scan=False):

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sarm_jax.models.sarm import StageModel, SubtaskModel
-from sarm_jax.models.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
+from sarm_jax.reward.sarm import StageModel, SubtaskModel
+from sarm_jax.reward.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 
 B, W, C, E, S = 4, 7, 1, 16, 5
 BACKBONE = dict(d_model=32, num_layers=2, num_heads=4, mlp_dim=64, dropout=0.0)
@@ -199,7 +199,7 @@ def test_paired_layout_stores_both_backbones_stacked(flat):
     """The fused learner keeps each backbone tensor of the two models as one [2, ...] block (in
     one vector, as a stacked pytree, or packed), reads back as the ordinary per-model tree, trains as the
     unpaired storage does, and converts to and from the per-tensor checkpoint layout."""
-    from sarm_jax.models.flat_params import PairedLayout, as_layout, as_tree_layout
+    from sarm_jax.models.param_storage import PairedLayout, as_layout, as_tree_layout
     batch = make_batch()
     args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
             BACKBONE, make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
@@ -267,7 +267,7 @@ def test_packed_layout_keeps_large_tensors_and_packs_the_rest():
     """Tensors at or above the threshold stay as they are, in tree order; the others share one
     vector; round trips are exact, optimizer-state leaves are recognised by stored structure, and
     mismatched inputs are refused with the layout's expectation."""
-    from sarm_jax.models.flat_params import PackedLayout, store
+    from sarm_jax.models.param_storage import PackedLayout, store
     tree = {"a": np.arange(12, dtype=np.float32).reshape(3, 4), "b": {"bias": np.ones(3, np.float32),
             "w": np.full((2, 5), 2.0, np.float32)}, "c": np.array([7.0, 8.0], np.float32)}
     layout = PackedLayout.of(tree, threshold=10)
@@ -297,7 +297,7 @@ def test_packed_layout_keeps_large_tensors_and_packs_the_rest():
 def test_bfloat16_first_moment_converts_to_the_checkpoint_layout(flat):
     """A bf16 Adam first moment (train.adam_mu_dtype) is still recognised as stored parameters:
     the per-tensor (checkpoint) form keeps its dtype, and converting back restores the state."""
-    from sarm_jax.models.flat_params import as_layout, as_tree_layout
+    from sarm_jax.models.param_storage import as_layout, as_tree_layout
     batch = make_batch()
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
     tx = make_optimizer(1e-3, 1e-3, 100, 5, 1.0, mu_dtype=jnp.bfloat16)
@@ -318,7 +318,7 @@ def test_bfloat16_first_moment_converts_to_the_checkpoint_layout(flat):
 
 
 def test_flat_layout_rejects_mismatched_trees_and_vectors():
-    from sarm_jax.models.flat_params import FlatLayout
+    from sarm_jax.models.param_storage import FlatLayout
     tree = {"a": np.ones((2, 3), np.float32), "b": {"c": np.arange(4, dtype=np.float32)}}
     layout = FlatLayout.of(tree)
     flat = layout.ravel(tree)
@@ -347,7 +347,7 @@ def test_predict_heads_equals_predict_under_each_protocol(learner):
 def test_large_in_casts_only_the_large_tensors():
     """`grad_dtype`'s view: a packed layout's per-tensor matrices, else floating arrays of
     PACK_BELOW elements or more, in the new dtype; everything else as stored."""
-    from sarm_jax.models.flat_params import PACK_BELOW, PackedLayout, large_in
+    from sarm_jax.models.param_storage import PACK_BELOW, PackedLayout, large_in
     tree = {"a": np.ones((3, 4), np.float32), "b": np.ones(3, np.float32)}
     layout = PackedLayout.of(tree, threshold=10)
     stored = layout.ravel(tree)
@@ -363,7 +363,7 @@ def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
     """grad_dtype=bfloat16: the backbone matrices' gradients come back in bfloat16 and match
     the float32 gradients to bfloat16 precision; parameters and moments stay float32, and training
     is the float32-gradient run's, value for value."""
-    from sarm_jax.models.flat_params import large_in
+    from sarm_jax.models.param_storage import large_in
     batch = make_batch()
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
     backbone = dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dropout=0.0, dtype=jnp.bfloat16)
@@ -395,7 +395,7 @@ def test_bfloat16_gradients_of_the_large_tensors_train_the_float32_parameters():
 def test_bfloat16_gradients_leave_a_flat_vector_as_it_is():
     """One flat parameter vector (the GPU storage of unfused models) also holds the heads'
     float32 tensors: grad_dtype casts none of it, so training is the float32 run's."""
-    from sarm_jax.models.flat_params import large_in
+    from sarm_jax.models.param_storage import large_in
     batch = make_batch()
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
     backbone = dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dropout=0.0, dtype=jnp.bfloat16)
@@ -416,7 +416,7 @@ def test_kept_compute_copy_trains_the_same_and_is_made_again_on_restore():
     """keep_compute_copy: the bf16 matrices carried between steps are always the cast of the
     float32 ones, training is bit-identical to casting each step, and the checkpoint form drops
     the copy while converting back makes it again."""
-    from sarm_jax.models.flat_params import as_layout, as_tree_layout
+    from sarm_jax.models.param_storage import as_layout, as_tree_layout
     batch = make_batch()
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
     backbone = dict(d_model=512, num_layers=1, num_heads=8, mlp_dim=2048, dropout=0.1, dtype=jnp.bfloat16)
@@ -441,7 +441,8 @@ def test_kept_compute_copy_trains_the_same_and_is_made_again_on_restore():
 
 
 def test_unknown_attention_is_refused_with_the_choices():
-    from sarm_jax.models.sarm import ATTENTION, EncoderBlock
+    from sarm_jax.models.transformer import EncoderBlock
+    from sarm_jax.reward.sarm import ATTENTION
     x = jnp.zeros((2, 5, 32), jnp.float32)
     key_mask = jnp.ones((2, 5), bool)
     assert ATTENTION == ("xla", "cudnn")
@@ -453,7 +454,7 @@ def test_attention_keys_lengths_equals_masking_in_place():
     """attention_keys="lengths" (valid tokens moved to the front, per-sample key lengths instead of
     a mask) has the same parameters, outputs and gradients as masking in place, and masked slots
     still change nothing; an unknown value is refused with the choices."""
-    from sarm_jax.models.sarm import Backbone
+    from sarm_jax.models.transformer import Backbone
     batch = make_batch()
     batch["mask"][0, :3] = False  # invalid slots before valid ones: the order really changes
     inputs = {k: jnp.asarray(batch[k]) for k in ("frames", "text", "state", "mask")}
@@ -482,7 +483,8 @@ def test_attention_without_key_and_value_biases_spans_the_same_functions():
     """attention_biases="q"/"qv": a model with key and value biases equals one without them, its
     query bias kept and its value bias folded into the output projection's bias (the key bias's
     gradient is exactly zero); an unknown value is refused with the choices."""
-    from sarm_jax.models.sarm import ATTENTION_BIASES, Backbone
+    from sarm_jax.models.transformer import Backbone
+    from sarm_jax.reward.sarm import ATTENTION_BIASES
     batch = make_batch()
     batch["mask"][0, :3] = False
     inputs = {k: jnp.asarray(batch[k]) for k in ("frames", "text", "state", "mask")}
@@ -555,7 +557,7 @@ def test_cudnn_training_step_lowers_for_cuda(monkeypatch, kind, keys):
     monkeypatch.setattr(fa, "cuda_versions", types.SimpleNamespace(cudnn_get_version=lambda: 91000))
     monkeypatch.setattr(fa, "check_compute_capability", lambda capability: True)
     monkeypatch.setattr(fa, "is_cuda_compute_capability_equal", lambda capability: False)
-    from sarm_jax.models.rewind import ReWiNDLearner
+    from sarm_jax.reward.rewind import ReWiNDLearner
     batch = make_batch()
     assert (1 + W * (C + 1)) % 2 == 1  # an odd sequence length: the padding is exercised
     priors = pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)])
@@ -587,7 +589,7 @@ def test_cudnn_training_step_lowers_for_cuda(monkeypatch, kind, keys):
 def test_batched_like_carries_the_vmap_batching_and_keeps_the_values():
     """The mask/lengths handed to cuDNN attention inside the fused (vmapped) backbone pair must be
     batched like the queries (jax's batching rule reshapes them to the queries' folded batch)."""
-    from sarm_jax.models.sarm import batched_like
+    from sarm_jax.reward.sarm import batched_like
     lengths = jnp.array([3, 1, 4], jnp.int32)
     ref = jnp.full((2, 5), jnp.nan)  # the other branch's values never show, NaN included
     np.testing.assert_array_equal(batched_like(lengths, ref[0]), lengths)

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 
 from sarm_jax import configlib
-from sarm_jax.label_progress import label_dataset
-from sarm_jax.reward_pipeline import run
-from sarm_jax.train import RewardModel
+from sarm_jax.reward.labelling import label_dataset
+from sarm_jax.jobs.train_reward import run
+from sarm_jax.reward.model import RewardModel
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -11,8 +11,8 @@ import pytest
 
 from sarm_jax import configlib
 from sarm_jax.checkpoints import Checkpointer
-from sarm_jax.reward_pipeline import prepare_datasets
-from sarm_jax.train import TrainingError, train_and_evaluate
+from sarm_jax.jobs.train_reward import prepare_datasets
+from sarm_jax.reward.train import TrainingError, train_and_evaluate
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -92,7 +92,7 @@ def test_fits_the_data_far_below_the_constant_predictor(data_dir, tmp_path):
     metrics = train_and_evaluate(c, str(tmp_path))
     ev = json.loads((tmp_path / "holdout_eval.json").read_text())
     # Constant predictor baseline: predict the mean hold-out progress everywhere.
-    from sarm_jax.reward_data import load_reward_data
+    from sarm_jax.reward.data import load_reward_data
     truth = np.concatenate([e.progress for e in load_reward_data(c).holdout])
     constant = float(((truth - truth.mean()) ** 2).mean())
     assert metrics["demo_mse"] < 0.2 * constant, (metrics["demo_mse"], constant)
@@ -117,9 +117,10 @@ def test_missing_protocol_in_dataset_is_a_clear_error(data_dir, tmp_path):
 
 
 def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
-    from sarm_jax.label_progress import label_dataset, smooth_progress
-    from sarm_jax.reward_data import WindowInputs, load_reward_data
-    from sarm_jax.train import RewardModel, predict_episode
+    from sarm_jax.reward.labelling import label_dataset, smooth_progress
+    from sarm_jax.reward.data import WindowInputs, load_reward_data
+    from sarm_jax.reward.model import RewardModel
+    from sarm_jax.reward.predict import predict_episode
 
     c = tiny_config(data_dir, max_steps=4, checkpoint_every_steps=4)
     train_and_evaluate(c, str(tmp_path / "wd"))
@@ -152,7 +153,7 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
 
 
 def test_smoothing_stays_inside_episodes():
-    from sarm_jax.label_progress import smooth_progress
+    from sarm_jax.reward.labelling import smooth_progress
 
     y = np.array([0, 0, 0, 1, 1, 1], np.float32)
     out = smooth_progress(y, np.array([0, 3, 6]), 3)
@@ -163,7 +164,7 @@ def test_smoothing_stays_inside_episodes():
 
 def test_param_storage_reads_the_config_field():
     from sarm_jax.configlib import ConfigError
-    from sarm_jax.train import param_storage
+    from sarm_jax.reward.train import param_storage
     gpu = jax.default_backend() == "gpu"
     assert param_storage("packed", fused_sarm=False) == "packed" and param_storage("PACKED", fused_sarm=True) == "packed"
     assert param_storage("true", fused_sarm=True) is True and param_storage(False, fused_sarm=True) is False
@@ -171,20 +172,20 @@ def test_param_storage_reads_the_config_field():
     assert param_storage("auto", fused_sarm=False) is gpu
     with pytest.raises(ConfigError, match="model.flat_params must be 'auto', True, False or 'packed', got 'half'"):
         param_storage("half", fused_sarm=True)
-    from sarm_jax.train import adam_mu_dtype
+    from sarm_jax.reward.train import adam_mu_dtype
     assert adam_mu_dtype("float32") is None and adam_mu_dtype("bfloat16") == jax.numpy.bfloat16
     assert adam_mu_dtype("bfloat16", jax.numpy.float32) == jax.numpy.bfloat16
     assert adam_mu_dtype("auto", jax.numpy.bfloat16) == jax.numpy.bfloat16
     assert adam_mu_dtype("auto", jax.numpy.float32) is None and adam_mu_dtype("float32", jax.numpy.bfloat16) is None
     with pytest.raises(ConfigError, match="train.adam_mu_dtype must be 'auto', 'float32' or 'bfloat16', got 'fp8'"):
         adam_mu_dtype("fp8")
-    from sarm_jax.train import gradient_dtype
+    from sarm_jax.reward.train import gradient_dtype
     bf16 = jax.numpy.dtype(jax.numpy.bfloat16)
     assert gradient_dtype("auto", jax.numpy.float32) is None and gradient_dtype("auto", jax.numpy.bfloat16) == bf16
     assert gradient_dtype("float32", jax.numpy.bfloat16) is None and gradient_dtype("bfloat16", jax.numpy.float32) == bf16
     with pytest.raises(ConfigError, match="train.grad_dtype must be 'auto', 'float32' or 'bfloat16', got 'fp16'"):
         gradient_dtype("fp16", jax.numpy.float32)
-    from sarm_jax.train import backbone_config
+    from sarm_jax.reward.model import backbone_config
     c = configlib.load_config(str(REPO / "configs/tshirt_sarm.py"))
     assert backbone_config(c, 0)["attention"] == "xla" and backbone_config(c, 0)["attention_keys"] == "mask"
     c.model.attention_keys = "lengths"
@@ -204,7 +205,7 @@ def test_param_storage_reads_the_config_field():
 def test_auto_attention_is_cudnn_only_on_cuda_gpus_in_bf16(monkeypatch):
     from types import SimpleNamespace
 
-    from sarm_jax import train
+    from sarm_jax.reward import train
     bf16, f32 = jax.numpy.bfloat16, jax.numpy.float32
     assert train.attention_implementation("xla", bf16) == "xla" and train.attention_implementation("cudnn", f32) == "cudnn"
     assert train.attention_implementation("auto", bf16) == ("cudnn" if jax.default_backend() == "gpu" else "xla")
@@ -232,7 +233,7 @@ def test_auto_attention_is_cudnn_only_on_cuda_gpus_in_bf16(monkeypatch):
 
 
 def test_labelling_during_a_cache_build_reraises_its_thread_error():
-    from sarm_jax.label_progress import _LabelsDuringBuild
+    from sarm_jax.reward.labelling import _LabelsDuringBuild
 
     during = _LabelsDuringBuild(None, None, (), [], np.array([0, 4]), 2, 2)  # no model: its thread fails
     view = types.SimpleNamespace(directory=None)  # what EmbeddingStore reads of a cache up front
@@ -249,7 +250,7 @@ def test_resume_with_the_kept_bfloat16_copy_gives_the_uninterrupted_result(data_
     """The GPU step's storage (fused, packed, bf16 compute, train.grad_dtype auto: the matrices'
     bf16 cast kept between steps) resumes from its checkpoint, which holds no copy, to the
     uninterrupted run's parameters."""
-    from sarm_jax.models.sarm_learner import SARMLearner
+    from sarm_jax.reward.sarm_learner import SARMLearner
     created = []
     create = SARMLearner.create.__func__
     monkeypatch.setattr(SARMLearner, "create", classmethod(lambda cls, *a, **k: created.append(create(cls, *a, **k))
@@ -307,7 +308,7 @@ def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path,
     1 s per dispatch's batch placement; intervals of 1, 2 and 1 steps (one call each), and of 2 steps
     in one call (two steps per call)."""
     from sarm_jax import parallel
-    from sarm_jax import train as train_module
+    from sarm_jax.reward import train as train_module
 
     clock = [0.0]
     place = parallel.shard_batch

@@ -9,9 +9,10 @@ import pytest
 pytest.importorskip("torch")
 
 from sarm_jax import configlib  # noqa: E402
-from sarm_jax.reward_data import WindowInputs, load_reward_data  # noqa: E402
-from sarm_jax.reward_pipeline import prepare_datasets  # noqa: E402
-from sarm_jax.train import RewardModel, train_and_evaluate  # noqa: E402
+from sarm_jax.reward.data import WindowInputs, load_reward_data  # noqa: E402
+from sarm_jax.jobs.train_reward import prepare_datasets  # noqa: E402
+from sarm_jax.reward.model import RewardModel  # noqa: E402
+from sarm_jax.reward.train import train_and_evaluate  # noqa: E402
 from tiny_clip import write_tiny_clip  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -50,7 +51,7 @@ def test_clip_encoder_path_end_to_end(tmp_path):
     cached = data.stores[dataset].cache.episode_frames(local, "top")
     for slot in np.flatnonzero(sampled["mask"][0]):
         np.testing.assert_array_equal(batch["frames"][0, slot, 0], cached[sampled["indices"][0, slot]])
-    from sarm_jax.label_progress import label_dataset
+    from sarm_jax.reward.labelling import label_dataset
 
     z = np.load(label_dataset(model, learner, tmp_path / "data/sparse", output=tmp_path / "labels", batch_size=64))
     assert z["progress_sparse"].shape == (z["offsets"][-1],)
@@ -66,7 +67,7 @@ def test_clip_encoder_path_end_to_end(tmp_path):
         np.testing.assert_array_equal(fresh[f"progress_{head}"], z[f"progress_{head}"])
     model.config.data.cache_dir = str(tmp_path / "cache")
     # One labelling run over both datasets: one model, one loaded encoder, labels per dataset.
-    from sarm_jax import label_progress
+    from sarm_jax.reward import labelling as label_progress
 
     job = configlib.load_config(str(REPO / "configs/label_progress.py"))
     job.checkpoint, job.batch_size = str(tmp_path / "wd"), 64

@@ -10,7 +10,7 @@ pytest.importorskip("torch")
 from sarm_jax import configlib  # noqa: E402
 from sarm_jax.data import rlds  # noqa: E402
 from sarm_jax.data.synthetic import synthetic_episodes, synthetic_records  # noqa: E402
-from sarm_jax.train import train_and_evaluate  # noqa: E402
+from sarm_jax.reward.train import train_and_evaluate  # noqa: E402
 from tiny_clip import write_tiny_clip  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]

@@ -3,20 +3,17 @@
 Loss (paper Appendix): cross-entropy of the stage model plus MSE of the subtask model's tau,
 both averaged over valid slots only, so padding and absent rewind slots change nothing.  The
 subtask model is conditioned on the ground-truth stage with probability `gt_stage_prob`,
-otherwise on the stage model's (stop-gradient) prediction, as at inference.  `prepass`:
-"subset" (default) draws exactly round((1 - gt_stage_prob) * B) samples of each batch to see
-the prediction; "full" draws each sample independently (Bernoulli).
+otherwise on the stage model's (stop-gradient) prediction, as at inference: exactly
+round((1 - gt_stage_prob) * B) samples of each batch, drawn per step, see the prediction.
 
-`fuse_models` runs the two backbones of a training step as one batched (vmapped) computation:
-the same arithmetic in half as many, twice as large kernels, which is what a small-batch step on
-a GPU is bound by.  The conditioning prediction then needs a stage forward pass before the fused
-one: "subset" runs it in inference mode on the drawn samples only; "full" over the whole batch
-with the fused pass's dropout key, so it equals the separate models' step exactly.  The fused
-learner stores both backbones stacked tensor by tensor (`PairedLayout`), as the step reads them.
-
-Parameters are stored as one flat vector (`flat_params` True, see `flat_params.py`), per tensor
-(False) or per tensor with the small ones in one vector ("packed"); `param_tree()` gives the
-{"stage": ..., "subtask": ...} pytree.
+A `fused` learner (the GPU path) runs the two backbones of a training step as one batched
+(vmapped) computation: the same arithmetic in half as many, twice as large kernels, which is
+what a small-batch step on a GPU is bound by.  The conditioning prediction then needs a stage
+forward pass before the fused one, run in inference mode on the drawn samples only.  It stores
+both backbones stacked and the small tensors packed (`PairedLayout`), and differentiates at its
+large matrices in the compute dtype, whose cast it keeps between steps (`compute_copy`).  An
+unfused learner (the CPU path) keeps the ordinary per-tensor tree; `param_tree()` gives the
+{"stage": ..., "subtask": ...} pytree of either.
 """
 
 from __future__ import annotations
@@ -29,30 +26,25 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sarm_jax.models.flat_params import (FlatLayout, PackedLayout, PairedLayout, compute_copy, large_in, param_tree,
-                                         store)
-from sarm_jax.models.sarm import StageModel, SubtaskModel, predict_progress
+from sarm_jax.models.param_storage import PairedLayout, compute_copy, large_in, param_tree, store
+from sarm_jax.reward.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "text", "text_id", "state", "mask", "protocol")
-PREPASS_MODES = ("full", "subset")
 TARGET_KEYS = ("stage", "tau", "progress")
 
 
 def make_optimizer(learning_rate: float, weight_decay: float, total_steps: int,
-                   warmup_steps: int, grad_clip_norm: float, flat: bool = False,
-                   mu_dtype=None) -> optax.GradientTransformation:
+                   warmup_steps: int, grad_clip_norm: float, mu_dtype=None) -> optax.GradientTransformation:
     """AdamW with linear warmup, cosine decay and global-norm clipping.
 
-    `flat` runs the update on one concatenated vector: a few large kernels instead of a few per
-    parameter tensor, which matters when the step is latency-bound (small batches on a GPU).
-    `mu_dtype` (e.g. bfloat16) stores the first moment at lower precision: less optimizer
-    memory traffic per step.
+    `mu_dtype` (bfloat16 where the model computes in bfloat16) stores the first moment at lower
+    precision: less optimizer memory traffic per step.
     """
     schedule = optax.warmup_cosine_decay_schedule(
         0.0, learning_rate, max(1, warmup_steps), max(warmup_steps + 1, total_steps), end_value=learning_rate * 0.01
     )
     tx = optax.chain(optax.clip_by_global_norm(grad_clip_norm), optax.adamw(schedule, weight_decay=weight_decay, mu_dtype=mu_dtype))
-    return optax.flatten(tx) if flat else tx
+    return tx
 
 
 def masked_mean(x, mask):
@@ -62,7 +54,7 @@ def masked_mean(x, mask):
 
 class SARMLearner(struct.PyTreeNode):
     step: jax.Array
-    params: Any  # flat vector (layout set) or the pytree {"stage": ..., "subtask": ...}
+    params: Any  # the pytree {"stage": ..., "subtask": ...}, or stored in `layout` (fused)
     opt_state: Any
     rng: jax.Array
     priors: jax.Array  # [P, k_max] alpha_bar per protocol, zero-padded
@@ -70,28 +62,16 @@ class SARMLearner(struct.PyTreeNode):
     subtask_model: SubtaskModel = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     gt_stage_prob: float = struct.field(pytree_node=False, default=0.75)
-    fuse_models: bool = struct.field(pytree_node=False, default=False)
-    layout: FlatLayout | PackedLayout | PairedLayout | None = struct.field(pytree_node=False, default=None)
-    prepass: str = struct.field(pytree_node=False, default="subset")
-    grad_dtype: Any = struct.field(pytree_node=False, default=None)  # of the large tensors' gradients
-    compute_copy: Any = None  # the packed matrices in grad_dtype, kept between steps (keep_compute_copy)
-    keep_compute_copy: bool = struct.field(pytree_node=False, default=False)
+    layout: PairedLayout | None = struct.field(pytree_node=False, default=None)  # set: fused
+    grad_dtype: Any = struct.field(pytree_node=False, default=None)  # of the large matrices' gradients
+    compute_copy: Any = None  # the packed matrices in grad_dtype, kept between steps
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
-               gt_stage_prob: float = 0.75, fuse_models: bool = False,
-               flat_params: bool | str = True, prepass: str = "subset",
-               pair_backbones: bool | None = None, grad_dtype=None,
-               keep_compute_copy: bool = False) -> "SARMLearner":
-        """`pair_backbones` (default: `fuse_models`) stores the two backbones stacked, tensor by
-        tensor, as the fused step reads them (`PairedLayout`); else the fused step stacks them
-        per step.  `grad_dtype` (e.g. bfloat16, the compute dtype): the large matrices'
-        gradients in that dtype (`flat_params.large_in`); None keeps the parameters' float32.
-        `keep_compute_copy` (with `grad_dtype` and packed storage) keeps those matrices cast
-        between steps (`flat_params.compute_copy`)."""
-        if prepass not in PREPASS_MODES:
-            raise ValueError(f"unknown stage pre-pass {prepass!r}; expected one of {PREPASS_MODES}")
+               gt_stage_prob: float = 0.75, fused: bool = False) -> "SARMLearner":
+        """`fused`: the GPU step (see the module docstring); the gradients of its large matrices
+        come in the backbone's compute dtype when that is not float32 (the same values)."""
         num_stages = tuple(int(k) for k in num_stages)
         stage_model = StageModel(num_stages, dict(backbone), head_dim, head_layers)
         subtask_model = SubtaskModel(num_stages, dict(backbone), head_dim, head_layers)
@@ -102,14 +82,18 @@ class SARMLearner(struct.PyTreeNode):
             "stage": stage_model.init(r_stage, inputs)["params"],
             "subtask": subtask_model.init(r_sub, inputs, stage0)["params"],
         }
-        # Fused steps read both backbones as one stacked tree: store their tensors side by side.
-        pair = fuse_models if pair_backbones is None else pair_backbones
-        params, layout = store(params, flat_params, (("stage", "subtask"), "backbone") if pair else None)
-        grad_dtype = None if grad_dtype is None else jnp.dtype(grad_dtype)
-        copy = compute_copy(params, layout, grad_dtype) if keep_compute_copy else None
+        layout, grad_dtype = None, None
+        if fused:
+            params, layout = store(params, (("stage", "subtask"), "backbone"))
+            dtype = jnp.dtype(backbone.get("dtype", jnp.float32))
+            grad_dtype = None if dtype == jnp.float32 else dtype
+        copy = compute_copy(params, layout, grad_dtype) if layout is not None else None
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob, fuse_models, layout, prepass, grad_dtype, copy,
-                   copy is not None)
+                   stage_model, subtask_model, tx, gt_stage_prob, layout, grad_dtype, copy)
+
+    @property
+    def fused(self) -> bool:
+        return self.layout is not None
 
     def param_tree(self, params=None):
         """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: this learner's)."""
@@ -134,27 +118,20 @@ class SARMLearner(struct.PyTreeNode):
         return jnp.where(self._uses_prediction(logits.shape[0], r_cond)[:, None], predicted, targets["stage"])
 
     def _prediction_rows(self, b: int, r_cond):
-        """The rows conditioned on the predicted stage in the subset mode: exactly
-        round((1 - gt_stage_prob) * b) of them, a random choice per step."""
+        """The rows conditioned on the predicted stage: exactly round((1 - gt_stage_prob) * b) of
+        them, a random choice per step."""
         n = int(round((1.0 - self.gt_stage_prob) * b))
         return jax.random.permutation(r_cond, b)[:n]
 
     def _uses_prediction(self, b: int, r_cond) -> jax.Array:
         """[b] bool: which samples the subtask model sees the predicted stage for (in training)."""
-        if self.prepass == "subset":
-            return jnp.zeros((b,), bool).at[self._prediction_rows(b, r_cond)].set(True)
-        return ~jax.random.bernoulli(r_cond, self.gt_stage_prob, (b,))
+        return jnp.zeros((b,), bool).at[self._prediction_rows(b, r_cond)].set(True)
 
     def _fused_views(self, params):
         """(per-model parameters without the backbones, both backbones stacked [2, ...] in the
         compute dtype) of stored `params`."""
         dt = jnp.dtype(self.stage_model.backbone.get("dtype", jnp.float32))
-        if isinstance(self.layout, PairedLayout):
-            rest, pair = self.layout.unravel_pair(params)
-        else:
-            tree = self.param_tree(params)
-            rest = {n: {k: v for k, v in tree[n].items() if k != "backbone"} for n in ("stage", "subtask")}
-            pair = jax.tree.map(lambda a, c: jnp.stack([a, c]), tree["stage"]["backbone"], tree["subtask"]["backbone"])
+        rest, pair = self.layout.unravel_pair(params)
         # The cast is the one the layers would do anyway (flax promotes parameters to the compute
         # dtype); done once here, on the stacked tensors.
         return rest, jax.tree.map(lambda x: x.astype(dt), pair)
@@ -163,23 +140,17 @@ class SARMLearner(struct.PyTreeNode):
         """The training forward of stored `params` with both backbones in one vmapped computation.
 
         The stage prediction that conditions the subtask model needs a stage forward pass before
-        it.  `prepass="full"`: over the whole batch with the fused pass's dropout key, so it
-        equals the separate models' step.  `prepass="subset"`: in inference mode, over only the
-        rows that use it (a fixed count per batch, see `_prediction_rows`)."""
+        it: in inference mode, over only the rows that use it (see `_prediction_rows`)."""
         r_drop1, r_drop2, r_cond = jax.random.split(rng, 3)
         rest, backbones = self._fused_views(params)
         stage_params = {**rest["stage"], "backbone": jax.tree.map(lambda x: x[0], backbones)}
         protocol = inputs["protocol"]
         cond = jnp.asarray(targets["stage"])
-        if self.gt_stage_prob < 1.0 and self.prepass == "subset":
-            rows = self._prediction_rows(protocol.shape[0], r_cond)
-            if rows.shape[0]:
-                sub = jax.tree.map(lambda x: x[rows], inputs)
-                predicted = jnp.argmax(self.stage_model.apply({"params": stage_params}, sub, True), -1)
-                cond = cond.at[rows].set(jax.lax.stop_gradient(predicted))
-        elif self.gt_stage_prob < 1.0:
-            logits = self.stage_model.apply({"params": stage_params}, inputs, deterministic, rngs={"dropout": r_drop1})
-            cond = self._conditioning_stage(logits, targets, r_cond)
+        rows = self._prediction_rows(protocol.shape[0], r_cond)
+        if rows.shape[0]:
+            sub = jax.tree.map(lambda x: x[rows], inputs)
+            predicted = jnp.argmax(self.stage_model.apply({"params": stage_params}, sub, True), -1)
+            cond = cond.at[rows].set(jax.lax.stop_gradient(predicted))
         cond_embed = self.subtask_model.apply({"params": rest["subtask"]}, protocol, cond,
                                               method=SubtaskModel.condition)
 
@@ -196,9 +167,9 @@ class SARMLearner(struct.PyTreeNode):
         return logits, tau
 
     def loss(self, params, batch, rng, deterministic: bool = False):
-        """Loss of stored `params` (flat when the learner has a layout)."""
+        """Loss of stored `params` (in the learner's layout)."""
         inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
-        if self.fuse_models:
+        if self.fused:
             logits, tau = self._fused_forward(params, inputs, batch, rng, deterministic)
         else:
             logits, tau = self._forward(self.param_tree(params), inputs, batch, rng, deterministic)
@@ -258,10 +229,10 @@ class SARMLearner(struct.PyTreeNode):
 def gradient_step(learner, batch):
     """One optimizer step of a learner with `loss(params, batch, rng)`; dropout keys from (rng, step).
 
-    Works on the stored parameters as they are: with a flat layout the gradient, the optimizer
-    state and the update are single vectors.  A learner's `grad_dtype` differentiates at its
-    large tensors cast to that dtype (or at its kept `compute_copy`); the optimizer still
-    updates the float32 parameters."""
+    Works on the stored parameters as they are (packed: the small tensors' gradient, moments and
+    update are single vectors).  A learner's `grad_dtype` differentiates at its large matrices
+    cast to that dtype (its kept `compute_copy`); the optimizer still updates the float32
+    parameters."""
     rng = jax.random.fold_in(learner.rng, learner.step)
     dtype, copy = getattr(learner, "grad_dtype", None), getattr(learner, "compute_copy", None)
     view = large_in(learner.params, learner.layout, dtype, copy)

@@ -24,7 +24,7 @@ from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.fileio import atomic_write_bytes
 
 
-def import_and_cache_job(config, workdir: str) -> dict[str, float]:
+def run(config, workdir: str) -> dict[str, float]:
     metrics = lerobot.import_lerobot_job(config, workdir)
     if not config.encoder_checkpoint:
         return metrics

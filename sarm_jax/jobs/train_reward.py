@@ -88,6 +88,6 @@ def prepare_datasets(config, workdir: Path) -> ml_collections.ConfigDict:
 
 
 def run(config, workdir: str) -> dict[str, float]:
-    from sarm_jax.train import train_and_evaluate
+    from sarm_jax.reward.train import train_and_evaluate
 
     return train_and_evaluate(prepare_datasets(config, Path(workdir)), workdir)

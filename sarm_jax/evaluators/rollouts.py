@@ -1,6 +1,5 @@
-"""The paper's reward-model evaluation (Section "Q1: Reward Model Evaluation").
+"""The paper's rollout classification (Section "Q1: Reward Model Evaluation"), and its evaluator.
 
-* Demo MSE: single-step MSE of predicted vs ground-truth progress over held-out demonstrations.
 * Rollout classification of predicted progress curves:
     SE  if P_final > 0.8 and the mean over the last third of the rollout > 0.6;
     PSE if the mean progress over the whole rollout >= xi;
@@ -12,9 +11,17 @@
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+import types
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
+
+from sarm_jax import plotting
+from sarm_jax.configlib import ConfigError
+from sarm_jax.fileio import atomic_write_json
+
+if TYPE_CHECKING:
+    from sarm_jax.evaluators.base import EvalContext
 
 CLASSES = ("SE", "PSE", "FE")
 
@@ -68,20 +75,6 @@ def class_success(predicted: Sequence[str], truth: Sequence[str]) -> dict[str, t
     return out
 
 
-def demo_mse(predicted: Sequence[np.ndarray], truth: Sequence[np.ndarray]) -> float:
-    """Single-step MSE over all frames of all held-out episodes (each frame counts once)."""
-    if len(predicted) != len(truth) or not truth:
-        raise EvaluationError("need one predicted curve per ground-truth curve")
-    err, n = 0.0, 0
-    for i, (p, t) in enumerate(zip(predicted, truth)):
-        p, t = np.asarray(p, np.float64), np.asarray(t, np.float64)
-        if p.shape != t.shape:
-            raise EvaluationError(f"episode {i}: predicted shape {p.shape} != ground truth {t.shape}")
-        err += float(((p - t) ** 2).sum())
-        n += t.size
-    return err / n
-
-
 def rollout_report(predicted_curves: Sequence[np.ndarray], truth: Sequence[str]) -> Mapping[str, object]:
     labels = classify_rollouts(predicted_curves)
     success = class_success(labels, truth)
@@ -91,3 +84,48 @@ def rollout_report(predicted_curves: Sequence[np.ndarray], truth: Sequence[str])
         **{f"{c}_correct": success[c][0] for c in CLASSES},
         **{f"{c}_total": success[c][1] for c in CLASSES},
     }
+
+
+def evaluate_rollouts(ctx: EvalContext) -> dict:
+    """rho and per-class counts over the SE/PSE/FE rollouts of `eval.rollouts.path` (an RLDS
+    dataset whose episodes carry tags['outcome']); nothing without a path.  Writes
+    rollout_eval.json and a few curves per class."""
+    from sarm_jax.evaluators.base import vb_copy
+    from sarm_jax.reward.data import add_eval_dataset
+    from sarm_jax.reward.predict import curves, head_for
+
+    config, model, data, learner, workdir = ctx.config, ctx.model, ctx.data, ctx.learner, ctx.workdir
+    mode, vb = ctx.mode, ctx.vb
+    out: dict = {}
+    rollouts_cfg = config.eval.get("rollouts", None)
+    if rollouts_cfg is None or not rollouts_cfg.get("path", ""):
+        return out
+    metas = add_eval_dataset(config, data, "rollouts", rollouts_cfg.path)
+    missing = [m["episode_id"] for m in metas if m["tags"].get("outcome") not in ("SE", "PSE", "FE")]
+    if missing:
+        raise ConfigError(f"rollouts {missing[:3]} in {rollouts_cfg.path} have no tags['outcome'] in SE/PSE/FE")
+    if vb:
+        vb_copy(config, data, "vb_rollouts", "rollouts", [m["episode_id"].partition("/")[2] for m in metas], workdir)
+        for m in metas:
+            m["episode_id"] = "vb_" + m["episode_id"]
+    eps = [types.SimpleNamespace(episode_id=m["episode_id"], task=m["task"], num_frames=m["num_frames"])
+           for m in metas]
+    predicted = curves(config, model, learner, data, eps, [head_for(model, mode, None)] * len(eps))
+    truth = [m["tags"]["outcome"] for m in metas]
+    report = rollout_report(predicted, truth)
+    out["rollout_rho"] = report["rho"]
+    for c in ("SE", "PSE", "FE"):
+        out[c] = f"{report[c + '_correct']}/{report[c + '_total']}"
+    shown: dict[str, int] = {}
+    for m, y, label in zip(metas, predicted, report["labels"]):
+        k = m["tags"]["outcome"]
+        shown[k] = shown.get(k, 0) + 1
+        if shown[k] <= ctx.num_plots:
+            plotting.plot_progress(workdir / "rollout_progress" / f"{m['episode_id'].replace('/', '__')}.png",
+                                   {model.kind: y}, f"{m['episode_id']}: true {k}, classified {label}")
+    atomic_write_json(workdir / "rollout_eval.json", {
+        **report, "episodes": [m["episode_id"] for m in metas], "truth": truth,
+        "mean_progress": [float(np.mean(c)) for c in predicted], "final_progress": [float(c[-1]) for c in predicted],
+    })
+    print(f"rollouts: rho {report['rho']:.2f}, SE {out['SE']}, PSE {out['PSE']}, FE {out['FE']}")
+    return out

@@ -1,4 +1,4 @@
-"""Job: label every frame of every episode of a dataset with a trained reward model's progress.
+"""Whole-dataset labelling: every frame of every episode with a trained reward model's progress.
 
 For each protocol head of the model (SARM: sparse and dense; ReWiND: its one head) and every
 frame t of every episode, the window ending at t (episode start + N frames at gap G, no rewind,
@@ -14,10 +14,6 @@ unless `output` is given:
     <dataset>/progress/<name>.npz   episode_ids, offsets [E+1], progress_<protocol> [N] float32
                                     (and progress_<protocol>_smoothed when smoothing is on)
     <dataset>/progress/<name>.json  the model, protocols, settings and throughput
-
-Several datasets in one run (`config.dataset` comma-separated, e.g. a sparse and a dense one)
-share the model and the loaded frozen encoder; with `output` set, each dataset's labels go to
-<output>/<dataset directory name>/.
 
 Smoothing (`smooth_progress`) is a separate, optional step: a centred moving average within
 each episode, off by default because RA-BC uses the raw progress deltas of the paper.
@@ -39,8 +35,9 @@ import numpy as np
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
-from sarm_jax.reward_data import EmbeddingStore, RewardData, WindowInputs, load_frozen_encoder, open_store
-from sarm_jax.train import RewardModel, predict_frames
+from sarm_jax.reward.data import EmbeddingStore, RewardData, WindowInputs, load_frozen_encoder, open_store
+from sarm_jax.reward.model import RewardModel
+from sarm_jax.reward.predict import predict_frames
 
 
 def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:
@@ -212,31 +209,3 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     print(f"labelled {n} frames of {len(metas)} episodes x {len(heads)} head(s) in {seconds + during_s:.1f}s"
           f"{during_msg} -> {path}")
     return path
-
-
-def run(config, workdir: str) -> dict[str, float]:
-    datasets = [d.strip() for d in str(config.dataset).split(",") if d.strip()]
-    if not config.checkpoint or not datasets:
-        raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>"
-                          " (several: comma-separated)")
-    names = [Path(d).expanduser().resolve().name for d in datasets]
-    if config.output and len(datasets) > 1 and len(set(names)) < len(names):
-        raise ConfigError(f"datasets {datasets} share directory names, so their labels would collide under"
-                          f" output={config.output!r}: leave output empty (labels go beside each dataset)")
-    model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
-    # One model and one loaded encoder for every dataset of the run.
-    encoder = load_frozen_encoder(model.config) if model.config.encoder.kind == "clip" else None
-    metrics: dict[str, float] = {}
-    for d, base in zip(datasets, names):
-        output = config.output or None
-        if output and len(datasets) > 1:
-            output = str(Path(output) / base)
-        path = label_dataset(model, learner, d, name=config.name, output=output, batch_size=config.batch_size,
-                             smoothing_window=config.smoothing_window, decode=config.get("decode", "auto"),
-                             encoder=encoder)
-        prefix = f"{base}/" if len(datasets) > 1 else ""
-        with np.load(path) as z:
-            keys = [k for k in z.files if k.startswith("progress")]
-            metrics |= {f"{prefix}mean_{k}": float(z[k].mean()) for k in keys}
-            metrics[f"{prefix}frames"] = float(z["offsets"][-1])
-    return metrics

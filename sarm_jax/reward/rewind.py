@@ -15,9 +15,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sarm_jax.models.flat_params import FlatLayout, PackedLayout, param_tree, store
-from sarm_jax.models.sarm import Backbone, MLPHead
-from sarm_jax.models.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
+from sarm_jax.models.param_storage import PackedLayout, param_tree, store
+from sarm_jax.models.transformer import Backbone, MLPHead
+from sarm_jax.reward.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
 
 
 class ReWiNDModel(nn.Module):
@@ -38,16 +38,19 @@ class ReWiNDLearner(struct.PyTreeNode):
     rng: jax.Array
     model: ReWiNDModel = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
-    layout: FlatLayout | PackedLayout | None = struct.field(pytree_node=False, default=None)
+    layout: PackedLayout | None = struct.field(pytree_node=False, default=None)
 
     @classmethod
     def create(cls, rng, example_inputs, backbone: dict, tx, head_dim: int = 512, head_layers: int = 2,
-               flat_params: bool | str = True):
+               packed: bool = False):
+        """`packed`: the small tensors in one vector (`PackedLayout`; the GPU path)."""
         model = ReWiNDModel(dict(backbone), head_dim, head_layers)
         r_init, rng = jax.random.split(rng)
         inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}
         params = model.init(r_init, inputs)["params"]
-        params, layout = store(params, flat_params)
+        layout = None
+        if packed:
+            params, layout = store(params)
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx, layout)
 
     def param_tree(self, params=None):

@@ -1,0 +1,45 @@
+"""Job: label every frame of one or more datasets with a trained reward model's progress (RA-BC).
+
+Several datasets in one run (`config.dataset` comma-separated, e.g. a sparse and a dense one)
+share the model and the loaded frozen encoder; with `output` set, each dataset's labels go to
+<output>/<dataset directory name>/.  The label files are described in `sarm_jax.reward.labelling`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sarm_jax.configlib import ConfigError
+from sarm_jax.reward.data import load_frozen_encoder
+from sarm_jax.reward.labelling import label_dataset
+from sarm_jax.reward.model import RewardModel
+
+
+def run(config, workdir: str) -> dict[str, float]:
+    datasets = [d.strip() for d in str(config.dataset).split(",") if d.strip()]
+    if not config.checkpoint or not datasets:
+        raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>"
+                          " (several: comma-separated)")
+    names = [Path(d).expanduser().resolve().name for d in datasets]
+    if config.output and len(datasets) > 1 and len(set(names)) < len(names):
+        raise ConfigError(f"datasets {datasets} share directory names, so their labels would collide under"
+                          f" output={config.output!r}: leave output empty (labels go beside each dataset)")
+    model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
+    # One model and one loaded encoder for every dataset of the run.
+    encoder = load_frozen_encoder(model.config) if model.config.encoder.kind == "clip" else None
+    metrics: dict[str, float] = {}
+    for d, base in zip(datasets, names):
+        output = config.output or None
+        if output and len(datasets) > 1:
+            output = str(Path(output) / base)
+        path = label_dataset(model, learner, d, name=config.name, output=output, batch_size=config.batch_size,
+                             smoothing_window=config.smoothing_window, decode=config.get("decode", "auto"),
+                             encoder=encoder)
+        prefix = f"{base}/" if len(datasets) > 1 else ""
+        with np.load(path) as z:
+            keys = [k for k in z.files if k.startswith("progress")]
+            metrics |= {f"{prefix}mean_{k}": float(z[k].mean()) for k in keys}
+            metrics[f"{prefix}frames"] = float(z["offsets"][-1])
+    return metrics

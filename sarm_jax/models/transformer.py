@@ -1,0 +1,134 @@
+"""The transformer backbone shared by the reward models: observation window -> per-slot features.
+
+Per window slot, each modality (one visual token per camera, one joint-state token) is projected
+to d_model; the task text is one more token; only slot 0 (the episode start) gets a learned
+positional embedding, so the model cannot read absolute time off the slot order.  A pre-LN
+transformer encoder processes the sequence with invalid (masked) slots removed from attention
+as keys; the outputs of each slot's tokens are concatenated into a per-slot fused
+representation for the heads (`sarm_jax.reward`).
+
+Tokens are laid out slot-major (`[text, s0c0, s0c1, ..., s0state, s1c0, ...]`) and reshaped
+back with the same layout, so timesteps and modalities never mix (the opensarm fault).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class EncoderBlock(nn.Module):
+    """Pre-LN self-attention + MLP block.
+
+    Only the query projection carries a bias: a key bias adds q.b_k to every score of a query,
+    a constant the softmax removes (its gradient is exactly zero), and a value bias adds b_v to
+    every attention output (the weights sum to 1 and the text token is always a valid key),
+    which the output projection's bias absorbs.  So this spans the same functions as biases on
+    all three, with a third of the bias gradients."""
+
+    d_model: int
+    num_heads: int
+    mlp_dim: int
+    dropout: float = 0.0
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, key_mask, deterministic: bool):
+        head_dim = self.d_model // self.num_heads
+        h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
+        qkv = nn.DenseGeneral((3, self.num_heads, head_dim), use_bias=False, dtype=self.dtype, name="qkv")(h)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        q = q + self.param("q_bias", nn.initializers.zeros, (self.num_heads, head_dim)).astype(self.dtype)
+        # XLA's attention, named: left to choose, jax may take cuDNN's, slower at these lengths.
+        attn = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], implementation="xla")
+        attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
+        x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
+        h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
+        h = nn.Dense(self.mlp_dim, dtype=self.dtype, name="mlp_in")(h)
+        h = nn.Dense(self.d_model, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
+        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+
+
+class ConvFrameEncoder(nn.Module):
+    """A small image encoder trained jointly, for data without a pretrained frozen encoder."""
+
+    features: Sequence[int] = (32, 64, 128, 256)
+    embed_dim: int = 512
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, images):  # uint8 [..., H, W, 3] -> [..., embed_dim]
+        lead = images.shape[:-3]
+        x = images.reshape((-1,) + images.shape[-3:]).astype(self.dtype) / 127.5 - 1.0
+        for i, f in enumerate(self.features):
+            x = nn.Conv(f, (3, 3), strides=(2, 2), dtype=self.dtype, name=f"conv{i}")(x)
+            x = nn.gelu(nn.GroupNorm(num_groups=8, dtype=self.dtype, name=f"norm{i}")(x))
+        x = x.mean(axis=(1, 2))
+        return nn.Dense(self.embed_dim, dtype=self.dtype, name="proj")(x).reshape(lead + (self.embed_dim,))
+
+
+class MLPHead(nn.Module):
+    hidden: int
+    layers: int
+    out: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        for i in range(self.layers - 1):
+            x = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype, name=f"hidden{i}")(x))
+        return nn.Dense(self.out, dtype=jnp.float32, name="out")(x)
+
+
+class Backbone(nn.Module):
+    """Window -> per-slot fused representation [B, W, fused]."""
+
+    d_model: int = 768
+    num_layers: int = 8
+    num_heads: int = 12
+    mlp_dim: int = 3072
+    dropout: float = 0.1
+    encoder: str = "clip"  # clip: inputs are frozen embeddings; conv: pixels; state: no images
+    use_joint_state: bool = True
+    text_vocab: int = 0  # > 0: the task text is an id into a learned table (no frozen text encoder)
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, inputs: dict, slot_condition=None, deterministic: bool = True):
+        mask = inputs["mask"]
+        b, w = mask.shape
+        per_slot = []
+        if self.encoder in ("clip", "conv"):
+            frames = inputs["frames"] if self.encoder == "clip" else ConvFrameEncoder(dtype=self.dtype)(inputs["frames"])
+            cams = frames.shape[2]  # [B, W, C, E]
+            vis = nn.Dense(self.d_model, dtype=self.dtype, name="visual_proj")(frames.astype(self.dtype))
+            cam_embed = self.param("camera_embed", nn.initializers.normal(0.02), (cams, self.d_model))
+            per_slot.append(vis + cam_embed.astype(self.dtype))
+        elif self.encoder != "state":
+            raise ValueError(f"unknown encoder kind {self.encoder!r}; expected 'clip', 'conv' or 'state'")
+        if self.use_joint_state or self.encoder == "state":
+            st = nn.Dense(self.d_model, dtype=self.dtype, name="state_proj")(inputs["state"].astype(self.dtype))
+            st_embed = self.param("state_embed", nn.initializers.normal(0.02), (self.d_model,))
+            per_slot.append((st + st_embed.astype(self.dtype))[:, :, None])
+        tokens = jnp.concatenate(per_slot, axis=2)  # [B, W, M, d]
+        m = tokens.shape[2]
+        # Only the episode-start slot carries a positional embedding (no absolute-time leakage).
+        start_embed = self.param("start_pos_embed", nn.initializers.normal(0.02), (self.d_model,))
+        tokens = tokens.at[:, 0].add(start_embed.astype(self.dtype))
+        if slot_condition is not None:
+            tokens = tokens + slot_condition[:, :, None].astype(self.dtype)
+        if self.text_vocab:
+            text = nn.Embed(self.text_vocab, self.d_model, dtype=self.dtype, name="text_embed")(inputs["text_id"])
+        else:
+            text = nn.Dense(self.d_model, dtype=self.dtype, name="text_proj")(inputs["text"].astype(self.dtype))
+        seq = jnp.concatenate([text[:, None], tokens.reshape(b, w * m, self.d_model)], axis=1)
+        key_mask = jnp.concatenate([jnp.ones((b, 1), bool), jnp.repeat(mask, m, axis=1)], axis=1)
+        x = seq
+        for i in range(self.num_layers):
+            x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype,
+                             name=f"block{i}")(x, key_mask, deterministic)
+        x = nn.LayerNorm(dtype=self.dtype, name="ln_final")(x)
+        return x[:, 1:].reshape(b, w, m * self.d_model)

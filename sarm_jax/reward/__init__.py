@@ -1,0 +1,2 @@
+"""Reward models: SARM (stage + subtask models with twin heads) and the ReWiND baseline, their
+learners, the training loop, prediction and whole-dataset progress labelling."""

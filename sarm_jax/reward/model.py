@@ -1,0 +1,127 @@
+"""A reward model's definition: config, protocols, priors and text table, and its learner.
+
+`RewardModel` holds what a trained model needs besides its parameters (no data), so a
+checkpoint rebuilds it for labelling and evaluation on any machine (`from_checkpoint`).  How
+the learner runs is decided per backend, not configured: on GPUs the model computes in
+bfloat16 (`model.dtype` "auto"), SARM's two backbones run fused with packed storage, the large
+matrices' gradients and AdamW's first moment are bfloat16; on the CPU everything is float32
+and per tensor.  The arithmetic is the same either way, and checkpoints are per tensor.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from sarm_jax.checkpoints import Checkpointer
+from sarm_jax.configlib import ConfigError
+from sarm_jax.data.sampling import WindowSpec
+from sarm_jax.reward.data import PROTOCOL_ORDER
+from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
+
+# Written into every checkpoint's metadata; bumped when a checkpoint of the previous format
+# would load into a different function.  1: attention biases on q, k and v; 2: on q alone.
+CHECKPOINT_FORMAT = 2
+
+
+def compute_dtype(name: str):
+    """`model.dtype`: "auto" (bfloat16 on GPUs, float32 elsewhere), "float32" or "bfloat16"."""
+    if name == "auto":
+        return jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32
+    if name not in ("float32", "bfloat16"):
+        raise ConfigError(f"model.dtype must be 'auto', 'float32' or 'bfloat16', got {name!r}")
+    return jnp.dtype(name)
+
+
+def on_gpu() -> bool:
+    """Whether training takes the GPU path (fused backbones, packed storage): a small-batch
+    step there is latency-bound, and these halve its kernel count."""
+    return jax.default_backend() == "gpu"
+
+
+def backbone_config(config, text_vocab: int) -> dict:
+    m = config.model
+    return dict(
+        d_model=m.d_model, num_layers=m.num_layers, num_heads=m.num_heads, mlp_dim=m.mlp_dim,
+        dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
+        text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
+    )
+
+
+class RewardModel:
+    """A reward model's definition: config, protocols, priors and text table (no data needed).
+
+    Enough to rebuild the learner from a checkpoint (`from_checkpoint`) for labelling/evaluation.
+    """
+
+    def __init__(self, config, protocols: dict, proportions: dict, texts, spec: WindowSpec):
+        self.config = config
+        self.spec = spec
+        self.texts = tuple(texts)
+        self.protocols = tuple(p for p in PROTOCOL_ORDER if p in protocols)
+        self.protocol_names = {p: tuple(protocols[p]) for p in self.protocols}
+        self.proportions = {p: np.asarray(proportions[p], np.float32) for p in self.protocols}
+        self.num_stages = [len(self.protocol_names[p]) for p in self.protocols]
+        self.priors = pad_priors([self.proportions[p] for p in self.protocols])
+        self.kind = config.model.get("kind", "sarm")
+
+    def texts_for(self, tasks) -> tuple[str, ...]:
+        """The model's text table, extended by tasks it never saw (a frozen text encoder embeds any)."""
+        return self.texts + tuple(sorted(set(tasks) - set(self.texts)))
+
+    def create_learner(self, example: dict, total_steps: int):
+        t = self.config.train
+        backbone = backbone_config(self.config, len(self.texts))
+        bf16 = jnp.dtype(backbone["dtype"]) == jnp.bfloat16
+        tx = make_optimizer(t.learning_rate, t.weight_decay, total_steps,
+                            int(t.warmup_fraction * total_steps), t.grad_clip_norm,
+                            mu_dtype=jnp.bfloat16 if bf16 else None)
+        key = jax.random.PRNGKey(self.config.seed)
+        m = self.config.model
+        if self.kind == "rewind":
+            from sarm_jax.reward.rewind import ReWiNDLearner
+            return ReWiNDLearner.create(key, example, backbone, tx, m.head_dim, m.head_layers, packed=on_gpu())
+        return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx, m.head_dim,
+                                  m.head_layers, m.stage_conditioning_gt_prob, fused=on_gpu())
+
+    def metadata(self, example: dict, total_steps: int) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT, "kind": self.kind, "protocols": {p: list(v) for p, v in self.protocol_names.items()},
+            "proportions": {p: v.tolist() for p, v in self.proportions.items()},
+            "texts": list(self.texts), "total_steps": int(total_steps),
+            "example_shapes": {k: [list(np.shape(v)[1:]), str(np.asarray(v).dtype)] for k, v in example.items()
+                               if k not in ("stage", "tau", "progress")},
+            "config": self.config.to_dict(),
+        }
+
+    @classmethod
+    def from_checkpoint(cls, directory, step: int | None = None):
+        """(model, learner) restored from a training workdir's `checkpoints/` (or that directory)."""
+        directory = Path(directory)
+        if (directory / "checkpoints").is_dir():
+            directory = directory / "checkpoints"
+        ckpt = Checkpointer(directory)
+        meta = ckpt.load_metadata()
+        check_format(meta, directory)
+        config = ml_collections.ConfigDict(meta["config"])
+        model = cls(config, meta["protocols"], meta["proportions"], meta["texts"], WindowSpec.from_config(config.window))
+        example = {k: np.zeros([1] + shape, dtype) for k, (shape, dtype) in meta["example_shapes"].items()}
+        learner = ckpt.restore(model.create_learner(example, meta["total_steps"]), step)
+        ckpt.close()
+        return model, learner
+
+
+
+
+def check_format(meta: dict, directory) -> None:
+    """Refuses a checkpoint of another format, naming both versions."""
+    # Checkpoints written before the field: format 2 if they had query-only biases.
+    found = meta.get("format", 2 if meta.get("config", {}).get("model", {}).get("attention_biases") == "q" else 1)
+    if found != CHECKPOINT_FORMAT:
+        raise ConfigError(f"{directory}: reward-model checkpoint format {found}, but this version reads format "
+                          f"{CHECKPOINT_FORMAT} only (format 1 had attention biases on queries, keys and values); "
+                          "train the model again")

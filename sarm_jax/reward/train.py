@@ -1,0 +1,175 @@
+"""Job body: train a reward model (SARM or ReWiND) on one or more annotated datasets and evaluate it.
+
+`train_and_evaluate(config, workdir)`:
+  1. opens every dataset of `config.data.datasets`, labels the training splits (priors from
+     them) and the hold-out splits (same priors), builds a frame store per dataset;
+  2. trains (AdamW, warmup + cosine, gradient clipping, masked losses) with data parallelism
+     over all devices, checkpointing every `train.checkpoint_every_steps` and resuming from
+     the latest checkpoint in the workdir;
+  3. evaluates on the hold-out periodically and, at the end, runs the evaluators of
+     `config.evals` (`sarm_jax.evaluators`), and writes the loss curves.
+
+Training stops with a clear message, keeping the last good checkpoint, if the loss becomes
+non-finite.  On CPU the run is deterministic for a seed, also across a kill and resume.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+
+from sarm_jax import parallel, plotting
+from sarm_jax.checkpoints import Checkpointer
+from sarm_jax.data.sampling import WindowSampler, WindowSpec
+from sarm_jax.evaluators import evaluate
+from sarm_jax.fileio import atomic_write_json, atomic_write_text
+from sarm_jax.reward.data import WindowInputs, load_reward_data
+from sarm_jax.reward.model import RewardModel
+from sarm_jax.reward.sarm_learner import count_params
+
+
+class TrainingError(RuntimeError):
+    pass
+
+
+def _curve_plot(workdir: Path, history: list[dict]) -> None:
+    if not history:
+        return
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    steps = [h["step"] for h in history]
+    for key in ("loss", "stage_loss", "tau_loss", "eval_loss"):
+        pts = [(s, h[key]) for s, h in zip(steps, history) if key in h]
+        if pts:
+            ax.plot(*zip(*pts), label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.legend(fontsize=8)
+    ax.set_title("reward-model training loss", fontsize=9)
+    plotting._save(fig, workdir / "loss_curves.png")
+    buf = io.StringIO()
+    keys = sorted({k for h in history for k in h})
+    w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
+    w.writeheader()
+    w.writerows(history)
+    atomic_write_text(workdir / "train_log.csv", buf.getvalue())
+
+
+def train_and_evaluate(config, workdir: str) -> dict[str, float]:
+    workdir = Path(workdir)
+    parallel.maybe_initialize_distributed()
+    data = load_reward_data(config)
+    for text in data.summaries.values():
+        print(text)
+    if config.eval.get("checkpoint", ""):  # evaluation only, of a model trained elsewhere
+        source = Path(config.eval.checkpoint)
+        source = source if source.is_absolute() else (workdir / source).resolve()
+        model, learner = RewardModel.from_checkpoint(source)
+        print(f"evaluating the model trained in {source}")
+        return {"steps": float(int(learner.step)), **evaluate(config, model, data, learner, workdir)}
+    spec = WindowSpec.from_config(config.window)
+    sampler = WindowSampler(data.train, spec, seed=config.seed, protocols=data.protocol_names)
+    model = RewardModel(config, data.protocols, data.proportions, sampler.texts, spec)
+    inputs_fn = WindowInputs(data, data.train, sampler.texts, config.encoder.kind)
+
+    t = config.train
+    batch_size = int(t.batch_size)
+    log_every = max(1, int(t.get("log_every_steps", 50)))
+    steps_per_epoch = sampler.steps_per_epoch(batch_size)
+    total_steps = int(t.max_steps) if t.get("max_steps", -1) > 0 else int(t.epochs * steps_per_epoch)
+    mesh = parallel.make_mesh()
+    local = batch_size // jax.process_count()
+    offset = jax.process_index() * local
+
+    example = inputs_fn(sampler.sample(0, batch_size))
+    learner = model.create_learner(example, total_steps)
+    print(f"reward model ({model.kind}): {count_params(learner.params) / 1e6:.2f}M parameters, "
+          f"{len(data.train)} train / {len(data.holdout)} hold-out episodes, {sampler.num_frames} train frames, "
+          f"{total_steps} steps of batch {batch_size} on {mesh.devices.size} device(s)")
+    ckpt = Checkpointer(workdir / "checkpoints")
+    ckpt.save_metadata(model.metadata(example, total_steps))
+    start = 0
+    if ckpt.latest_step() is not None:
+        learner = ckpt.restore(learner)
+        start = int(learner.step)
+        print(f"resumed from the checkpoint at step {start}")
+    learner = parallel.replicate(learner, mesh)
+    update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
+    eval_step = jax.jit(lambda l, b: l.evaluate(b))
+
+    # A fixed set of hold-out windows (no augmentation) for the periodic evaluation.
+    eval_batch = None
+    own_holdout = [e for e in data.holdout if e.protocol in data.protocols]  # cross-validated sets differ
+    if own_holdout:
+        ho_sampler = WindowSampler(own_holdout, WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0),
+                                   seed=config.seed + 1, protocols=data.protocol_names, wrong_instructions=())
+        ho_inputs = WindowInputs(data, own_holdout, sampler.texts, config.encoder.kind, batch_texts=ho_sampler.texts)
+        eval_batch = parallel.shard_batch(ho_inputs(ho_sampler.sample(0, batch_size)), mesh)
+
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    writer = SummaryWriter(str(workdir / "tensorboard"))
+    history_path = workdir / "train_history.json"
+    history = json.loads(history_path.read_text()) if history_path.exists() and start else []
+    history = [h for h in history if h["step"] <= start]
+    last_good = ckpt.latest_step()
+    halt = int(t.get("halt_after_steps", -1))
+    # Where the logged throughput counts from: (step, time) once the first dispatch has run, so
+    # no interval includes compilation, and reset after each log (with its evaluation and save).
+    timed, info = None, None
+    stop = min(total_steps, halt) if halt > 0 else total_steps
+    bar = tqdm(total=total_steps, initial=start, desc="train", disable=not t.get("progress", True))
+    for step in range(start, stop):
+        batch = inputs_fn(sampler.sample(step, local, offset))
+        learner, info = update(learner, parallel.shard_batch(batch, mesh))
+        done = step + 1
+        bar.update(1)
+        if timed is None:
+            jax.block_until_ready(info)
+            timed = (done, time.time())
+        save = done % t.checkpoint_every_steps == 0 or done == total_steps
+        if done % log_every == 0 or save:
+            scalars = {k: float(v) for k, v in jax.device_get(info).items()}
+            if not all(math.isfinite(v) for v in scalars.values()):
+                writer.close()
+                raise TrainingError(
+                    f"non-finite training loss at step {done} ({scalars}); stopped. The last good checkpoint "
+                    f"(step {last_good}) is kept in {ckpt.directory}. Lower train.learning_rate or check the data."
+                )
+            entry = {"step": done, **scalars}
+            if done > timed[0]:  # not when the first logged step is the first step run
+                entry["samples_per_s"] = batch_size * (done - timed[0]) / max(1e-9, time.time() - timed[1])
+            if eval_batch is not None and (done % t.eval_every_steps == 0 or done == total_steps):
+                ev = {k: float(v) for k, v in jax.device_get(eval_step(learner, eval_batch)).items()}
+                entry.update({f"eval_{k}": v for k, v in ev.items()})
+            for k, v in entry.items():
+                if k != "step":
+                    writer.add_scalar(k, v, done)
+            history.append(entry)
+            bar.set_postfix(loss=f"{scalars['loss']:.4f}")
+            if save:
+                ckpt.save(done, jax.device_get(learner))
+                last_good = done
+                atomic_write_json(history_path, history)
+            timed = (done, time.time())
+        if halt > 0 and done >= halt:  # the loop ends here (`stop`)
+            print(f"halting after step {done} as configured (train.halt_after_steps)")
+    bar.close()
+    writer.close()
+    atomic_write_json(history_path, history)
+    _curve_plot(workdir, history)
+    metrics = {"steps": float(int(learner.step))}
+    if history:
+        metrics.update({k: v for k, v in history[-1].items() if k != "step"})
+    if int(learner.step) >= total_steps:
+        metrics.update(evaluate(config, model, data, learner, workdir))
+    ckpt.close()
+    return metrics
