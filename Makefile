@@ -17,7 +17,7 @@ export PYOPENGL_PLATFORM ?= egl
 # SARM and ReWiND trained and evaluated (table + pictures); per-frame progress labels.
 demo: $(STAMP)
 	$(PY) launch.py --config=configs/label_demo.py:smoke --workdir=$(WORKDIR)/annotation_labels
-	$(PY) launch.py --config=experiments/sweeps/table1.py:base=configs/sim_sarm.py,base_arg=demo \
+	$(PY) launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=demo \
 	    --only=SARM,ReWiND --workdir=$(WORKDIR)
 	$(PY) launch.py --config=configs/label_progress.py --workdir=$(WORKDIR)/label_progress \
 	    --config.checkpoint=$(WORKDIR)/SARM --config.dataset=$(WORKDIR)/data/sparse

@@ -8,7 +8,7 @@ Command:
 With `encoder_checkpoint` (a local Hugging Face CLIP directory: config.json, model.safetensors,
 vocab.json, merges.txt) every frame and task text is also encoded once into the frozen-embedding
 cache beside the dataset, and a batch of training windows is served from it into
-<workdir>/sample_batch.npz (see sarm_jax/dataset_jobs.py).
+<workdir>/sample_batch.npz (see sarm_jax/jobs/import_lerobot.py).
 
 Reads meta/info.json, meta/tasks.parquet, meta/episodes/*.parquet, data/*.parquet and
 videos/<key>/*.mp4 (AV1 or H.264, decoded with PyAV), maps video keys to our cameras, reads
@@ -31,6 +31,7 @@ Variants (after ':'):
 
 import ml_collections
 
+from configs import common
 from sarm_jax.configlib import parse_arg
 
 
@@ -58,8 +59,7 @@ def get_config(arg=None):
     c.encode_batch_size = 512
     c.seed = 0
     c.sample_batch_size = 8
-    c.window = ml_collections.ConfigDict(dict(observation_steps=8, frame_gap=30, max_rewind=4,
-                                              rewind_prob=0.8, perturb_prob=0.2))
+    c.window = common.window()
     if arg.smoke:
         c.max_episodes = 2
         c.progress = False

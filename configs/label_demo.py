@@ -7,7 +7,7 @@ Generates synthetic sparse (5 subtasks) and dense (8 subtasks) annotations with 
 protocols and portions of the paper, some with injected annotation defects, then validates them,
 estimates the temporal priors, labels every frame, and draws a training batch of observation
 windows.  Outputs in the workdir: labels.npz, label_summary.{json,txt}, progress_*.png,
-window_example.png, sample_batch.npz, metrics.json (see sarm_jax/label_annotations.py).
+window_example.png, sample_batch.npz, metrics.json (see sarm_jax/jobs/label_annotations.py).
 
 To label your own annotations instead (JSON Lines, one episode per line):
   python launch.py --config=configs/label_demo.py --workdir=... \
@@ -17,26 +17,15 @@ Variants (after ':'):
   smoke   a handful of episodes.
 """
 
-import importlib.util
-from pathlib import Path
-
 import ml_collections
 
+from configs import common
+from configs import tshirt_sarm as tshirt
 from sarm_jax.configlib import parse_arg
-
-
-def _tshirt():
-    # The protocols and reported portions live in the T-shirt recipe; reuse them, not a copy.
-    path = Path(__file__).with_name("tshirt_sarm.py")
-    spec = importlib.util.spec_from_file_location("_tshirt_sarm", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False)
-    tshirt = _tshirt()
     base = tshirt.get_config()
     c = ml_collections.ConfigDict()
     c.job = "sarm_jax.jobs.label_annotations:run"
@@ -45,7 +34,7 @@ def get_config(arg=None):
     c.annotations = ""  # JSON Lines file; used when synthetic.enabled is False
     c.protocols = base.protocols
     c.reference_proportions = base.reference_proportions
-    c.window = base.window
+    c.window = common.window()
     c.batch_size = 64
     c.num_plots = 4
     c.synthetic = ml_collections.ConfigDict()

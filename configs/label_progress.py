@@ -5,7 +5,7 @@ Command:
       --config.checkpoint=workdirs/synthetic_sarm --config.dataset=workdirs/synthetic_sarm/data/sparse
 
 Writes <dataset>/progress/<name>.npz (per-frame progress under each protocol head, with
-episode offsets) and <name>.json (settings and frames/s); see sarm_jax/label_progress.py.
+episode offsets) and <name>.json (settings and frames/s); see sarm_jax/reward/labelling.py.
 """
 
 import ml_collections
@@ -23,5 +23,4 @@ def get_config(arg=None):
     c.name = "sarm"
     c.batch_size = 64 if arg.smoke else 1024
     c.smoothing_window = 0  # frames; 0 = no smoothing
-    c.decode = "auto"  # CLIP cache build: decode in "threads", worker "processes", or "auto" (processes on 8+ cores)
     return c

@@ -4,7 +4,7 @@ Command:
   python launch.py --config=configs/sim_sarm.py --workdir=workdirs/sim_sarm               # cube-lift
   python launch.py --config=configs/sim_sarm.py:unload --workdir=workdirs/sim_sarm_unload
   python launch.py --config=configs/sim_sarm.py:demo --workdir=workdirs/demo              # ~CPU minutes
-  python launch.py --config=experiments/sweeps/table1.py:base=configs/sim_sarm.py --workdir=workdirs/table1
+  python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py --workdir=workdirs/table1
 
 Generates (once, resumably, into <workdir>/data/) the task's mixed-quality demonstrations of
 expert / average / poor scripted operators with automatic subtask annotations — a
@@ -25,6 +25,7 @@ Variants (after ':'):
 
 import ml_collections
 
+from configs import common
 from sarm_jax.configlib import parse_arg
 
 MIXED = {"expert": 0.4, "average": 0.4, "poor": 0.2}
@@ -55,54 +56,31 @@ def get_config(arg=None):
         n_sparse, n_dense, per_class = 4, 4, 1
     resolution = 32 if arg.smoke else arg.resolution
     env = {"n_cubes": 2} if (task == "unload" and (arg.smoke or arg.demo)) else {}
-    c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.jobs.train_reward:run"
-    c.seed = 0
-    c.data = ml_collections.ConfigDict()
+    c = common.reward_config()
     c.data.datasets = ml_collections.ConfigDict({
         "sparse": {"path": "", "protocol": "sparse", "generator": "sim",
                    "generate": _sim(task, n_sparse, MIXED, ("sparse",), resolution=resolution, env=env)},
         "dense": {"path": "", "protocol": "dense", "generator": "sim",
                   "generate": _sim(task, n_dense, MIXED, ("dense",), resolution=resolution, env=env, seed=1)},
     })
-    c.data.train_on = ()
-    c.data.cameras = ("top",)  # paper default: top camera only
-    c.data.use_joint_state = True
-    c.data.cache_dir = ""
-    c.protocols = ml_collections.ConfigDict()  # taken from the datasets
-    c.window = ml_collections.ConfigDict(dict(observation_steps=8, frame_gap=30, max_rewind=4,
-                                              rewind_prob=0.8, perturb_prob=0.2))
     c.encoder = ml_collections.ConfigDict({"kind": "conv", "image_size": min(64, resolution)})
-    c.model = ml_collections.ConfigDict(dict(
-        kind="rewind" if arg.rewind else "sarm", d_model=256, num_layers=4, num_heads=8, mlp_dim=1024,
-        head_layers=2, head_dim=256, dropout=0.1, stage_conditioning_gt_prob=0.75, dtype="auto",
-        fuse_models="auto", flat_params="auto", stage_prepass="subset", attention="xla", attention_keys="mask",
-        attention_biases="q"))
-    c.train = ml_collections.ConfigDict(dict(
-        learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
-        grad_clip_norm=1.0, adam_mu_dtype="auto", grad_dtype="auto", log_every_steps=50, eval_every_steps=500,
-        checkpoint_every_steps=1000, halt_after_steps=-1, steps_per_call=1, progress=True))
-    c.eval = ml_collections.ConfigDict(dict(
-        mode="sparse", batch_size=256, num_plots=6, holdout_from=(), brightness=0.0, checkpoint=""))
+    c.model.kind = "rewind" if arg.rewind else "sarm"
+    c.model.d_model, c.model.num_layers, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 256, 4, 8, 1024, 256
+    c.train.learning_rate = 3e-4
+    c.eval.batch_size, c.eval.num_plots = 256, 6
     c.eval.rollouts = ml_collections.ConfigDict({
         "path": "", "generator": "sim",
         "generate": _sim(task, 3 * per_class, {"expert": 1}, ("sparse", "dense"),
                          failures=_eval_failures(task, per_class), resolution=resolution, env=env, seed=2),
     })
     if arg.demo or arg.small:
-        c.model.d_model, c.model.num_layers, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 128, 2, 4, 256, 128
-        c.model.dropout = 0.0
+        common.small_model(c, 128, 2, 4)
         c.encoder.image_size = 32
         c.train.batch_size, c.train.max_steps, c.train.learning_rate = 32, 600, 1e-3
         c.train.eval_every_steps, c.train.checkpoint_every_steps = 200, 300
     if arg.smoke:
-        c.model.d_model, c.model.num_layers, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 32, 1, 2, 64, 32
-        c.model.dropout = 0.0
+        common.smoke(c, batch_size=8, max_steps=4, every=2)
         c.encoder.image_size = 16
-        c.train.batch_size, c.train.max_steps = 8, 4
-        c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 1, 2, 2
-        c.train.progress = False
-        c.eval.batch_size, c.eval.num_plots = 64, 1
         for name in ("sparse", "dense"):
             c.data.datasets[name].generate.render_processes = 1
         c.eval.rollouts.generate.render_processes = 1

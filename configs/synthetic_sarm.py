@@ -12,7 +12,7 @@ and resumes, evaluates the hold-out demo MSE in sparse mode, and classifies 12 S
 generated rollouts by the paper's rule (rho and per-class counts).  Outputs: checkpoints/,
 tensorboard/, train_log.csv, loss_curves.png, holdout_progress/*.png, rollout_progress/*.png,
 holdout_eval.json, rollout_eval.json, metrics.json.  The paper's Table-1 comparison on this
-data: experiments/sweeps/table1.py.
+data: experiments/sweeps.py:table1.
 
 Variants (after ':'):
   smoke    a few episodes, a tiny model, a few steps (CI)
@@ -22,6 +22,7 @@ Variants (after ':'):
 
 import ml_collections
 
+from configs import common
 from sarm_jax.configlib import parse_arg
 
 SPARSE = ("approach", "grasp", "deliver")
@@ -39,33 +40,18 @@ def _dataset(protocol, subtasks, portions, num_episodes):
 
 def get_config(arg=None):
     arg = parse_arg(arg, smoke=False, state=False, rewind=False)
-    c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.jobs.train_reward:run"
-    c.seed = 0
-    c.data = ml_collections.ConfigDict()
+    c = common.reward_config()
     c.data.datasets = ml_collections.ConfigDict({
         "sparse": _dataset("sparse", SPARSE, (0.3, 0.3, 0.4), 200),
         "dense": _dataset("dense", DENSE, (0.2, 0.15, 0.15, 0.2, 0.3), 80),
     })
-    c.data.train_on = ()  # dataset names trained on; empty: all
-    c.data.cameras = ("top",)
-    c.data.use_joint_state = True
-    c.data.cache_dir = ""
     c.protocols = ml_collections.ConfigDict({"sparse": SPARSE, "dense": DENSE})
-    c.window = ml_collections.ConfigDict(dict(observation_steps=8, frame_gap=30, max_rewind=4,
-                                              rewind_prob=0.8, perturb_prob=0.2))
     c.encoder = ml_collections.ConfigDict({"kind": "state" if arg.state else "conv", "image_size": 32})
-    c.model = ml_collections.ConfigDict(dict(
-        kind="rewind" if arg.rewind else "sarm", d_model=128, num_layers=2, num_heads=4, mlp_dim=256,
-        head_layers=2, head_dim=128, dropout=0.0, stage_conditioning_gt_prob=0.75, dtype="auto",
-        fuse_models="auto", flat_params="auto", stage_prepass="subset", attention="xla", attention_keys="mask",
-        attention_biases="q"))
-    c.train = ml_collections.ConfigDict(dict(
-        learning_rate=3e-4, weight_decay=1e-3, batch_size=64, epochs=2, max_steps=-1, warmup_fraction=0.05,
-        grad_clip_norm=1.0, adam_mu_dtype="auto", grad_dtype="auto", log_every_steps=25, eval_every_steps=200,
-        checkpoint_every_steps=500, halt_after_steps=-1, steps_per_call=1, progress=True))
-    c.eval = ml_collections.ConfigDict(dict(
-        mode="sparse", batch_size=256, num_plots=4, holdout_from=(), brightness=0.0, checkpoint=""))
+    c.model.kind = "rewind" if arg.rewind else "sarm"
+    common.small_model(c, 128, 2, 4)
+    c.train.learning_rate = 3e-4
+    c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 25, 200, 500
+    c.eval.batch_size, c.eval.num_plots = 256, 4
     c.eval.rollouts = ml_collections.ConfigDict({
         "path": "", "generator": "synthetic_rollouts",
         "generate": {"per_class": 12, "num_stages": len(SPARSE), "task": "move the block to the goal",
@@ -78,12 +64,7 @@ def get_config(arg=None):
             c.data.datasets[name].generate.mean_seconds = 4.0
             c.data.datasets[name].generate.image_size = 16
         c.encoder.image_size = 16
-        c.model.d_model, c.model.num_heads, c.model.mlp_dim, c.model.head_dim = 32, 2, 64, 32
-        c.model.num_layers = 1
-        c.train.batch_size, c.train.max_steps = 8, 6
-        c.train.log_every_steps, c.train.eval_every_steps, c.train.checkpoint_every_steps = 1, 3, 3
-        c.train.progress = False
-        c.eval.batch_size, c.eval.num_plots = 64, 1
+        common.smoke(c, batch_size=8, max_steps=6, every=3)
         c.eval.rollouts.generate.per_class = 2
         c.eval.rollouts.generate.image_size = 16
         c.eval.rollouts.generate.mean_seconds = 3.0

@@ -130,7 +130,7 @@ def test_sweep_only_and_failed_variant(tmp_path, toy_config):
 
 
 def test_sweep_variant_with_unknown_field_is_rejected():
-    c = configlib.load_config(str(REPO / "experiments/sweeps/layers.py"))
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:layers")
     c.sweep = [{"name": "v", "overrides": {"model.num_layer": 2}}]
     with pytest.raises(configlib.ConfigError, match="sweep variant 'v'.*no field 'num_layer'"):
         launcher.sweep_variants(c)
@@ -144,12 +144,27 @@ def test_sweep_variant_with_unknown_field_is_rejected():
     ("observation_steps", "window.observation_steps", [4, 8, 12]),
 ])
 def test_paper_ablation_sweeps_resolve_against_the_recipe(name, key, values):
-    c = configlib.load_config(str(REPO / f"experiments/sweeps/{name}.py"))
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{name}")
     variants = launcher.sweep_variants(c)
     section, field = key.split(".")
     assert [v[section][field] for _, v in variants] == values
     if name == "observation_steps":  # fixed ~8 s horizon at 30 fps
         assert [v.window.observation_steps * v.window.frame_gap for _, v in variants] == [240] * 3
+
+
+@pytest.mark.parametrize("arg", ["", "layers,frame_gap", "base=configs/sim_sarm.py"])
+def test_sweeps_module_needs_exactly_one_sweep_name(arg):
+    with pytest.raises(configlib.ConfigError, match=r"name one sweep after ':'.*'frame_gap', 'joint_state'"):
+        configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{arg}" if arg else str(REPO / "experiments/sweeps.py"))
+
+
+def test_table1_sweep_shares_the_generated_data():
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke")
+    variants = dict(launcher.sweep_variants(c))
+    assert list(variants) == ["SARM", "ReWiND", "Dense", "Sparse", "wo_rewind", "SARM_VB"]
+    assert variants["SARM"].data.datasets.sparse.path == "../data/sparse"
+    assert variants["SARM_VB"].eval.rollouts.path == "../data/rollouts"
+    assert variants["Dense"].data.train_on == ("dense",) and variants["ReWiND"].model.kind == "rewind"
 
 
 def test_label_demo_smoke_end_to_end(tmp_path):

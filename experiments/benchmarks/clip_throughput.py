@@ -1,6 +1,10 @@
 """CLIP ViT-B/32 image-encoding throughput (images/s) of `sarm_jax.models.clip`, random weights.
 
+Commands (one GPU; the project installed with its GPU extra, `pip install -e '.[cuda]'`):
+
     PYTHONPATH=. python experiments/benchmarks/clip_throughput.py
+    PYTHONPATH=. python experiments/benchmarks/clip_throughput.py --budget-s=230 \
+        --batch-sizes=256,1024,2048 --fp32-batch-sizes=1024 --large-batch-sizes=1024 --cache-episodes=32
     PYTHONPATH=. python experiments/benchmarks/clip_throughput.py --batch-sizes=512,1024 \
         --dtypes=bfloat16 --attention=xla,cudnn --large=480x640
 
@@ -12,17 +16,11 @@ Inputs are generated on the device, so host-to-device copies are not timed.  Tim
 compile + `--warmup` calls, then `--iters` calls, blocking on the result of the last one
 (calls queue on one stream, so this is throughput).  Target (DESIGN.md section 6): at least
 25,600 images/s on one H100/H200, the PyTorch bf16 figure at batch 1024.
-`--budget-s` stops the sweep early (rows not run are listed) so a device call cannot overrun.
+`--budget-s` stops the sweep early (rows not run are listed), so a run fits a time limit.
 `--cache-episodes=N` also times `sarm_jax.data.embeddings.build_cache` on N in-memory episodes.
 
-Measured on one NVIDIA H100 80GB HBM3 (jax 0.11.2, flax 0.12.10), random weights, images/s:
-  uint8 224x224 -> embedding, bf16: 41,960 (xla attention) / 43,897 (cudnn) at batch 1024,
-                                    42,734 / 44,776 at batch 2048, 37,883 / 40,015 at 256
-  uint8 480x640 (resize+crop) -> embedding, bf16, batch 1024: 24,460 (xla) / 25,261 (cudnn)
-  float32 (default matmul precision), batch 1024: 19,822 (224x224), 14,718 (480x640)
-  bf16 vs fp32 embeddings: cosine >= 0.99993
-command: PYTHONPATH=. python experiments/benchmarks/clip_throughput.py --budget-s=230 \
-  --batch-sizes=256,1024,2048 --fp32-batch-sizes=1024 --large-batch-sizes=1024 --cache-episodes=32
+Measured figures, with their machine, command and commit, are in
+experiments/benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations

@@ -1,5 +1,8 @@
 """Throughput of the MJX manipulation tasks: physics steps/s and control steps/s, and rendering.
 
+Commands (one GPU for the physics; the project installed with its GPU extra,
+`pip install -e '.[cuda]'`):
+
     python experiments/benchmarks/env_throughput.py                       # all tasks, 1/1024/8192 worlds
     python experiments/benchmarks/env_throughput.py --tasks=cube_lift --worlds=8192 --steps=100
     python experiments/benchmarks/env_throughput.py --render_only --render_size=224
@@ -13,15 +16,8 @@ timed calls:
 `Renderer` on the CPU through `sarm_jax.envs.render` (needs MUJOCO_GL=egl and a GL driver),
 frames/s in one process and in `--render_procs` processes.
 
-Measured (one NVIDIA H100 80GB HBM3, JAX 0.11.2 CUDA, XLA_FLAGS=--xla_gpu_triton_gemm_any=true,
-`python3 experiments/benchmarks/env_throughput.py --steps=30`, then
-`--tasks=cube_lift --worlds=32768 --steps=30 --raw`), physics steps/s (control steps/s):
-    cube_lift      1 world:      1,273 (127)      unload      1 world:      1,225 (123)
-    cube_lift  1,024 worlds:   813,591 (81,359)   unload  1,024 worlds:   490,457 (49,046)
-    cube_lift  8,192 worlds: 2,942,245 (294,224)  unload  8,192 worlds: 1,159,800 (115,980)
-    cube_lift 32,768 worlds: 4,634,757 (463,476); bare mjx.step at 32,768 worlds: 5,477,429
-CPU rendering on the 2-core dev machine (shared, 128x128, top + wrist camera, 2 processes): about
-400-440 episode frames/s inside the dataset generator.
+Measured figures, with their machine, command and commit, are in
+experiments/benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations

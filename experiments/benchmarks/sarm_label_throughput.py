@@ -4,7 +4,7 @@ Command (one GPU, about 2-3 minutes; the project installed with its GPU extra,
 `pip install -e '.[cuda]'`):
 
   PYTHONPATH=. python experiments/benchmarks/sarm_label_throughput.py \
-      --source=dataset --clip=vit-b32 --episodes=48 --frames=500
+      --source=dataset --clip=vit-b32 --episodes=40 --frames=500 --budget-s=420
   PYTHONPATH=. python experiments/benchmarks/sarm_label_throughput.py --source=arrays
 
 Targets (issue 5), paper-size model: >= 20,000 frames/s labelled from cached embeddings and
@@ -207,8 +207,6 @@ def make_reward_model(args, clip_dir: Path):
     c.model.num_layers, c.model.d_model, c.model.num_heads = args.layers, args.d_model, args.heads
     c.model.mlp_dim, c.model.head_dim = 4 * args.d_model, args.head_dim
     c.model.dtype = args.dtype
-    c.data.assemble = args.assemble
-    c.data.decode_workers = args.decode_workers
     c.train.progress = False  # no progress bars in the timed calls
     model = RewardModel(c, {"sparse": tshirt.SPARSE_SUBTASKS, "dense": tshirt.DENSE_SUBTASKS},
                         {"sparse": tshirt.SPARSE_REPORTED_PORTIONS, "dense": tshirt.DENSE_REPORTED_PORTIONS},
@@ -226,8 +224,7 @@ def make_reward_model(args, clip_dir: Path):
 # Timed calls
 
 
-def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool, cprofile: str = "",
-                decode: str = "auto") -> dict:
+def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: bool, cprofile: str = "") -> dict:
     """Wall clock of one `label_dataset` call, plus what it recorded (label json, cache stats).
 
     `cprofile`: write the main thread's cProfile of the call there (top functions by own and by
@@ -244,7 +241,7 @@ def timed_label(model, learner, dataset: Path, name: str, batch: int, verbose: b
         t0 = time.perf_counter()
         if prof is not None:
             prof.enable()
-        path = label_dataset(model, learner, dataset, name=name, batch_size=batch, decode=decode)
+        path = label_dataset(model, learner, dataset, name=name, batch_size=batch)
         if prof is not None:
             prof.disable()
         wall = time.perf_counter() - t0
@@ -458,78 +455,6 @@ def persistent_compile_cache(directory: Path | None):
         cc.reset_cache()
 
 
-def parse_variants(text: str) -> list[dict]:
-    """"decode_workers=8;assemble=device" -> [{"decode_workers": 8}, {"assemble": "device"}]:
-    `config.data` fields the cache build reads, one set per variant (commas join fields)."""
-    from sarm_jax.data.decode_pool import DECODE_MODES
-    from sarm_jax.data.embeddings import ASSEMBLE_MODES
-
-    known = {"decode_workers": int, "assemble": str, "decode": str}
-    choices = {"assemble": ASSEMBLE_MODES, "decode": DECODE_MODES}
-    out = []
-    for part in filter(None, (p.strip() for p in text.split(";"))):
-        fields = {}
-        for item in part.split(","):
-            key, sep, value = item.partition("=")
-            key, value = key.strip(), value.strip()
-            if not sep or key not in known:
-                raise SystemExit(f"--variants: {item!r} is not FIELD=VALUE with FIELD one of {sorted(known)}")
-            if key in choices and value not in choices[key]:
-                raise SystemExit(f"--variants: {item!r}: {key} must be one of {choices[key]}")
-            try:
-                fields[key] = known[key](value)
-            except ValueError:
-                raise SystemExit(f"--variants: {item!r}: {key} must be an integer") from None
-        out.append(fields)
-    return out
-
-
-def encode_variants(args, budget: Budget, model, learner, warm: Path, main: Path, batch: int) -> dict:
-    """The encode case again under each `--variants` setting of config.data, in this process
-    (datasets written and everything compiled once): the warm-up and main datasets re-encoded
-    from scratch, and the steady rate from the two."""
-    from sarm_jax.data.embeddings import default_cache_root
-
-    data = model.config.data
-    res = {}
-    for fields in args.variants:
-        tag = ",".join(f"{k}={v}" for k, v in fields.items())
-        if not budget.allows(f"variant {tag}"):
-            continue
-        old = {k: data.get(k) for k in fields}
-        data.update(fields)
-        try:
-            runs = {}
-            for name, ds in (("warm", warm), ("main", main)):
-                tries = []
-                for _ in range(args.encode_repeats):
-                    shutil.rmtree(default_cache_root(ds), ignore_errors=True)
-                    tries.append(timed_label(model, learner, ds, f"bench_variant_{name}", batch, args.verbose,
-                                             decode=fields.get("decode", args.decode)))
-                runs[name] = min(tries, key=lambda r: r["wall_s"])
-                runs[name]["all_wall_s"] = [r["wall_s"] for r in tries]
-        finally:
-            data.update(old)
-        r, w = runs["main"], runs["warm"]
-        steady = _rate(r["frames"] - w["frames"], r["wall_s"] - w["wall_s"])
-        median = _steady_of_medians(r, w)
-        bs = r["build_stats"]
-        res[tag] = {"encode_steady_frames_per_s": steady, "encode_steady_median_frames_per_s": median,
-                    "all_wall_s": r["all_wall_s"], "warm_all_wall_s": w["all_wall_s"],
-                    "encode_frames_per_s": _rate(r["frames"], r["wall_s"]),
-                    "decode_wait_s": bs.get("decode_wait_s"), "encode_s": bs.get("encode_s"),
-                    "label_loop_s": r["label_loop_s"], "label_during_build_s": r["label_during_build_s"],
-                    "frames_during_build": r["frames_during_build"], "decode": bs.get("decode"),
-                    "prefetch": bs.get("prefetch")}
-        print(f"variant {tag}: encode steady {steady:9,.0f} dataset frames/s (fastest of {_walls(r)} and of"
-              f" {_walls(w)} s; from the medians {median:,.0f}), end-to-end"
-              f" {_rate(r['frames'], r['wall_s']):,.0f} ({r['wall_s']:.2f} s); build: {bs.get('prefetch')} decode"
-              f" {bs.get('decode')}, waited {bs.get('decode_wait_s', float('nan')):.2f} s, encoder calls"
-              f" {bs.get('encode_s', float('nan')):.2f} s; labelling after it {r['label_loop_s']:.2f} s, during it"
-              f" {r['frames_during_build']:,} frames in {r['label_during_build_s']:.2f} s", flush=True)
-    return res
-
-
 def _rate(n: float, seconds: float) -> float:
     return n / seconds if seconds > 0 else float("nan")
 
@@ -603,21 +528,18 @@ def bench_dataset(args, budget: Budget) -> dict:
                 # the two-point steady figure from being noise.  Encode runs start without a
                 # cache each time (the main dataset has none before its first).
                 if tag.endswith("cached"):
-                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, "", args.decode)
+                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)
                              for _ in range(args.cached_repeats)]
                 elif tag == "cold":
-                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, "", args.decode)]
+                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)]
                 else:
                     tries = []
                     for i in range(args.encode_repeats):
                         shutil.rmtree(default_cache_root(ds), ignore_errors=True)
                         profile = args.cprofile if tag == "encode" and i == 0 else ""
-                        tries.append(timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, profile,
-                                                 args.decode))
+                        tries.append(timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, profile))
                 runs[tag] = min(tries, key=lambda r: r["wall_s"])
                 runs[tag]["all_wall_s"] = [r["wall_s"] for r in tries]
-            if main is not None and args.variants:
-                res["variants"] = encode_variants(args, budget, model, learner, warm, main, batch)
         heads = len(model.protocols)
         res["heads"] = heads
         if "cold" in runs:
@@ -769,31 +691,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--cached-repeats", dest="cached_repeats", type=int, default=3,
                     help="dataset: runs of each cached labelling call; the fastest counts")
     ap.add_argument("--encode-repeats", dest="encode_repeats", type=int, default=3,
-                    help="dataset: runs of each encode call (warm-up and main, also per variant), each without a"
+                    help="dataset: runs of each encode call (warm-up and main), each without a"
                          " cache; the fastest counts, the median-based figure is printed beside it")
     ap.add_argument("--decode-threads", dest="decode_threads", default="",
                     help="dataset: first time decoding the main dataset alone with these thread counts (1,4,15)")
     ap.add_argument("--decode-processes", dest="decode_processes", default="",
                     help="dataset: the same with these counts of worker processes (4,15)")
-    ap.add_argument("--decode", choices=("auto", "threads", "processes"), default="auto",
-                    help="dataset: how the labelling calls' cache builds decode episodes (auto: processes on 8+ cores)")
     ap.add_argument("--clip-probe", dest="clip_probe", action="store_true",
                     help="dataset: first time the CLIP image function alone at batches 512 and 1024")
     ap.add_argument("--h2d-probe", dest="h2d_probe", action="store_true",
                     help="dataset: first time host-to-device copies of frame batches (pageable, threads, pinned, mmap)")
-    ap.add_argument("--decode-workers", dest="decode_workers", type=int, default=0,
-                    help="dataset: episodes the cache build decodes at once (0: build_cache's default)")
-    ap.add_argument("--variants", default="",
-                    help="dataset: ';'-separated config.data settings (decode_workers=8;assemble=device;"
-                         "decode_workers=8,assemble=device) under which the encode case runs again, same process")
-    ap.add_argument("--assemble", choices=("auto", "host", "device"), default="auto",
-                    help="dataset: where the cache builds join encoder batches (build_cache's assemble)")
     ap.add_argument("--cprofile", default="", help="dataset: write the main thread's cProfile of the timed"
                     " encode call to this file (its wall clock then includes the profiler's overhead)")
     args = ap.parse_args(argv)
     if args.source == "dataset" and args.episodes <= args.warmup_episodes:
         raise SystemExit(f"--episodes ({args.episodes}) must exceed --warmup-episodes ({args.warmup_episodes})")
-    args.variants = parse_variants(args.variants)  # a malformed setting fails here, before anything is written
     return args
 
 

@@ -1,11 +1,12 @@
-"""Episode decoding in worker processes, for cache builds on many-core hosts.
+"""How a cache build decodes episodes: in worker processes on many-core hosts, else in threads.
 
-Decode threads stop scaling well before a GPU host's core count: on an H100 host (16 cores),
-decoding 500-frame 224x224 episodes alone ran at 1,917 frames/s with 1 thread, 4,592 with 4 and
-5,718 with 15 (`experiments/benchmarks/sarm_label_throughput.py --decode-threads`).  Most of a
-read's time is page faults on freshly allocated record-sized buffers, and the faults of all
-threads of one process contend in the kernel.  A worker process is single-threaded, keeps its
-heap (`retain_heap_for_process`) and reads with `seek` + `read()` (`rlds.decode_record`).
+Decode threads of one process stop scaling well below a GPU host's core count: most of a read's
+time is page faults on freshly allocated record-sized buffers, and the faults of all threads of
+one process contend in the kernel.  A worker process is single-threaded, keeps its heap
+(`retain_heap_for_process`) and reads with `seek` + `read()` (`rlds.decode_record`), so
+processes keep scaling where threads stop; on a 2-core CPU two threads decode as fast as two
+processes and start at once.  `decode_plan` makes that choice from the core count (figures:
+experiments/benchmarks/RESULTS.md, `sarm_label_throughput.py --decode-threads/--decode-processes`).
 
 Frames come back through a file per episode on a RAM-backed file system (/dev/shm when it has
 room, else the temporary directory): the worker writes them, the parent maps the file read-only
@@ -14,16 +15,6 @@ dropped, and nothing is left behind by an interrupted build (the directory is re
 close).  Workers are forked from a fork server (`_worker_context`), not from the parent (which
 runs JAX), and each worker's first reads grow its heap, so processes pay off on large datasets
 only.
-
-Measured on a 2-core CPU (300-frame 224x224 episodes, 45 MB records, decode alone): a warm
-worker decodes about 5,900 frames/s, 2 workers 5,800-6,100 (the parent idle), against 2,900-3,200
-for 1 thread and 5,000-5,300 for 2; from a cold pool over 8 episodes, 1,000-1,150 frames/s
-(start 1.4-1.9 s, spawned).  On the H100 host (12 x 500 frames, decode alone, forked from the
-fork server): 4 / 8 / 15 processes 4,569 / 7,980 / 7,873 frames/s counting the pool start and
-a cold first episode (0.5-0.8 s), 10,185 / 18,692 / 26,827 frames/s after it, against 3,943 /
-5,118 for 4 / 15 threads.  `build_cache(decode="auto")`, the default, picks processes on hosts
-of `AUTO_MIN_CPUS` cores or more (`resolve_decode`), a process per two cores
-(`default_decode_workers`).
 """
 
 from __future__ import annotations
@@ -40,24 +31,28 @@ import numpy as np
 from sarm_jax.data.allocator import retain_heap_for_process
 from sarm_jax.data.rlds import DatasetError, decode_record
 
-DECODE_MODES = ("auto", "threads", "processes")
-# "auto" decodes in processes from this many CPUs and episodes on.  On an H100 host (16 cores),
-# decoding 12 x 500 frames alone took 15 threads 5,118 frames/s and 15 processes 7,873 counting
-# the pool start (26,827 after the first episode); on a 2-core CPU 2 threads beat 2 processes.
-AUTO_MIN_CPUS = 8
-AUTO_MIN_EPISODES = 4
+# Decoding runs in processes from this many CPUs and episodes on: below, threads decode as fast
+# and a pool's start (forking workers, growing their heaps) is not repaid.
+MIN_CPUS = 8
+MIN_EPISODES = 4
 
 
 _SHM = "/dev/shm"
 
 
-def default_decode_workers(mode: str, cpus: int | None = None) -> int:
-    """Episodes decoded at once by default: a thread per core but one (2-16); a worker process
-    per two cores (2-8).  Processes decode fast enough with fewer: on an H100 host (16 cores), 8
-    decode 18,692 frames/s once started, and a labelling call including CLIP ran 12,526 frames/s
-    steady with 8 against 8,208 with 15, whose decoding competed with the main thread's copies."""
-    cpus = cpus or os.cpu_count() or 2
-    return max(2, min(8, cpus // 2)) if mode == "processes" else min(16, max(2, cpus - 1))
+def decode_plan(dataset, episodes: int, cpus: int | None = None) -> tuple[str, int]:
+    """("processes", workers) or ("threads", workers) for decoding `episodes` episodes of
+    `dataset` on a host of `cpus` cores (default: this one's).  Processes on hosts of `MIN_CPUS`
+    cores or more, for RLDS datasets (those with `decode_task`), when /dev/shm has room for the
+    frames in flight (a container's default 64 MB does not; frame files on disk would cost more
+    than the threads lose): a process per two cores (2-8; more decode no faster and compete with
+    the main thread's copies).  Threads otherwise: one per core but one (2-16)."""
+    cpus = cpus or os.cpu_count() or 1
+    processes = max(2, min(8, cpus // 2))
+    if (cpus >= MIN_CPUS and episodes >= MIN_EPISODES and hasattr(dataset, "decode_task")
+            and _shm_has_room(_scratch_bytes(dataset, processes))):
+        return "processes", processes
+    return "threads", min(16, max(2, cpus - 1))
 
 
 def _scratch_bytes(dataset, workers: int) -> int:
@@ -76,22 +71,6 @@ def _scratch_dir(need_bytes: int) -> str:
     """A fresh directory on /dev/shm when it has `need_bytes` free, else in the temporary
     directory."""
     return tempfile.mkdtemp(prefix="sarm_decode_", dir=_SHM if _shm_has_room(need_bytes) else None)
-
-
-def resolve_decode(mode: str, dataset, episodes: int, workers: int, cpus: int | None = None) -> str:
-    """"threads" or "processes" for decoding `episodes` episodes of `dataset` with `workers`
-    threads or processes.  "auto" picks processes on many-core hosts for RLDS datasets (those
-    with `decode_task`) when /dev/shm has room for the frames in flight (a container's default
-    64 MB does not; frame files on disk would cost more than the threads lose)."""
-    if mode not in DECODE_MODES:
-        raise ValueError(f"decode={mode!r}: expected one of {DECODE_MODES}")
-    if mode != "auto":
-        return mode
-    if cpus is None:
-        cpus = os.cpu_count() or 1
-    if cpus < AUTO_MIN_CPUS or episodes < AUTO_MIN_EPISODES or not hasattr(dataset, "decode_task"):
-        return "threads"
-    return "processes" if _shm_has_room(_scratch_bytes(dataset, workers)) else "threads"
 
 
 _MAP_POPULATE = getattr(mmap, "MAP_POPULATE", 0)  # Linux
@@ -144,8 +123,7 @@ def _worker_context():
     the record readers) once; each worker is then a fork of it.  Every worker still re-imports
     the parent's main script (CPython hands it the main path), so a main script that imports
     JAX at its top costs each worker a second: keep a main script's heavy imports inside its
-    functions.  On a 2-core CPU, a 4-worker pool started in 0.03-0.17 s this way, against 2.5 s
-    spawned under a main script that imports JAX."""
+    functions."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
         # Effective until the server starts (the first pool of this process).
@@ -168,7 +146,7 @@ class _Mapped:
         except concurrent.futures.process.BrokenProcessPool as e:
             raise DatasetError(f"a decode worker process died ({e}); if the main script starts the build at"
                                " import time, guard it with `if __name__ == '__main__':` (worker"
-                               " processes import it), or decode in threads") from None
+                               " processes import it)") from None
 
 
 class ProcessDecoder:
@@ -176,9 +154,6 @@ class ProcessDecoder:
     one of `workers` worker processes, frames contiguous (read-only).  Use as a context manager."""
 
     def __init__(self, dataset, workers: int):
-        if not hasattr(dataset, "decode_task"):
-            raise TypeError(f"{getattr(dataset, 'path', dataset)}: decoding in processes needs an RLDS"
-                            f" EpisodeDataset (with decode_task), got {type(dataset).__name__}")
         self._dataset = dataset
         self._dir = _scratch_dir(_scratch_bytes(dataset, workers))
         self._pool = concurrent.futures.ProcessPoolExecutor(

@@ -17,7 +17,8 @@ encodes only the missing or stale ones.  It runs in a hidden staging directory w
 append-only progress log, committed every few batches, so an interrupted build resumes where it
 stopped; the finished build replaces the old cache with two renames, so readers never see a
 half-written cache.  Frames of consecutive episodes are packed into fixed-size jitted batches
-(one compile per camera image shape) and the next batch is decoded while the device encodes.
+(one compile per camera image shape) and the next episodes are decoded while the device encodes:
+in worker processes on hosts of many cores, in threads otherwise (`decode_pool.decode_plan`).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from sarm_jax.data.allocator import retained_heap
-from sarm_jax.data.decode_pool import DECODE_MODES, ProcessDecoder, default_decode_workers, resolve_decode
+from sarm_jax.data.decode_pool import ProcessDecoder, decode_plan
 from sarm_jax.data.sampling import DEFAULT_WRONG_INSTRUCTIONS
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 
@@ -49,7 +50,6 @@ LAYOUT_FILE = "layout.json"
 TEXTS_FILE = "texts.npy"
 JOINT_FILE = "joint_state.npy"
 _F16_MAX = float(np.finfo(np.float16).max)
-ASSEMBLE_MODES = ("auto", "host", "device")
 
 
 class EmbeddingCacheError(ValueError):
@@ -213,71 +213,8 @@ class EmbeddingCache:
         return out
 
 
-class CachedWindowBatches:
-    """A `WindowSampler`'s batches with cached embeddings, joint state and text embeddings.
-
-    `sample(step, batch_size)` returns the sampler's dict plus
-      frame_embeddings float16 [B, W, C, D] (cameras in `self.cameras` order),
-      camera_mask bool [B, C] (False where an episode has no such camera; rows are zeros),
-      joint_state float32 [B, W, S], text_embedding float16 [B, D].
-    Shapes are fixed for a given batch size; memory is one batch.
-    """
-
-    def __init__(self, cache: EmbeddingCache, sampler, cameras: Sequence[str] | None = None):
-        self.cache, self.sampler = cache, sampler
-        self.cameras = cache.cameras if cameras is None else tuple(cameras)
-        rows, cam_mask = [], []
-        for ep in sampler.episodes:
-            j = cache.row_of(ep.episode_id)
-            if cache.lengths[j] != ep.num_frames:
-                raise EmbeddingCacheError(
-                    f"{cache.directory}: episode {ep.episode_id!r} has {cache.lengths[j]} cached frames,"
-                    f" its labels have {ep.num_frames}"
-                )
-            rows.append(cache.offsets[j])
-            cam_mask.append([cache.has_camera(ep.episode_id, c) for c in self.cameras])
-        self._offsets = np.array(rows, np.int64)
-        self._camera_mask = np.array(cam_mask, bool).reshape(len(rows), len(self.cameras))
-        self.text_table = cache.text_embeddings(sampler.texts)
-
-    def _attach(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        flat = self._offsets[batch["episode"]][:, None] + batch["indices"]
-        batch["frame_embeddings"] = self.cache.gather(flat, self.cameras)
-        batch["camera_mask"] = self._camera_mask[batch["episode"]]
-        batch["joint_state"] = np.asarray(self.cache.joint_state[flat.reshape(-1)]).reshape(flat.shape + (-1,))
-        batch["text_embedding"] = self.text_table[batch["text_id"]]
-        return batch
-
-    def sample(self, step: int, batch_size: int, offset: int = 0) -> dict[str, np.ndarray]:
-        return self._attach(self.sampler.sample(step, batch_size, offset))
-
-    def episode_windows(self, episode: int, frames=None) -> dict[str, np.ndarray]:
-        return self._attach(self.sampler.episode_windows(episode, frames))
-
-
 # --------------------------------------------------------------------------------------------
 # Building
-
-
-@dataclasses.dataclass
-class _Pending:
-    """Frames of one camera waiting for a full batch: (frames, first destination row) chunks."""
-
-    chunks: list = dataclasses.field(default_factory=list)
-    count: int = 0
-
-
-def _recover(final: Path, staging: Path, trash: Path) -> None:
-    """Finish a swap that a crash interrupted (staging complete, final moved away)."""
-    if not final.exists() and (staging / INDEX_FILE).is_file():
-        os.rename(staging, final)
-    if trash.exists():
-        shutil.rmtree(trash)
-
-
-def _ordered_texts(metas: Sequence[Mapping], wrong: Sequence[str], extra: Sequence[str]) -> list[str]:
-    tasks = sorted({m["task"] for m in metas})
-    return list(dict.fromkeys([*tasks, *wrong, *extra]))
 
 
 def build_cache(
@@ -293,54 +230,98 @@ def build_cache(
     commit_every: int = 16,
     text_batch_size: int = 64,
     progress: bool = True,
-    prefetch: int | None = None,
-    decode: str = "auto",
-    assemble: str = "auto",
     on_episode: Callable[[EmbeddingCache, int], None] | None = None,
 ) -> EmbeddingCache:
     """Encode what is missing or stale and return the up-to-date cache.
 
     `dataset`: `EpisodeDataset`-like (`path`, `len`, `metadata(i)`, `episode(i)`).  Texts cached:
     the dataset's tasks, `wrong_instructions` (the sampler's perturbation pool) and `texts`.
-    `commit_every`: encoder batches between progress commits (what an interruption can lose);
-    `prefetch`: episodes decoded ahead, each in its own background thread (array_record reads
-    release the GIL and records are indexed, not parsed, so threads decode in parallel; one
-    thread decodes about 3,000 raw 224x224 frames/s on a 2-core CPU, slower than the GPU
-    encodes); default `decode_pool.default_decode_workers`: a thread per core but one (2-16),
-    a worker process per two cores (2-8).  `decode`: "threads", "processes"
-    (`decode_pool.ProcessDecoder`: `prefetch` worker processes, for hosts whose decode threads
-    stop scaling; RLDS `EpisodeDataset`s only), or "auto" (processes on hosts of 8 cores or
-    more, `decode_pool.resolve_decode`; `build_stats["decode"]` says which ran).  `assemble`:
-    where encoder batches that join episodes (or are padded) are put together: "host" copies
-    the chunks into a reused staging buffer on the main thread; "device" sends each chunk as it
-    lies and joins them on the device (`_DeviceBatches`); "auto" (default): "device" on GPUs,
-    "host" on the CPU (`resolve_assemble`; `build_stats["assemble"]`).  `check_pixels` also
-    hashes every decoded episode's pixels and joint state (about 1 GB/s per core) and stores
-    the digests; under it an episode cached without a matching digest is re-encoded.
+    `commit_every`: encoder batches between progress commits (what an interruption can lose).
+    Episodes are decoded ahead of the encoder, in worker processes on hosts of many cores and in
+    threads otherwise (`decode_pool.decode_plan`: decode threads of one process stop scaling
+    well below a GPU host's core count); encoder batches that join episodes (or are padded) are
+    put together on the device on accelerators and in a reused host buffer on the CPU
+    (`_assemble_on_device`).  `build_stats` records which ran ("decode", "prefetch": workers,
+    "assemble").  `check_pixels` also hashes every decoded episode's pixels and joint state and
+    stores the digests; under it an episode cached without a matching digest is re-encoded.
     `on_episode(view, i)`, called on the caller's thread as soon as episode i's rows are
     written (encoded, reused or resumed): work that overlaps the build, such as labelling
     finished episodes while later ones encode (`label_progress`).  `view` is a read-only
     `EmbeddingCache` of the files being built, with every episode's rows and every text; it
     reads correctly the rows of the episodes it was called for.
     The returned cache's `build_stats` holds encoded/reused frame counts, frames/s, and where
-    the main thread's time went: `decode_wait_s` (waiting for decoded episodes: the decode
-    threads are the limit) and `encode_s` (encoder calls and writing their results).
+    the main thread's time went: `decode_wait_s` (waiting for decoded episodes: decoding is the
+    limit) and `encode_s` (encoder calls and writing their results).
     """
-    if decode not in DECODE_MODES:
-        raise EmbeddingCacheError(f"decode={decode!r}: expected one of {DECODE_MODES}")
-    if assemble not in ASSEMBLE_MODES:
-        raise EmbeddingCacheError(f"assemble={assemble!r}: expected one of {ASSEMBLE_MODES}")
-    if min(batch_size, commit_every, 1 if prefetch is None else prefetch) < 1:
-        raise EmbeddingCacheError(
-            f"batch_size, commit_every and prefetch must be >= 1, got {batch_size}, {commit_every}, {prefetch}"
-        )
+    if min(batch_size, commit_every) < 1:
+        raise EmbeddingCacheError(f"batch_size and commit_every must be >= 1, got {batch_size}, {commit_every}")
     t_start = time.perf_counter()
+    plan = _plan_build(dataset, encoder, root, texts, wrong_instructions, normalize, check_pixels)
+    old = plan.old
+    # Nothing to encode: the old cache holds every episode with the same key at the same rows.
+    if (old is not None and not check_pixels and old.episode_ids == plan.ids
+            and [e["key"] for e in old.index["episodes"]] == plan.keys):
+        missing = [t for t in plan.texts if t not in old._text_rows]
+        return _add_texts(old, missing, encoder, normalize, text_batch_size) if missing else old
+
+    stats = {"encoded_frames": 0, "reused_frames": 0, "resumed_frames": 0, "encoded_episodes": 0,
+             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0,
+             "assemble": "device" if _assemble_on_device() else "host"}
+    bar = _progress_bar(progress, plan)
+    staging = _Staging(plan, stats, bar, on_episode)
+    try:
+        bar.update(int(sum(plan.lengths[i] for i in staging.done)) * len(plan.cameras))
+        # Texts first (small; reused from the old cache when it has them): an `on_episode` view
+        # holds them from the first finished episode on.
+        staging.write_texts(encoder, text_batch_size)
+        batches = _BatchEncoder(encoder, normalize, batch_size, commit_every, staging, stats, bar)
+        reuse, to_decode = _plan_work(plan, staging.done, stats)
+        _fill(dataset, plan, staging, batches, reuse, to_decode, stats)
+        batches.finish()
+        staging.commit()
+    finally:
+        staging.close()
+        bar.close()
+    seconds = time.perf_counter() - t_start
+    stats.update(seconds=seconds, frames_per_s=stats["encoded_frames"] * len(plan.cameras) / max(seconds, 1e-9))
+    return staging.finalise(stats, encoder.fingerprint())
+
+
+@dataclasses.dataclass
+class _Plan:
+    """What a build writes: the dataset's episodes in row order, their keys and rows, the
+    cameras and texts, the cache it may reuse rows from, and the directories it works in."""
+
+    dataset: Path
+    final: Path
+    staging: Path
+    trash: Path
+    key: str
+    dim: int
+    normalize: bool
+    check_pixels: bool
+    metas: list
+    ids: list
+    keys: list
+    cameras: list
+    texts: list
+    old: EmbeddingCache | None
+    lengths: np.ndarray
+    offsets: np.ndarray
+    total: int
+    layout: dict
+    layout_hash: str
+
+
+def _plan_build(dataset, encoder: FrameEncoder, root, texts, wrong_instructions, normalize: bool,
+                check_pixels: bool) -> _Plan:
+    """Reads the dataset's metadata and the previous cache (if its cameras and dimension still
+    fit), after finishing a swap that a crash interrupted."""
     root = Path(root) if root is not None else default_cache_root(dataset.path)
     key = cache_key(encoder, normalize)
     final, staging, trash = root / key, root / f".{key}.incomplete", root / f".{key}.old"
     root.mkdir(parents=True, exist_ok=True)
     _recover(final, staging, trash)
-
     metas = [dataset.metadata(i) for i in range(len(dataset))]
     if not metas:
         raise EmbeddingCacheError(f"{dataset.path}: the dataset has no episodes")
@@ -349,309 +330,99 @@ def build_cache(
         raise EmbeddingCacheError(f"{dataset.path}: duplicate episode ids")
     keys = [episode_key(m) for m in metas]
     cameras = sorted({c for m in metas for c in m["cameras"]}, key=_camera_order)
-    all_texts = _ordered_texts(metas, wrong_instructions, texts)
+    dim = int(encoder.embedding_dim)
     old = EmbeddingCache.open(final) if (final / INDEX_FILE).is_file() else None
-    if old is not None and (old.cameras != tuple(cameras) or old.dim != encoder.embedding_dim):
+    if old is not None and (old.cameras != tuple(cameras) or old.dim != dim):
         old = None  # a different camera set changes every file; rebuild from scratch
-
-    # Nothing to encode: the old cache holds every episode with the same key at the same rows.
-    if (old is not None and not check_pixels and old.episode_ids == ids
-            and [e["key"] for e in old.index["episodes"]] == keys):
-        missing = [t for t in all_texts if t not in old._text_rows]
-        return _add_texts(old, missing, encoder, normalize, text_batch_size) if missing else old
-
     lengths = np.array([int(m["num_frames"]) for m in metas], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    total = int(lengths.sum())
     layout = {"key": key, "episodes": [[i, k, int(n)] for i, k, n in zip(ids, keys, lengths)],
-              "cameras": cameras, "dim": int(encoder.embedding_dim), "check_pixels": bool(check_pixels)}
-    layout_hash = hashlib.sha256(json.dumps(layout, sort_keys=True).encode()).hexdigest()
+              "cameras": cameras, "dim": dim, "check_pixels": bool(check_pixels)}
+    return _Plan(dataset=Path(dataset.path), final=final, staging=staging, trash=trash, key=key, dim=dim, normalize=bool(normalize),
+                 check_pixels=bool(check_pixels), metas=metas, ids=ids, keys=keys, cameras=cameras,
+                 texts=_ordered_texts(metas, wrong_instructions, texts), old=old, lengths=lengths,
+                 offsets=offsets, total=int(lengths.sum()), layout=layout,
+                 layout_hash=hashlib.sha256(json.dumps(layout, sort_keys=True).encode()).hexdigest())
 
-    # Resume a staging directory of the same layout, else start it afresh.
-    done: dict[int, dict] = {}
-    if staging.exists():
-        try:
-            same = json.loads((staging / LAYOUT_FILE).read_text())["hash"] == layout_hash
-        except (OSError, json.JSONDecodeError, KeyError):
-            same = False
-        same = same and all((staging / f"frames_{c}.npy").is_file() for c in cameras)
-        if same and (staging / PROGRESS_FILE).is_file():
-            for line in (staging / PROGRESS_FILE).read_text().splitlines():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    break  # a torn last line: everything after it is recomputed
-                done[int(rec["episode"])] = rec
-        else:
-            shutil.rmtree(staging)
-    fresh = not staging.exists()
-    staging.mkdir(parents=True, exist_ok=True)
-    if fresh:
-        atomic_write_json(staging / LAYOUT_FILE, {"hash": layout_hash, "layout": layout})
 
-    dim = int(encoder.embedding_dim)
-    mode = "w+" if fresh else "r+"
-    frames = {c: np.lib.format.open_memmap(staging / f"frames_{c}.npy", mode=mode, dtype=np.float16,
-                                           shape=(total, dim)) if fresh else
-              np.load(staging / f"frames_{c}.npy", mmap_mode="r+") for c in cameras}
-    joint: list[np.ndarray | None] = [None]
-    if not fresh and (staging / JOINT_FILE).is_file():
-        joint[0] = np.load(staging / JOINT_FILE, mmap_mode="r+")
-
-    def joint_file(dim_s: int) -> np.ndarray:
-        if joint[0] is None:
-            joint[0] = np.lib.format.open_memmap(staging / JOINT_FILE, mode="w+", dtype=np.float32,
-                                                 shape=(total, dim_s))
-        if joint[0].shape[1] != dim_s:
-            raise EmbeddingCacheError(f"{dataset.path}: joint_state has {dim_s} dims in one episode and"
-                                      f" {joint[0].shape[1]} in another")
-        return joint[0]
-
-    progress_log = open(staging / PROGRESS_FILE, "a")
-    committed: list[dict] = []
-
-    def commit() -> None:
-        if not committed:
-            return
-        for arr in [*frames.values(), joint[0]]:
-            if arr is not None:
-                arr.flush()
-        for rec in committed:
-            progress_log.write(json.dumps(rec) + "\n")
-            done[rec["episode"]] = rec
-        progress_log.flush()
-        os.fsync(progress_log.fileno())
-        committed.clear()
-
-    stats = {"encoded_frames": 0, "reused_frames": 0, "resumed_frames": 0, "encoded_episodes": 0,
-             "reused_episodes": 0, "decode_wait_s": 0.0, "encode_s": 0.0}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total * len(cameras), unit="frame", desc=f"embedding cache {key}", smoothing=0.1)
-        bar.update(int(sum(lengths[i] for i in done)) * len(cameras))
-
-    pending: dict[tuple, _Pending] = {}
-    stats["assemble"] = assemble = resolve_assemble(assemble)
-    on_device = _DeviceBatches(batch_size) if assemble == "device" else None
-    staging_buffers: dict[tuple, list[np.ndarray]] = {}
-    remaining: dict[int, int] = {}  # episode -> frames (over cameras) not yet written
-    episode_recs: dict[int, dict] = {}
-    in_flight: list[tuple[Any, str, list]] = []
-    batches = [0]
-
-    def retire(item) -> None:
-        out, cam, parts = item
-        emb = np.asarray(out, np.float32)
-        if not np.isfinite(emb).all() or np.abs(emb).max(initial=0.0) > _F16_MAX:
-            raise EmbeddingCacheError(f"encoder {key}: non-finite or float16-overflowing embeddings (camera {cam})")
-        pos = 0
-        for ep, dst, n in parts:
-            frames[cam][dst:dst + n] = emb[pos:pos + n]
-            pos += n
-            remaining[ep] -= n
-            if bar is not None:
-                bar.update(n)
-            if remaining[ep] == 0:
-                committed.append(episode_recs.pop(ep))
-                del remaining[ep]
-                ready(ep)
-
-    def flush_batch(shape_key: tuple, force: bool) -> None:
-        p = pending[shape_key]
-        while p.count >= batch_size or (force and p.count > 0):
-            take, parts, chunks_out = 0, [], []
-            while take < batch_size and p.chunks:
-                ep, arr, dst = p.chunks[0]
-                n = min(batch_size - take, len(arr))
-                chunks_out.append(arr[:n])
-                parts.append((ep, dst, n))
-                if n == len(arr):
-                    p.chunks.pop(0)
-                else:
-                    p.chunks[0] = (ep, arr[n:], dst + n)
-                take += n
-            p.count -= take
-            if len(chunks_out) == 1 and take == batch_size:
-                batch = chunks_out[0]  # inside one episode: no copy
-            elif on_device is not None:
-                batch = on_device(chunks_out)
-            else:
-                # Two reused staging buffers per image shape: a fresh 100+ MB array per batch
-                # costs more in page faults than the copy.  A buffer is refilled only after the
-                # batch that read it was retired (at most one batch stays in flight).
-                bufs = staging_buffers.setdefault(
-                    shape_key, [np.empty((batch_size,) + shape_key[1:], np.uint8) for _ in range(2)])
-                batch = bufs[batches[0] % 2]
-                pos = 0
-                for chunk in chunks_out:
-                    batch[pos:pos + len(chunk)] = chunk
-                    pos += len(chunk)
-                batch[pos:] = 0  # padding: one compiled shape per camera
-            t_enc = time.perf_counter()
-            out = encoder.encode_images(batch, normalize=normalize)
-            in_flight.append((out[:take], shape_key[0], parts))
-            # keep one batch in flight: decode/hash the next while the device works
-            while len(in_flight) > 1:
-                retire(in_flight.pop(0))
-            stats["encode_s"] += time.perf_counter() - t_enc
-            batches[0] += 1
-            if batches[0] % commit_every == 0:
-                commit()
-
-    def copy_from_old(i: int, j: int) -> None:
-        n = int(lengths[i])
-        src = slice(int(old.offsets[j]), int(old.offsets[j]) + n)
-        dst = slice(int(offsets[i]), int(offsets[i]) + n)
-        for c in cameras:
-            frames[c][dst] = old.frames[c][src]
-        joint_file(old.joint_state.shape[1])[dst] = old.joint_state[src]
-        rec = old.index["episodes"][j]
-        committed.append({"episode": i, "cameras": rec["cameras"], "pixel_digest": rec.get("pixel_digest")})
-        stats["reused_frames"] += n
-        stats["reused_episodes"] += 1
-        if bar is not None:
-            bar.update(n * len(cameras))
-        ready(i)
-
-    def encode_episode(i: int, episode, digest: str | None) -> None:
-        n, dst0 = int(lengths[i]), int(offsets[i])
-        joint_file(episode.joint_state.shape[1])[dst0:dst0 + n] = episode.joint_state
-        episode_recs[i] = {"episode": i, "cameras": list(episode.cameras), "pixel_digest": digest}
-        remaining[i] = n * len(cameras)
-        for c in cameras:
-            if c in episode.images:
-                imgs = np.asarray(episode.images[c])
-                shape_key = (c,) + tuple(imgs.shape[1:])
-                p = pending.setdefault(shape_key, _Pending())
-                p.chunks.append((i, imgs, dst0))
-                p.count += n
-                flush_batch(shape_key, force=False)
-            else:  # an optional camera this episode lacks: zero rows, flagged in the index
-                frames[c][dst0:dst0 + n] = 0
-                remaining[i] -= n
-                if bar is not None:
-                    bar.update(n)
-        if remaining.get(i) == 0:
-            committed.append(episode_recs.pop(i))
-            del remaining[i]
-            ready(i)
-        stats["encoded_frames"] += n
-        stats["encoded_episodes"] += 1
-
-    # Texts first (small; reused from the old cache when it has them): an `on_episode` view
-    # holds them from the first finished episode on.
-    have = {t: e for t, e in zip(old.texts, old._text_emb)} if old is not None else {}
-    todo = [t for t in all_texts if t not in have]
-    have.update(zip(todo, _encode_texts(encoder, todo, normalize, text_batch_size)))
-    text_arr = np.stack([have[t] for t in all_texts]) if all_texts else np.zeros((0, dim), np.float16)
-    atomic_write_bytes(staging / TEXTS_FILE, _npy_bytes(text_arr.astype(np.float16)))
-    view: list[EmbeddingCache | None] = [None]
-
-    def ready(i: int) -> None:
-        if on_episode is None:
-            return
-        if view[0] is None:  # opened once the joint-state file exists (the first episode made it)
-            view[0] = EmbeddingCache(staging, {
-                "fingerprint": key, "dim": dim, "cameras": cameras, "normalize": bool(normalize), "texts": all_texts,
-                "episodes": [{"episode_id": ids[j], "num_frames": int(lengths[j]), "offset": int(offsets[j]),
-                              "cameras": list(metas[j]["cameras"])} for j in range(len(metas))]})
-        on_episode(view[0], i)
-
-    try:
-        # Plan: episodes committed by an interrupted build are done; those the old cache holds
-        # under the same key are copied (after a pixel check if asked); the rest are decoded.
-        reuse: dict[int, int] = {}
-        for i, m in enumerate(metas):
-            if i in done:
-                stats["resumed_frames"] += int(lengths[i])
-                continue
-            j = old._by_id.get(m["episode_id"]) if old is not None else None
-            if j is not None and old.index["episodes"][j]["key"] == keys[i] and int(old.lengths[j]) == lengths[i]:
-                reuse[i] = j
-        to_decode = [i for i in range(len(metas)) if i not in done and (i not in reuse or check_pixels)]
-        for i in sorted(done):
-            ready(i)
-        for i, j in reuse.items():
-            if not check_pixels:
-                copy_from_old(i, j)
-        # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
-        # Nothing to decode (a resumed or pixel-checked-only build): no worker processes to spawn.
-        workers = prefetch or default_decode_workers("processes")
-        mode = resolve_decode(decode, dataset, len(to_decode), workers) if to_decode else "threads"
-        prefetch = prefetch or default_decode_workers(mode)
-        stats.update(decode=mode, prefetch=prefetch)
-        with retained_heap(), _decoder(dataset, mode, prefetch) as submit:
-            # Decoding (array_record read + zstd) of the next episodes overlaps with encoding.
-            futures = collections.deque(submit(i) for i in to_decode[:prefetch])
-            for pos, i in enumerate(to_decode):
-                t_wait = time.perf_counter()
-                episode = futures.popleft().result()
-                stats["decode_wait_s"] += time.perf_counter() - t_wait
-                if pos + prefetch < len(to_decode):
-                    futures.append(submit(to_decode[pos + prefetch]))
-                m, n = metas[i], int(lengths[i])
-                if episode.episode_id != m["episode_id"] or episode.num_frames != n:
-                    raise EmbeddingCacheError(
-                        f"{dataset.path}, episode {i}: record holds {episode.episode_id!r} with {episode.num_frames}"
-                        f" frames, the index says {m['episode_id']!r} with {n}"
-                    )
-                digest = pixel_digest(episode) if check_pixels else None
-                if i in reuse and digest == old.index["episodes"][reuse[i]].get("pixel_digest"):
-                    copy_from_old(i, reuse[i])
-                    continue
-                encode_episode(i, episode, digest)
-        for shape_key in list(pending):
-            flush_batch(shape_key, force=True)
-        while in_flight:
-            retire(in_flight.pop(0))
-        commit()
-    finally:
-        if not progress_log.closed:
-            progress_log.close()
-        if bar is not None:
-            bar.close()
-
-    if joint[0] is None:
-        raise EmbeddingCacheError(f"{dataset.path}: no joint state was written")
-    joint_dim = int(joint[0].shape[1])
-
-    for arr in [*frames.values(), joint[0]]:
-        arr.flush()
-    del frames, joint
-    seconds = time.perf_counter() - t_start
-    stats.update(seconds=seconds, frames_per_s=stats["encoded_frames"] * len(cameras) / max(seconds, 1e-9))
-    index = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "fingerprint": encoder.fingerprint(), "key": key,
-        "normalize": bool(normalize), "dim": dim, "dtype": "float16", "joint_state_dim": joint_dim,
-        "dataset": str(Path(dataset.path).absolute()), "cameras": cameras, "total_frames": total,
-        "episodes": [
-            {"episode_id": ids[i], "key": keys[i], "num_frames": int(lengths[i]), "offset": int(offsets[i]),
-             "cameras": done[i]["cameras"], "pixel_digest": done[i].get("pixel_digest")}
-            for i in range(len(metas))
-        ],
-        "texts": all_texts, "build_stats": stats,
-    }
-    atomic_write_json(staging / INDEX_FILE, index)
-    (staging / PROGRESS_FILE).unlink()
-    (staging / LAYOUT_FILE).unlink()
-    if final.exists():
-        os.rename(final, trash)
-    os.rename(staging, final)
+def _recover(final: Path, staging: Path, trash: Path) -> None:
+    """Finish a swap that a crash interrupted (staging complete, final moved away)."""
+    if not final.exists() and (staging / INDEX_FILE).is_file():
+        os.rename(staging, final)
     if trash.exists():
         shutil.rmtree(trash)
-    return EmbeddingCache.open(final)
 
 
-def resolve_assemble(mode: str) -> str:
-    """"auto": "device" on an accelerator backend (on an H100 host the labelling call including
-    CLIP ran 8,208 frames/s steady with it against 3,901 with "host"), "host" on the CPU."""
-    if mode != "auto":
-        return mode
-    import jax
+def _ordered_texts(metas: Sequence[Mapping], wrong: Sequence[str], extra: Sequence[str]) -> list[str]:
+    tasks = sorted({m["task"] for m in metas})
+    return list(dict.fromkeys([*tasks, *wrong, *extra]))
 
-    return "host" if jax.default_backend() == "cpu" else "device"
+
+def _plan_work(plan: _Plan, done: Mapping[int, dict], stats: dict) -> tuple[dict[int, int], list[int]]:
+    """(reuse, to_decode): episodes committed by an interrupted build are done; those the old
+    cache holds under the same key are copied, reuse[i] = their old row (after a pixel check if
+    asked); the rest are decoded and encoded."""
+    old, reuse = plan.old, {}
+    for i, m in enumerate(plan.metas):
+        if i in done:
+            stats["resumed_frames"] += int(plan.lengths[i])
+            continue
+        j = old._by_id.get(m["episode_id"]) if old is not None else None
+        if j is not None and old.index["episodes"][j]["key"] == plan.keys[i] and int(old.lengths[j]) == plan.lengths[i]:
+            reuse[i] = j
+    to_decode = [i for i in range(len(plan.metas)) if i not in done and (i not in reuse or plan.check_pixels)]
+    return reuse, to_decode
+
+
+def _fill(dataset, plan: _Plan, staging: "_Staging", batches: "_BatchEncoder", reuse: Mapping[int, int],
+          to_decode: Sequence[int], stats: dict) -> None:
+    """Writes every episode's rows: resumed ones are announced, reusable ones copied from the
+    old cache, and the rest decoded and handed to the encoder batches."""
+    for i in sorted(staging.done):
+        staging.ready(i)
+    if not plan.check_pixels:
+        for i, j in reuse.items():
+            staging.copy_from_old(i, j)
+    with _decoded_episodes(dataset, plan, to_decode, stats) as episodes:
+        for i, episode in episodes:
+            digest = pixel_digest(episode) if plan.check_pixels else None
+            if i in reuse and digest == plan.old.index["episodes"][reuse[i]].get("pixel_digest"):
+                staging.copy_from_old(i, reuse[i])
+                continue
+            batches.add(i, episode, digest)
+
+
+# --------------------------------------------------------------------------------------------
+# Building: decoding
+
+
+@contextlib.contextmanager
+def _decoded_episodes(dataset, plan: _Plan, order: Sequence[int], stats: dict):
+    """Yields an iterator of (i, episode) over `order`, each episode decoded ahead by the
+    workers `decode_plan` picks (the next episodes decode while the caller encodes), and
+    checked against the index."""
+    mode, workers = decode_plan(dataset, len(order))
+    stats.update(decode=mode, prefetch=workers)
+    # retained_heap: the decode buffers of one record are reused by the next (allocator.py).
+    with retained_heap(), _decoder(dataset, mode, workers) as submit:
+        yield _prefetched(dataset, plan, order, submit, workers, stats)
+
+
+def _prefetched(dataset, plan: _Plan, order: Sequence[int], submit, ahead: int, stats: dict):
+    futures = collections.deque(submit(i) for i in order[:ahead])
+    for pos, i in enumerate(order):
+        t_wait = time.perf_counter()
+        episode = futures.popleft().result()
+        stats["decode_wait_s"] += time.perf_counter() - t_wait
+        if pos + ahead < len(order):
+            futures.append(submit(order[pos + ahead]))
+        m, n = plan.metas[i], int(plan.lengths[i])
+        if episode.episode_id != m["episode_id"] or episode.num_frames != n:
+            raise EmbeddingCacheError(
+                f"{dataset.path}, episode {i}: record holds {episode.episode_id!r} with {episode.num_frames}"
+                f" frames, the index says {m['episode_id']!r} with {n}"
+            )
+        yield i, episode
 
 
 @contextlib.contextmanager
@@ -664,6 +435,155 @@ def _decoder(dataset, mode: str, workers: int):
     else:
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
             yield lambda i: pool.submit(_decode_contiguous, dataset, i)
+
+
+def _decode_contiguous(dataset, i: int):
+    """Episode i with contiguous frames.  Datasets may return frames as strided views into their
+    records; the copy an encoder's input conversion would then make on the main thread is made
+    here, in the decode thread (numpy releases the GIL for it)."""
+    return dataset.episode(i).make_frames_contiguous()
+
+
+# --------------------------------------------------------------------------------------------
+# Building: encoding
+
+
+@dataclasses.dataclass
+class _Pending:
+    """Frames of one camera waiting for a full batch: (episode, frames, first destination row) chunks."""
+
+    chunks: list = dataclasses.field(default_factory=list)
+    count: int = 0
+
+
+class _BatchEncoder:
+    """Packs the frames of consecutive episodes into fixed-size encoder batches, one queue per
+    camera and image shape (one compile each), keeps one batch in flight while the next episode
+    is decoded and packed, and writes each batch's embeddings to the staging rows of the
+    episodes it holds."""
+
+    def __init__(self, encoder: FrameEncoder, normalize: bool, batch_size: int, commit_every: int,
+                 staging: "_Staging", stats: dict, bar):
+        self._encoder, self._normalize, self._batch_size = encoder, normalize, batch_size
+        self._commit_every, self._staging, self._stats, self._bar = commit_every, staging, stats, bar
+        self._on_device = _DeviceBatches(batch_size) if stats["assemble"] == "device" else None
+        self._pending: dict[tuple, _Pending] = {}
+        self._host_buffers: dict[tuple, list[np.ndarray]] = {}
+        self._remaining: dict[int, int] = {}  # episode -> frames (over cameras) not yet written
+        self._records: dict[int, dict] = {}
+        self._in_flight: list[tuple[Any, str, list]] = []
+        self._batches = 0
+
+    def add(self, i: int, episode, digest: str | None) -> None:
+        """Queues episode i's frames (its joint state is written at once)."""
+        staging, cameras = self._staging, self._staging.plan.cameras
+        n, dst0 = int(staging.plan.lengths[i]), int(staging.plan.offsets[i])
+        staging.joint_file(episode.joint_state.shape[1])[dst0:dst0 + n] = episode.joint_state
+        self._records[i] = {"episode": i, "cameras": list(episode.cameras), "pixel_digest": digest}
+        self._remaining[i] = n * len(cameras)
+        for c in cameras:
+            if c in episode.images:
+                imgs = np.asarray(episode.images[c])
+                shape_key = (c,) + tuple(imgs.shape[1:])
+                p = self._pending.setdefault(shape_key, _Pending())
+                p.chunks.append((i, imgs, dst0))
+                p.count += n
+                self._flush(shape_key, force=False)
+            else:  # an optional camera this episode lacks: zero rows, flagged in the index
+                staging.frames[c][dst0:dst0 + n] = 0
+                self._remaining[i] -= n
+                self._bar.update(n)
+        if self._remaining.get(i) == 0:
+            self._episode_written(i)
+        self._stats["encoded_frames"] += n
+        self._stats["encoded_episodes"] += 1
+
+    def finish(self) -> None:
+        """Encodes the partial batches (padded) and writes every batch still in flight."""
+        for shape_key in list(self._pending):
+            self._flush(shape_key, force=True)
+        while self._in_flight:
+            self._retire(self._in_flight.pop(0))
+
+    def _flush(self, shape_key: tuple, force: bool) -> None:
+        p = self._pending[shape_key]
+        while p.count >= self._batch_size or (force and p.count > 0):
+            chunks, parts = self._take(p)
+            take = sum(n for _, _, n in parts)
+            t_enc = time.perf_counter()
+            out = self._encoder.encode_images(self._assemble(shape_key, chunks, take), normalize=self._normalize)
+            self._in_flight.append((out[:take], shape_key[0], parts))
+            # keep one batch in flight: decode/hash the next while the device works
+            while len(self._in_flight) > 1:
+                self._retire(self._in_flight.pop(0))
+            self._stats["encode_s"] += time.perf_counter() - t_enc
+            self._batches += 1
+            if self._batches % self._commit_every == 0:
+                self._staging.commit()
+
+    def _take(self, p: _Pending) -> tuple[list[np.ndarray], list[tuple[int, int, int]]]:
+        """Up to one batch of frames off the front of `p`: the chunks and their (episode, first
+        destination row, frames)."""
+        take, parts, chunks = 0, [], []
+        while take < self._batch_size and p.chunks:
+            ep, arr, dst = p.chunks[0]
+            n = min(self._batch_size - take, len(arr))
+            chunks.append(arr[:n])
+            parts.append((ep, dst, n))
+            if n == len(arr):
+                p.chunks.pop(0)
+            else:
+                p.chunks[0] = (ep, arr[n:], dst + n)
+            take += n
+        p.count -= take
+        return chunks, parts
+
+    def _assemble(self, shape_key: tuple, chunks: list[np.ndarray], take: int):
+        """One encoder batch of `batch_size` frames, zero-padded: one compiled shape per camera."""
+        if len(chunks) == 1 and take == self._batch_size:
+            return chunks[0]  # inside one episode: no copy
+        if self._on_device is not None:
+            return self._on_device(chunks)
+        # Two reused staging buffers per image shape: a fresh batch-sized array per batch costs
+        # more in page faults than the copy.  A buffer is refilled only after the batch that
+        # read it was retired (at most one batch stays in flight).
+        bufs = self._host_buffers.setdefault(
+            shape_key, [np.empty((self._batch_size,) + shape_key[1:], np.uint8) for _ in range(2)])
+        batch = bufs[self._batches % 2]
+        pos = 0
+        for chunk in chunks:
+            batch[pos:pos + len(chunk)] = chunk
+            pos += len(chunk)
+        batch[pos:] = 0
+        return batch
+
+    def _retire(self, item) -> None:
+        out, cam, parts = item
+        emb = np.asarray(out, np.float32)
+        if not np.isfinite(emb).all() or np.abs(emb).max(initial=0.0) > _F16_MAX:
+            raise EmbeddingCacheError(
+                f"encoder {self._staging.plan.key}: non-finite or float16-overflowing embeddings (camera {cam})")
+        pos = 0
+        for ep, dst, n in parts:
+            self._staging.frames[cam][dst:dst + n] = emb[pos:pos + n]
+            pos += n
+            self._remaining[ep] -= n
+            self._bar.update(n)
+            if self._remaining[ep] == 0:
+                self._episode_written(ep)
+
+    def _episode_written(self, i: int) -> None:
+        del self._remaining[i]
+        self._staging.episode_done(self._records.pop(i))
+
+
+def _assemble_on_device() -> bool:
+    """Encoder batches that join episodes are put together on the device on accelerators (the
+    chunks go to the device as they lie: no copy on the main thread, which would otherwise limit
+    the build), and in a host buffer on the CPU, where the device is the host."""
+    import jax
+
+    return jax.default_backend() != "cpu"
 
 
 class _DeviceBatches:
@@ -693,11 +613,169 @@ class _DeviceBatches:
         return batch
 
 
-def _decode_contiguous(dataset, i: int):
-    """Episode i with contiguous frames.  Datasets may return frames as strided views into their
-    records; the copy an encoder's input conversion would then make on the main thread is made
-    here, in the decode thread (numpy releases the GIL for it)."""
-    return dataset.episode(i).make_frames_contiguous()
+# --------------------------------------------------------------------------------------------
+# Building: writing
+
+
+class _Staging:
+    """The hidden directory a build writes: float16 frame and float32 joint-state memmaps, the
+    append-only progress log (`done`: the episodes committed, which a resumed build skips), and
+    the final index, after which the directory replaces the old cache by two renames."""
+
+    def __init__(self, plan: _Plan, stats: dict, bar, on_episode):
+        self.plan, self._stats, self._bar, self._on_episode, self._view = plan, stats, bar, on_episode, None
+        self.done = _resume_or_reset(plan)
+        fresh = not plan.staging.exists()
+        plan.staging.mkdir(parents=True, exist_ok=True)
+        if fresh:
+            atomic_write_json(plan.staging / LAYOUT_FILE, {"hash": plan.layout_hash, "layout": plan.layout})
+        self.frames = {c: np.lib.format.open_memmap(plan.staging / f"frames_{c}.npy", mode="w+", dtype=np.float16,
+                                                    shape=(plan.total, plan.dim)) if fresh else
+                       np.load(plan.staging / f"frames_{c}.npy", mmap_mode="r+") for c in plan.cameras}
+        self.joint = None
+        if not fresh and (plan.staging / JOINT_FILE).is_file():
+            self.joint = np.load(plan.staging / JOINT_FILE, mmap_mode="r+")
+        self._log = open(plan.staging / PROGRESS_FILE, "a")
+        self._committed: list[dict] = []
+
+    def joint_file(self, dim_s: int) -> np.ndarray:
+        """The joint-state memmap, created by the first episode written (it sets the width)."""
+        if self.joint is None:
+            self.joint = np.lib.format.open_memmap(self.plan.staging / JOINT_FILE, mode="w+", dtype=np.float32,
+                                                   shape=(self.plan.total, dim_s))
+        if self.joint.shape[1] != dim_s:
+            raise EmbeddingCacheError(f"{self.plan.dataset}: joint_state has {dim_s} dims in one episode and"
+                                      f" {self.joint.shape[1]} in another")
+        return self.joint
+
+    def write_texts(self, encoder: FrameEncoder, batch: int) -> None:
+        """Every text's embedding, reused from the old cache where it has them."""
+        p = self.plan
+        have = {t: e for t, e in zip(p.old.texts, p.old._text_emb)} if p.old is not None else {}
+        todo = [t for t in p.texts if t not in have]
+        have.update(zip(todo, _encode_texts(encoder, todo, p.normalize, batch)))
+        arr = np.stack([have[t] for t in p.texts]) if p.texts else np.zeros((0, p.dim), np.float16)
+        atomic_write_bytes(p.staging / TEXTS_FILE, _npy_bytes(arr.astype(np.float16)))
+
+    def copy_from_old(self, i: int, j: int) -> None:
+        """Episode i's rows from row j of the old cache."""
+        old, n = self.plan.old, int(self.plan.lengths[i])
+        src = slice(int(old.offsets[j]), int(old.offsets[j]) + n)
+        dst = slice(int(self.plan.offsets[i]), int(self.plan.offsets[i]) + n)
+        for c in self.plan.cameras:
+            self.frames[c][dst] = old.frames[c][src]
+        self.joint_file(old.joint_state.shape[1])[dst] = old.joint_state[src]
+        rec = old.index["episodes"][j]
+        self._stats["reused_frames"] += n
+        self._stats["reused_episodes"] += 1
+        self._bar.update(n * len(self.plan.cameras))
+        self.episode_done({"episode": i, "cameras": rec["cameras"], "pixel_digest": rec.get("pixel_digest")})
+
+    def episode_done(self, rec: dict) -> None:
+        """Every row of episode rec["episode"] is written: log it at the next commit, announce it."""
+        self._committed.append(rec)
+        self.ready(rec["episode"])
+
+    def ready(self, i: int) -> None:
+        if self._on_episode is None:
+            return
+        if self._view is None:  # opened once the joint-state file exists (the first episode made it)
+            p = self.plan
+            self._view = EmbeddingCache(p.staging, {
+                "fingerprint": p.key, "dim": p.dim, "cameras": p.cameras, "normalize": p.normalize, "texts": p.texts,
+                "episodes": [{"episode_id": p.ids[j], "num_frames": int(p.lengths[j]), "offset": int(p.offsets[j]),
+                              "cameras": list(p.metas[j]["cameras"])} for j in range(len(p.metas))]})
+        self._on_episode(self._view, i)
+
+    def commit(self) -> None:
+        """Flushes the memmaps, then logs the finished episodes (durably: fsync)."""
+        if not self._committed:
+            return
+        for arr in [*self.frames.values(), self.joint]:
+            if arr is not None:
+                arr.flush()
+        for rec in self._committed:
+            self._log.write(json.dumps(rec) + "\n")
+            self.done[rec["episode"]] = rec
+        self._log.flush()
+        os.fsync(self._log.fileno())
+        self._committed.clear()
+
+    def close(self) -> None:
+        if not self._log.closed:
+            self._log.close()
+
+    def finalise(self, stats: dict, fingerprint: str) -> EmbeddingCache:
+        """Writes the index of a complete build and puts the directory where readers look."""
+        p = self.plan
+        if self.joint is None:
+            raise EmbeddingCacheError(f"{p.dataset}: no joint state was written")
+        joint_dim = int(self.joint.shape[1])
+        for arr in [*self.frames.values(), self.joint]:
+            arr.flush()
+        self.frames, self.joint = {}, None
+        index = {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "fingerprint": fingerprint, "key": p.key,
+            "normalize": p.normalize, "dim": p.dim, "dtype": "float16", "joint_state_dim": joint_dim,
+            "dataset": str(p.dataset.absolute()), "cameras": p.cameras, "total_frames": p.total,
+            "episodes": [
+                {"episode_id": p.ids[i], "key": p.keys[i], "num_frames": int(p.lengths[i]),
+                 "offset": int(p.offsets[i]), "cameras": self.done[i]["cameras"],
+                 "pixel_digest": self.done[i].get("pixel_digest")}
+                for i in range(len(p.metas))
+            ],
+            "texts": p.texts, "build_stats": stats,
+        }
+        atomic_write_json(p.staging / INDEX_FILE, index)
+        (p.staging / PROGRESS_FILE).unlink()
+        (p.staging / LAYOUT_FILE).unlink()
+        if p.final.exists():
+            os.rename(p.final, p.trash)
+        os.rename(p.staging, p.final)
+        if p.trash.exists():
+            shutil.rmtree(p.trash)
+        return EmbeddingCache.open(p.final)
+
+
+def _resume_or_reset(plan: _Plan) -> dict[int, dict]:
+    """The episodes an interrupted build of the same layout committed (its staging directory is
+    kept); any other staging directory is removed."""
+    done: dict[int, dict] = {}
+    staging = plan.staging
+    if not staging.exists():
+        return done
+    try:
+        same = json.loads((staging / LAYOUT_FILE).read_text())["hash"] == plan.layout_hash
+    except (OSError, json.JSONDecodeError, KeyError):
+        same = False
+    same = same and all((staging / f"frames_{c}.npy").is_file() for c in plan.cameras)
+    if same and (staging / PROGRESS_FILE).is_file():
+        for line in (staging / PROGRESS_FILE).read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a torn last line: everything after it is recomputed
+            done[int(rec["episode"])] = rec
+    else:
+        shutil.rmtree(staging)
+    return done
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(progress: bool, plan: _Plan):
+    if not progress:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=plan.total * len(plan.cameras), unit="frame", desc=f"embedding cache {plan.key}",
+                smoothing=0.1)
 
 
 def _encode_texts(encoder: FrameEncoder, texts: Sequence[str], normalize: bool, batch: int) -> np.ndarray:

@@ -28,8 +28,9 @@ def run(config, workdir: str) -> dict[str, float]:
     metrics = lerobot.import_lerobot_job(config, workdir)
     if not config.encoder_checkpoint:
         return metrics
-    from sarm_jax.data.embeddings import CachedWindowBatches, build_cache
+    from sarm_jax.data.embeddings import build_cache
     from sarm_jax.models import clip
+    from sarm_jax.reward.data import EmbeddingStore
 
     ds = EpisodeDataset.open(config.output or Path(workdir) / "rlds", quiet=True)
     encoder = clip.load_encoder(Path(config.encoder_checkpoint).expanduser(), require_tokenizer=True)
@@ -38,7 +39,13 @@ def run(config, workdir: str) -> dict[str, float]:
     print(labels.report())
     sampler = WindowSampler(labels.episodes, WindowSpec.from_config(config.window), seed=config.seed,
                             protocols=tuple(labels.protocols))
-    batch = CachedWindowBatches(cache, sampler).sample(0, config.sample_batch_size)
+    # Served as training serves it: the store's rows of each slot's frame.
+    batch = sampler.sample(0, config.sample_batch_size)
+    store = EmbeddingStore(cache)
+    rows = store.flat_index([sampler.episodes[e].episode_id for e in batch["episode"]], batch["indices"])
+    got = store.gather(rows, cache.cameras)
+    batch.update(frame_embeddings=got["frames"], joint_state=got["state"],
+                 text_embedding=store.text_table(sampler.texts)[batch["text_id"]])
     import io
 
     buf = io.BytesIO()

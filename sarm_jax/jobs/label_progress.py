@@ -35,8 +35,7 @@ def run(config, workdir: str) -> dict[str, float]:
         if output and len(datasets) > 1:
             output = str(Path(output) / base)
         path = label_dataset(model, learner, d, name=config.name, output=output, batch_size=config.batch_size,
-                             smoothing_window=config.smoothing_window, decode=config.get("decode", "auto"),
-                             encoder=encoder)
+                             smoothing_window=config.smoothing_window, encoder=encoder)
         prefix = f"{base}/" if len(datasets) > 1 else ""
         with np.load(path) as z:
             keys = [k for k in z.files if k.startswith("progress")]

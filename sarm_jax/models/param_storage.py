@@ -38,7 +38,9 @@ class PackedLayout:
     dtype: str  # of the vector
 
     @classmethod
-    def of(cls, tree, threshold: int = PACK_BELOW) -> "PackedLayout":
+    def of(cls, tree, threshold: int | None = None) -> "PackedLayout":
+        """`threshold` (default `PACK_BELOW`, read at the call): the size of a large tensor."""
+        threshold = PACK_BELOW if threshold is None else threshold
         leaves, treedef = jax.tree.flatten(tree)
         shapes = tuple(tuple(int(d) for d in np.shape(x)) for x in leaves)
         small = tuple(int(np.prod(s)) < threshold for s in shapes)

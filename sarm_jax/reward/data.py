@@ -60,13 +60,9 @@ def load_frozen_encoder(config):
                              require_tokenizer=True)
 
 
-def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str | None = None, on_episode=None):
+def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=None):
     """The per-frame store of dataset `ds` for the configured encoder (built or updated once).
 
-    `decode` (default `config.data.decode`, else "auto"): how a CLIP cache build decodes
-    episodes, in threads or worker processes; `config.data.assemble` (default "auto"): where it
-    joins encoder batches; `config.data.decode_workers` (default 0: a thread per core but one,
-    a process per two cores): episodes decoded at once (`build_cache`'s `prefetch`).
     `on_episode`: `build_cache`'s hook, called for each episode a CLIP cache build finishes
     (other stores are built before use)."""
     kind = config.encoder.kind
@@ -79,11 +75,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), decode: str 
         from sarm_jax.data.embeddings import build_cache
 
         root = Path(cache_dir).expanduser() / f"embeddings_{name}" if cache_dir else None
-        decode = decode or config.data.get("decode", "auto")
-        return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), decode=decode,
-                                          assemble=config.data.get("assemble", "auto"),
-                                          prefetch=config.data.get("decode_workers", 0) or None,
-                                          on_episode=on_episode,
+        return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), on_episode=on_episode,
                                           progress=bool(config.get("train", {}).get("progress", True))))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
     conv = kind == "conv"

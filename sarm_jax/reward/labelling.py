@@ -137,12 +137,11 @@ def _label_rows(model, learner, inputs_fn, offsets: np.ndarray, rows: np.ndarray
 
 
 def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sarm", output=None,
-                  batch_size: int = 1024, smoothing_window: int = 0, decode: str | None = None,
-                  encoder=None) -> Path:
+                  batch_size: int = 1024, smoothing_window: int = 0, encoder=None) -> Path:
     """Progress of every frame of the dataset at `dataset_path` under each head of `model`,
     written to `output` (default <dataset>/progress/) as <name>.npz + <name>.json; returns the
-    npz path.  A CLIP model's embedding cache is built first if missing or stale, decoding in
-    threads or worker processes (`decode`, default the model config's `data.decode`, else "auto").
+    npz path.  A CLIP model's embedding cache is built first if missing or stale (`build_cache`),
+    and episodes it finishes are labelled while later ones encode.
     `encoder`: the model's frozen encoder, already loaded (`reward_data.load_frozen_encoder`), to
     label several datasets without reloading and re-fingerprinting it each time (about 2.3 s of
     each call on an H100 host for ViT-B/32); default: loaded here."""
@@ -166,8 +165,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     # Called by a CLIP cache build only: other stores are complete before labelling starts.
     during = _LabelsDuringBuild(model, learner, texts, episodes, offsets, batch_size, len(heads))
     try:
-        store = open_store(cfg, ds, _store_name(cfg, Path(ds.path)), encoder, sorted(texts), decode=decode,
-                           on_episode=during)
+        store = open_store(cfg, ds, _store_name(cfg, Path(ds.path)), encoder, sorted(texts), on_episode=during)
     except BaseException:
         during.stop(raise_error=False)
         raise

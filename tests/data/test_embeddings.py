@@ -1,4 +1,5 @@
-"""Frozen-embedding cache: built once, reused, resumed after an interruption, served to the sampler.
+"""Frozen-embedding cache: built once, reused, resumed after an interruption, decoded and batched
+by the path each machine takes.
 
 The encoder is a tiny random CLIP (32x32 images) so every cached value can be checked against a
 direct encode.  Most tests use an in-memory dataset with EpisodeDataset's reading API; one runs
@@ -16,8 +17,6 @@ import transformers
 
 from sarm_jax.data import embeddings as E
 from sarm_jax.data.episode import Episode
-from sarm_jax.data.labels import EpisodeLabels
-from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.models import clip as C
 
 S = 32  # image side (the tiny tower's input size: no resize)
@@ -188,31 +187,6 @@ def test_interrupted_build_resumes(tmp_path, encoder):
     _check_values(cache, ds, encoder)
 
 
-def test_cached_batches_serve_sampler_windows(tmp_path, encoder):
-    ds = _Dataset(tmp_path / "ds", _eps())
-    cache = E.build_cache(ds, encoder, batch_size=8, progress=False)
-    labels = []
-    for ep in ds.episodes:
-        t = ep.num_frames
-        prog = np.linspace(0, 1, t).astype(np.float32)
-        labels.append(EpisodeLabels(ep.episode_id, ep.task, "sparse", np.zeros(t, np.int32), prog, prog))
-    spec = WindowSpec(observation_steps=3, frame_gap=2, max_rewind=2)
-    batches = E.CachedWindowBatches(cache, WindowSampler(labels, spec, seed=0, protocols=("sparse",)))
-    b = batches.sample(step=3, batch_size=16)
-    w = spec.length
-    assert b["frame_embeddings"].shape == (16, w, 2, 8) and b["frame_embeddings"].dtype == np.float16
-    assert b["joint_state"].shape == (16, w, 3) and b["text_embedding"].shape == (16, 8)
-    assert b["camera_mask"].shape == (16, 2)
-    for r in range(16):
-        ep = ds.episodes[b["episode"][r]]
-        np.testing.assert_array_equal(b["frame_embeddings"][r, :, 0], cache.episode_frames(ep.episode_id, "top")[b["indices"][r]])
-        np.testing.assert_array_equal(b["joint_state"][r], ep.joint_state[b["indices"][r]])
-        np.testing.assert_array_equal(b["text_embedding"][r], cache.text_embeddings([batches.sampler.texts[b["text_id"][r]]])[0])
-        assert b["camera_mask"][r, 1] == ("left_wrist" in ep.images)
-    ev = batches.episode_windows(1)
-    assert ev["frame_embeddings"].shape == (7, w, 2, 8)
-
-
 def test_real_rlds_dataset(tmp_path, encoder):
     rlds = pytest.importorskip("sarm_jax.data.rlds")
     eps = [_episode("x0", 6, 20), _episode("x1", 5, 21, task="open the drawer")]
@@ -227,33 +201,41 @@ def test_real_rlds_dataset(tmp_path, encoder):
     assert E.EmbeddingCache.open_for(ds, encoder).fingerprint == encoder.fingerprint()
 
 
-def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, encoder, monkeypatch):
-    """decode="processes" (workers forked from a fork server, frames passed through RAM-backed
-    files) gives the thread-decoded cache bit for bit, removes its scratch files, and names bad
-    input; "auto" picks processes only on many-core hosts for RLDS datasets."""
+def test_decode_plan_picks_processes_on_many_core_hosts(tmp_path, monkeypatch):
+    """Worker processes on hosts of 8 cores or more (a process per two cores, 2-8) for RLDS
+    datasets of 4 episodes or more when /dev/shm has room; threads otherwise (a thread per core
+    but one, 2-16)."""
     rlds = pytest.importorskip("sarm_jax.data.rlds")
+    from sarm_jax.data import decode_pool
+
+    eps = [_episode("x0", 6, 20), _episode("x1", 5, 21), _episode("x2", 4, 22)]
+    ds = rlds.EpisodeDataset.open(rlds.write_dataset(eps, tmp_path / "sim", name="sim"), quiet=True)
+    assert [decode_pool.decode_plan(ds, 12, cpus=c) for c in (2, 7, 8, 16, 64)] == [
+        ("threads", 2), ("threads", 6), ("processes", 4), ("processes", 8), ("processes", 8)]
+    assert decode_pool.decode_plan(ds, 3, cpus=16) == ("threads", 15)  # too few episodes to repay a pool
+    assert decode_pool.decode_plan(_Dataset(tmp_path, eps), 12, cpus=64) == ("threads", 16)  # no decode_task
+    need = decode_pool._scratch_bytes(ds, 8)
+    assert need == 20 * 6 * sum(3 * h * w for h, w in ds.schema.image_shapes.values())  # longest episode: 6
+    monkeypatch.setattr(decode_pool, "_SHM", str(tmp_path / "no_shm"))  # a host without room on /dev/shm
+    assert decode_pool.decode_plan(ds, 12, cpus=16) == ("threads", 15)
+
+
+def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, encoder, monkeypatch):
+    """Process decoding (workers forked from a fork server, frames passed through RAM-backed
+    files), the path of many-core hosts, gives the thread-decoded cache bit for bit, removes its
+    scratch files, and passes a worker's error on."""
+    rlds = pytest.importorskip("sarm_jax.data.rlds")
+    from sarm_jax.data import decode_pool
     from sarm_jax.data.decode_pool import ProcessDecoder
+
     eps = [_episode("x0", 6, 20), _episode("x1", 5, 21, task="open the drawer"), _episode("x2", 4, 22)]
     ds = rlds.EpisodeDataset.open(rlds.write_dataset(eps, tmp_path / "sim", name="sim"), quiet=True)
-    by_threads = E.build_cache(ds, encoder, root=tmp_path / "threads", batch_size=4, progress=False, prefetch=2,
-                               decode="threads")
-    by_processes = E.build_cache(ds, encoder, root=tmp_path / "processes", batch_size=4, progress=False,
-                                 prefetch=2, decode="processes")
-    assert (by_threads.build_stats["decode"], by_processes.build_stats["decode"]) == ("threads", "processes")
-    from sarm_jax.data import decode_pool
-    assert decode_pool.resolve_decode("auto", ds, 12, 15, cpus=16) == "processes"
-    assert decode_pool.resolve_decode("auto", ds, 12, 15, cpus=2) == "threads"
-    assert decode_pool.resolve_decode("auto", ds, 2, 15, cpus=16) == "threads"
-    assert decode_pool.resolve_decode("auto", _Dataset(tmp_path, eps), 12, 15, cpus=16) == "threads"  # no decode_task
-    assert decode_pool.resolve_decode("threads", ds, 12, 15, cpus=16) == "threads"
-    # Default workers: a thread per core but one (2-16), a process per two cores (2-8).
-    assert [decode_pool.default_decode_workers("threads", c) for c in (2, 16, 64)] == [2, 15, 16]
-    assert [decode_pool.default_decode_workers("processes", c) for c in (2, 16, 64)] == [2, 8, 8]
-    need = decode_pool._scratch_bytes(ds, 15)
-    assert need == 34 * 6 * sum(3 * h * w for h, w in ds.schema.image_shapes.values())  # longest episode: 6
-    monkeypatch.setattr(decode_pool, "_SHM", str(tmp_path / "no_shm"))  # a host without room on /dev/shm
-    assert decode_pool.resolve_decode("auto", ds, 12, 15, cpus=16) == "threads"
-    monkeypatch.undo()
+    built = {}
+    for mode in ("threads", "processes"):
+        monkeypatch.setattr(E, "decode_plan", lambda dataset, episodes, mode=mode: (mode, 2))
+        built[mode] = E.build_cache(ds, encoder, root=tmp_path / mode, batch_size=4, progress=False)
+        assert (built[mode].build_stats["decode"], built[mode].build_stats["prefetch"]) == (mode, 2)
+    by_threads, by_processes = built["threads"], built["processes"]
     for cam in by_threads.cameras:
         np.testing.assert_array_equal(np.asarray(by_processes.frames[cam]), np.asarray(by_threads.frames[cam]))
     np.testing.assert_array_equal(np.asarray(by_processes.joint_state), np.asarray(by_threads.joint_state))
@@ -274,15 +256,11 @@ def test_process_decoding_builds_the_same_cache_and_leaves_nothing(tmp_path, enc
         with pytest.raises(rlds.DatasetError, match="episode 'x0'.*cannot read the record"):
             bad.result()
     assert not scratch.exists()
-    with pytest.raises(E.EmbeddingCacheError, match="decode='fork': expected one of"):
-        E.build_cache(ds, encoder, root=tmp_path / "x", progress=False, decode="fork")
-    with pytest.raises(TypeError, match="needs an RLDS EpisodeDataset"):
-        ProcessDecoder(_Dataset(tmp_path, eps), 1)
 
 
-def test_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
+def test_batches_joined_on_host_or_device_give_the_same_cache(tmp_path, encoder, monkeypatch):
     # batch_size 2 over 5 + 7 + 3 frames: 8 top-camera batches, most spanning two episodes or
-    # padded, so the two staging buffers are refilled while the other batch is in flight.
+    # padded, so the two host staging buffers are refilled while the other batch is in flight.
     ds = _Dataset(tmp_path / "ds", _eps())
     two = E.build_cache(ds, encoder, root=tmp_path / "two", batch_size=2, progress=False)
     _check_values(two, ds, encoder)
@@ -290,18 +268,19 @@ def test_recycled_staging_buffers_give_the_same_cache(tmp_path, encoder):
     for cam in two.cameras:
         np.testing.assert_allclose(np.asarray(two.frames[cam], np.float32), np.asarray(four.frames[cam], np.float32),
                                    rtol=2e-3, atol=2e-3)
-    assert two.build_stats["decode"] == "threads"  # an in-memory dataset has no decode_task
-    # The same batches joined on the device (power-of-two pieces written into a zeroed batch).
-    for b in (2, 4):
-        host = two if b == 2 else four
-        dev = E.build_cache(ds, encoder, root=tmp_path / f"device{b}", batch_size=b, progress=False, assemble="device")
+    # On the CPU batches are joined in the host buffer; an in-memory dataset (no decode_task)
+    # decodes in threads.
+    assert E._assemble_on_device() is False
+    assert (two.build_stats["assemble"], two.build_stats["decode"]) == ("host", "threads")
+    # The accelerators' path: the same batches joined on the device (power-of-two pieces written
+    # into a zeroed batch).
+    monkeypatch.setattr(E, "_assemble_on_device", lambda: True)
+    for host in (two, four):
+        b = 2 if host is two else 4
+        dev = E.build_cache(ds, encoder, root=tmp_path / f"device{b}", batch_size=b, progress=False)
+        assert dev.build_stats["assemble"] == "device"
         for cam in host.cameras:
             np.testing.assert_array_equal(np.asarray(dev.frames[cam]), np.asarray(host.frames[cam]))
-    # "auto", the default: joined on the device on GPUs, in the host staging buffer on the CPU.
-    assert E.resolve_assemble("auto") == "host" and E.resolve_assemble("device") == "device"
-    assert two.build_stats["assemble"] == "host" and dev.build_stats["assemble"] == "device"
-    with pytest.raises(E.EmbeddingCacheError, match="assemble='gpu': expected one of"):
-        E.build_cache(ds, encoder, root=tmp_path / "bad", progress=False, assemble="gpu")
 
 
 def test_device_batches_join_chunks_with_few_compiles():

@@ -4,11 +4,11 @@ import jax
 import numpy as np
 import pytest
 
-from configs import make_sim_dataset
+from configs import make_sim_dataset as sim_config
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.annotations import check_trajectory
-from sarm_jax.envs import make_env, render
-from sarm_jax.jobs import make_sim_dataset
+from sarm_jax.envs import generate, make_env, render
+from sarm_jax.jobs import make_sim_dataset as sim_job
 
 rlds = pytest.importorskip("sarm_jax.data.rlds", reason="the dataset writer sarm_jax/data/rlds.py is not in this tree")
 
@@ -28,15 +28,15 @@ def test_render_cameras():
 
 
 def test_config_variants():
-    c = make_sim_dataset.get_config()
+    c = sim_config.get_config()
     assert c.job == "sarm_jax.jobs.make_sim_dataset:run" and c.task == "cube_lift"
     sizes = {s.name: (s.episodes, s.annotate, tuple(s.protocols)) for s in c.sets}
     assert sizes == {"lift_rl_demos": (300, 100, ("sparse", "dense")), "lift_sparse": (500, 500, ("sparse",)),
                      "lift_dense": (200, 200, ("dense",)), "lift_eval": (36, 36, ("sparse", "dense"))}
-    u = make_sim_dataset.get_config("unload,large_eval")
+    u = sim_config.get_config("unload,large_eval")
     assert [s.name for s in u.sets] == ["unload_sparse", "unload_dense", "unload_eval", "unload_eval_large"]
     with pytest.raises(ConfigError, match="choose one task variant"):
-        make_sim_dataset.get_config("cube_lift,unload")
+        sim_config.get_config("cube_lift,unload")
     plan = generate.episode_plan(c.sets[3])
     assert len(plan) == 36 and [f for _, f in plan].count("none") == 12
     assert sum(f in ("miss_giveup", "push_away") for _, f in plan) == 12
@@ -45,8 +45,8 @@ def test_config_variants():
 
 
 def test_smoke_dataset(tmp_path):
-    cfg = make_sim_dataset.get_config("smoke")
-    metrics = make_sim_dataset.run(cfg, str(tmp_path))
+    cfg = sim_config.get_config("smoke")
+    metrics = sim_job.run(cfg, str(tmp_path))
     assert metrics["lift_smoke_demos/episodes_written"] == 3
     demos = rlds.EpisodeDataset.open(tmp_path / "lift_smoke_demos", quiet=True)
     env = make_env("cube_lift")
@@ -64,12 +64,12 @@ def test_smoke_dataset(tmp_path):
     outcomes = {ev.episode(i).tags["failure"]: ev.episode(i).tags["outcome"] for i in range(len(ev))}
     assert outcomes == {"none": "SE", "drop_giveup": "PSE", "miss_giveup": "FE"}
     # a finished set is not regenerated
-    again = make_sim_dataset.run(cfg, str(tmp_path))
+    again = sim_job.run(cfg, str(tmp_path))
     assert again["lift_smoke_demos/skipped"] == 1.0 and again["lift_smoke_eval/skipped"] == 1.0
 
 
 def test_interrupted_generation_resumes(tmp_path, monkeypatch):
-    cfg = make_sim_dataset.get_config("smoke")
+    cfg = sim_config.get_config("smoke")
     cfg.batch_size = 1
     cfg.sets = (cfg.sets[0],)
     real = generate.render.render_qpos
@@ -83,9 +83,9 @@ def test_interrupted_generation_resumes(tmp_path, monkeypatch):
 
     monkeypatch.setattr(generate.render, "render_qpos", flaky)
     with pytest.raises(KeyboardInterrupt):
-        make_sim_dataset.run(cfg, str(tmp_path))
+        sim_job.run(cfg, str(tmp_path))
     assert not (tmp_path / "lift_smoke_demos").exists()  # nothing half-written opens as a dataset
-    metrics = make_sim_dataset.run(cfg, str(tmp_path))
+    metrics = sim_job.run(cfg, str(tmp_path))
     assert metrics["lift_smoke_demos/episodes_written"] == 1  # two were staged before the interruption
     ds = rlds.EpisodeDataset.open(tmp_path / "lift_smoke_demos", quiet=True)
     assert sorted(ds.episode_ids) == ["lift_smoke_demos_00000", "lift_smoke_demos_00001", "lift_smoke_demos_00002"]

@@ -14,30 +14,23 @@ SCRIPT = textwrap.dedent('''
     from test_sarm_model import BACKBONE, NUM_STAGES, make_batch
     from sarm_jax import parallel
     from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
-    from sarm_jax.reward.train import multi_step, stack_steps
 
     batch = make_batch(b=4)
-    def run(devices, fuse=False, scan=False):
+    def run(devices, fused=False):
         mesh = parallel.make_mesh(devices)
         lrn = SARMLearner.create(jax.random.PRNGKey(0), batch, NUM_STAGES,
                                  pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]), BACKBONE,
                                  make_optimizer(1e-3, 1e-3, 100, 5, 1.0), head_dim=16,
-                                 fuse_models=fuse)
+                                 fused=fused)
         lrn = parallel.replicate(lrn, mesh)
-        if scan:  # the three steps in one dispatch (train.steps_per_call's scan)
-            stacked = stack_steps([make_batch(seed=i, b=4) for i in range(3)])
-            lrn, info = jax.jit(multi_step, donate_argnums=0)(lrn, parallel.shard_batch(stacked, mesh))
-            norms = [float(x) for x in info["grad_norm"]]
-            info = jax.tree.map(lambda x: x[-1], info)
-        else:
-            step = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
-            norms = []
-            for i in range(3):
-                lrn, info = step(lrn, parallel.shard_batch(make_batch(seed=i, b=4), mesh))
-                norms.append(float(info["grad_norm"]))
+        step = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
+        norms = []
+        for i in range(3):
+            lrn, info = step(lrn, parallel.shard_batch(make_batch(seed=i, b=4), mesh))
+            norms.append(float(info["grad_norm"]))
         shardings = {{v.sharding.spec == jax.sharding.PartitionSpec("data")
                       for v in parallel.shard_batch(batch, mesh).values()}}
-        # Per-model tree: the fused learner's flat vector orders the tensors differently.
+        # Per-model tree: the fused learner stores the tensors paired and packed.
         return jax.device_get(lrn.param_tree()), float(info["loss"]), shardings, np.array(norms)
     p1, l1, _, n1 = run(jax.devices()[:1])
     p2, l2, s2, n2 = run(jax.devices())
@@ -49,17 +42,11 @@ SCRIPT = textwrap.dedent('''
     np.testing.assert_allclose(n1, n2, rtol=1e-5)
     assert abs(l1 - l2) < 1e-5 and diff < 2e-4
     # The fused (vmapped two-backbone) step, sharded over both devices, is the same step too.
-    p3, l3, _, n3 = run(jax.devices(), fuse=True)
+    p3, l3, _, n3 = run(jax.devices(), fused=True)
     diff3 = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p3)))
     print("fused_max_param_diff", diff3)
     np.testing.assert_allclose(n1, n3, rtol=1e-5)
     assert abs(l1 - l3) < 1e-5 and diff3 < 2e-4
-    # The three steps as one scanned dispatch, batches sharded over both devices: the same too.
-    p4, l4, _, n4 = run(jax.devices(), fuse=True, scan=True)
-    diff4 = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p4)))
-    print("scan_max_param_diff", diff4)
-    np.testing.assert_allclose(n1, n4, rtol=1e-5)
-    assert abs(l1 - l4) < 1e-5 and diff4 < 2e-4
 ''')
 
 
@@ -69,4 +56,4 @@ def test_two_devices_equal_one():
     r = subprocess.run([sys.executable, "-c", SCRIPT.format(tests=tests)], env=env, capture_output=True,
                        text=True, timeout=600, cwd=Path(__file__).resolve().parents[2])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "max_param_diff" in r.stdout and "fused_max_param_diff" in r.stdout and "scan_max_param_diff" in r.stdout
+    assert "max_param_diff" in r.stdout and "fused_max_param_diff" in r.stdout

@@ -99,17 +99,3 @@ def test_arrays_mode_and_budget_guard(capsys):
     res = script.main(["--source=arrays", *TINY_MODEL, "--batch=8", "--budget-s=1e-9"])
     assert res["skipped"] == ["arrays batch 8"] and not any(k.startswith("arrays_") for k in res)
     assert "not run (over --budget-s" in capsys.readouterr().out
-
-
-def test_encode_variants_rerun_the_encode_case_under_config_data_settings(tmp_path):
-    res = _script().main(["--source=dataset", "--clip=tiny", *TINY_MODEL, "--episodes=2", f"--frames={FRAMES}",
-                          "--image_size=32", "--batch=32", f"--workdir={tmp_path}", "--cached-repeats=1",
-                          "--encode-repeats=1", "--variants=decode_workers=1;assemble=device,decode=threads"])
-    variants = res["variants"]
-    assert list(variants) == ["decode_workers=1", "assemble=device,decode=threads"]
-    for v in variants.values():
-        assert _positive(v["encode_frames_per_s"]) and v["decode"] == "threads" and v["label_loop_s"] > 0
-        assert len(v["all_wall_s"]) == len(v["warm_all_wall_s"]) == 1
-    assert variants["decode_workers=1"]["prefetch"] == 1
-    with pytest.raises(SystemExit, match="'workers=2' is not FIELD=VALUE"):
-        _script().parse_variants("workers=2")

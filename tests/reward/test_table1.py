@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_table1_smoke(tmp_path):
-    r = subprocess.run([sys.executable, str(REPO / "launch.py"), "--config=experiments/sweeps/table1.py:base_arg=smoke",
+    r = subprocess.run([sys.executable, str(REPO / "launch.py"), "--config=experiments/sweeps.py:table1,base_arg=smoke",
                         f"--workdir={tmp_path}"], cwd=REPO, capture_output=True, text=True, timeout=900,
                        env=dict(os.environ))
     assert r.returncode == 0, r.stderr[-3000:]

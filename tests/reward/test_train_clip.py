@@ -27,7 +27,6 @@ def test_clip_encoder_path_end_to_end(tmp_path):
         c.data.datasets[name].path = str(tmp_path / "data" / name)
     c.encoder = {"kind": "clip", "checkpoint": str(clip_dir), "name": "tiny-clip", "image_size": 16}
     c.data.cache_dir = str(tmp_path / "cache")
-    c.data.decode_workers = 1
     c.train.max_steps, c.train.checkpoint_every_steps = 3, 3
     c = prepare_datasets(c, tmp_path)
     metrics = train_and_evaluate(c, str(tmp_path / "wd"))
@@ -35,7 +34,6 @@ def test_clip_encoder_path_end_to_end(tmp_path):
     assert (tmp_path / "cache/embeddings_sparse").is_dir()
     # Batches carry cached frame embeddings and the task's text embedding, never pixels.
     data = load_reward_data(c)
-    assert data.stores["sparse"].cache.build_stats["prefetch"] == 1  # config.data.decode_workers
     model, learner = RewardModel.from_checkpoint(tmp_path / "wd")
     inputs = WindowInputs(data, data.train, model.texts, "clip")
     from sarm_jax.data.sampling import WindowSampler
@@ -67,7 +65,7 @@ def test_clip_encoder_path_end_to_end(tmp_path):
         np.testing.assert_array_equal(fresh[f"progress_{head}"], z[f"progress_{head}"])
     model.config.data.cache_dir = str(tmp_path / "cache")
     # One labelling run over both datasets: one model, one loaded encoder, labels per dataset.
-    from sarm_jax.reward import labelling as label_progress
+    from sarm_jax.jobs import label_progress
 
     job = configlib.load_config(str(REPO / "configs/label_progress.py"))
     job.checkpoint, job.batch_size = str(tmp_path / "wd"), 64

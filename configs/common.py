@@ -1,0 +1,96 @@
+"""Reward-model defaults, written once: every reward-model config starts from `reward_config()`
+and overrides only what its task changes.
+
+Values from the paper are marked [paper]; [LeRobot] marks LeRobot's values where the paper gives
+none; the rest are this project's choices.
+"""
+
+import ml_collections
+
+
+def window(observation_steps: int = 8, frame_gap: int = 30) -> ml_collections.ConfigDict:
+    """The observation window: the episode's first frame, then `observation_steps` frames ending
+    at t, `frame_gap` frames apart; up to `max_rewind` rewound frames."""
+    return ml_collections.ConfigDict(dict(
+        observation_steps=observation_steps,  # [paper] 8 frames after the episode start (9 in all)
+        frame_gap=frame_gap,  # [paper] 30 frames: 1 s at 30 fps
+        max_rewind=4,  # [paper] up to four rewound frames
+        rewind_prob=0.8,  # [LeRobot]; the paper gives no probability
+        perturb_prob=0.2,  # [LeRobot] language perturbation; the paper: "occasionally"
+    ))
+
+
+def reward_config() -> ml_collections.ConfigDict:
+    """The paper's SARM recipe with the CLIP encoder; `data.datasets` is for the task to fill."""
+    c = ml_collections.ConfigDict()
+    c.job = "sarm_jax.jobs.train_reward:run"
+    c.seed = 0
+
+    c.data = ml_collections.ConfigDict()
+    c.data.datasets = ml_collections.ConfigDict()  # name -> {path, protocol[, generator, generate]}
+    c.data.train_on = ()  # dataset names trained on; empty: all
+    c.data.cameras = ("top",)  # [paper] wrist cameras excluded from the final design
+    c.data.use_joint_state = True  # [paper]
+    c.data.cache_dir = ""  # frozen-embedding caches and frame stores; default: beside each dataset
+    c.protocols = ml_collections.ConfigDict()  # protocol -> subtask names; empty: from the datasets
+
+    c.window = window()
+
+    c.encoder = ml_collections.ConfigDict()
+    c.encoder.kind = "clip"  # "clip" (frozen, embeddings cached once per frame), "conv" or "state"
+    c.encoder.checkpoint = "~/models/clip-vit-base-patch32"  # [paper] ViT-B/32, a local HF directory
+    c.encoder.image_size = 224
+
+    c.model = ml_collections.ConfigDict()
+    c.model.kind = "sarm"  # or "rewind": the ReWiND baseline with the same backbone
+    c.model.dtype = "auto"  # compute dtype: bfloat16 on GPUs, float32 on the CPU
+    c.model.num_layers = 8  # [paper]
+    c.model.num_heads = 12  # [paper]
+    c.model.d_model = 768  # [paper]
+    c.model.mlp_dim = 4 * 768
+    c.model.head_layers = 2  # [paper] twin MLP heads of 2 layers x 512
+    c.model.head_dim = 512  # [paper]
+    c.model.dropout = 0.1
+    c.model.stage_conditioning_gt_prob = 0.75  # the subtask model sees the true stage this often
+
+    c.train = ml_collections.ConfigDict()
+    c.train.learning_rate = 5e-5  # [paper] AdamW
+    c.train.weight_decay = 1e-3  # [paper]
+    c.train.batch_size = 64  # [paper]
+    c.train.epochs = 2  # [paper]
+    c.train.max_steps = -1  # > 0: overrides epochs
+    c.train.warmup_fraction = 0.05  # linear warmup, then cosine decay to 1%
+    c.train.grad_clip_norm = 1.0
+    c.train.log_every_steps = 50
+    c.train.eval_every_steps = 500
+    c.train.checkpoint_every_steps = 1000
+    c.train.halt_after_steps = -1  # > 0: stop after this step (the run resumes later)
+    c.train.progress = True
+
+    c.evals = ("demo_mse", "rollouts")  # sarm_jax.evaluators, run in this order
+    c.eval = ml_collections.ConfigDict()
+    c.eval.mode = "sparse"  # [paper] two-scheme models are evaluated through the sparse head
+    c.eval.holdout_from = ()  # dataset names whose hold-out is evaluated; empty: every trained one
+    c.eval.batch_size = 1024
+    c.eval.num_plots = 8
+    c.eval.brightness = 0.0  # > 0: evaluate on frames with brightness perturbed by up to this (VB)
+    c.eval.checkpoint = ""  # evaluate a model trained elsewhere instead of training
+    # SE/PSE/FE rollouts: an RLDS dataset whose episodes carry tags['outcome'], or a generator.
+    c.eval.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
+    return c
+
+
+def small_model(c: ml_collections.ConfigDict, d_model: int, num_layers: int, num_heads: int) -> None:
+    """A smaller transformer for CPU runs and tests (MLP 2x, heads d_model wide, no dropout)."""
+    c.model.d_model, c.model.num_layers, c.model.num_heads = d_model, num_layers, num_heads
+    c.model.mlp_dim, c.model.head_dim, c.model.dropout = 2 * d_model, d_model, 0.0
+
+
+def smoke(c: ml_collections.ConfigDict, batch_size: int, max_steps: int, every: int) -> None:
+    """A tiny model and a few steps, logged every step, evaluated and checkpointed `every` steps."""
+    small_model(c, 32, 1, 2)
+    c.train.batch_size, c.train.max_steps = batch_size, max_steps
+    c.train.log_every_steps = 1
+    c.train.eval_every_steps = c.train.checkpoint_every_steps = every
+    c.train.progress = False
+    c.eval.batch_size, c.eval.num_plots = 64, 1

@@ -1,0 +1,77 @@
+r"""The paper's comparison and ablation sweeps, by name, over a base config.
+
+Command (`NAME` below; `base=` any config with the same fields, paths from the repo root;
+`base_arg=` its variant):
+  python launch.py --config=experiments/sweeps.py:table1 --workdir=workdirs/table1
+  python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=demo --workdir=...
+  python launch.py --config=experiments/sweeps.py:frame_gap --workdir=workdirs/sweep_frame_gap
+  python launch.py --config=experiments/sweeps.py:layers,base=configs/sim_sarm.py --workdir=...
+
+Each variant runs into <workdir>/<variant>/ (finished variants are skipped on a rerun; `--only=a,b`
+runs some) and <workdir>/summary.{csv,md} tabulates their final metrics.
+
+Sweeps:
+  table1             SARM, ReWiND, Dense-only, Sparse-only, w/o rewind, SARM (VB): the paper's
+                     Table 1.  Every variant reads the same generated data (<workdir>/data/);
+                     single-scheme models are cross-validated (dense-only on the sparse
+                     hold-out, sparse-only on the dense one); SARM (VB) evaluates the SARM model
+                     on copies whose frame brightness is perturbed by up to +-0.3.  Default base:
+                     configs/synthetic_sarm.py.
+  frame_gap          gap between observation steps 15 / 30 (paper default) / 60 frames.
+  layers             4 / 8 (paper default) / 12 transformer layers.
+  observation_steps  4 / 8 / 12 steps at a fixed 8 s horizon (gap 60 / 30 / 20 at 30 fps).
+  joint_state        with and without the joint-state token.
+  wrist_cameras      the top camera alone, or with both wrist cameras.
+The ablations' default base is the paper's recipe, configs/tshirt_sarm.py.
+"""
+
+from pathlib import Path
+
+from sarm_jax.configlib import ConfigError, load_config, parse_arg
+
+REPO = Path(__file__).resolve().parents[1]
+FPS = 30
+HORIZON_SECONDS = 8
+
+SWEEPS = {
+    "table1": [
+        ("SARM", {}),
+        ("ReWiND", {"model.kind": "rewind"}),
+        ("Dense", {"data.train_on": ("dense",), "eval.holdout_from": ("sparse",)}),
+        ("Sparse", {"data.train_on": ("sparse",), "eval.holdout_from": ("dense",)}),
+        ("wo_rewind", {"window.rewind_prob": 0.0}),
+        ("SARM_VB", {"eval.brightness": 0.3, "eval.checkpoint": "../SARM"}),
+    ],
+    "frame_gap": [(f"gap{g}", {"window.frame_gap": g}) for g in (15, 30, 60)],
+    "layers": [(f"layers{n}", {"model.num_layers": n}) for n in (4, 8, 12)],
+    "observation_steps": [
+        (f"steps{n}", {"window.observation_steps": n, "window.frame_gap": HORIZON_SECONDS * FPS // n})
+        for n in (4, 8, 12)
+    ],
+    "joint_state": [("joint_state", {"data.use_joint_state": True}),
+                    ("vision_only", {"data.use_joint_state": False})],
+    "wrist_cameras": [("top_only", {"data.cameras": ("top",)}),
+                      ("top_and_wrists", {"data.cameras": ("top", "left_wrist", "right_wrist")})],
+}
+DEFAULT_BASE = {"table1": "configs/synthetic_sarm.py"}
+SUMMARY_COLUMNS = {"table1": ("demo_mse", "rollout_rho", "SE", "PSE", "FE", "holdout_episodes", "steps")}
+
+
+def get_config(arg=None):
+    a = parse_arg(arg, base="", base_arg="", **{name: False for name in SWEEPS})
+    chosen = [name for name in SWEEPS if a[name]]
+    if len(chosen) != 1:
+        raise ConfigError(f"name one sweep after ':' (e.g. experiments/sweeps.py:table1); sweeps: {sorted(SWEEPS)}")
+    name = chosen[0]
+    base = Path(a.base or DEFAULT_BASE.get(name, "configs/tshirt_sarm.py"))
+    base = base if base.is_absolute() else REPO / base
+    config = load_config(f"{base}:{a.base_arg}" if a.base_arg else str(base))
+    config.sweep = [{"name": variant, "overrides": dict(overrides)} for variant, overrides in SWEEPS[name]]
+    if name == "table1":
+        # Every variant reads the same generated datasets and rollouts, one level above its workdir.
+        for dataset in config.data.datasets.keys():
+            config.data.datasets[dataset].path = f"../data/{dataset}"
+        config.eval.rollouts.path = "../data/rollouts"
+    if name in SUMMARY_COLUMNS:
+        config.summary_columns = SUMMARY_COLUMNS[name]
+    return config
