@@ -74,9 +74,23 @@ def test_tshirt_recipe_numbers_from_the_paper():
     assert (c.model.num_layers, c.model.num_heads, c.model.d_model) == (8, 12, 768)
     assert (c.model.head_layers, c.model.head_dim) == (2, 512)
     assert (c.train.learning_rate, c.train.weight_decay, c.train.batch_size, c.train.epochs) == (5e-5, 1e-3, 64, 2)
-    assert c.data.holdout_fraction == 0.1 and c.encoder.name == "clip-vit-base-patch32"
+    assert c.encoder.kind == "clip" and c.encoder.checkpoint.endswith("clip-vit-base-patch32")
+    assert c.job == "sarm_jax.jobs.train_reward:run" and c.evals == ("demo_mse", "rollouts")
     smoke = configlib.load_config(str(REPO / "configs/tshirt_sarm.py") + ":smoke")
     assert smoke.model.num_layers == 1 and set(smoke.keys()) == set(c.keys())
+
+
+def test_reward_configs_share_the_common_recipe():
+    """Every reward-model config has the common fields, and nothing the code does not read."""
+    from configs import common
+    base = common.reward_config()
+    for spec in ("configs/tshirt_sarm.py", "configs/sim_sarm.py", "configs/synthetic_sarm.py"):
+        c = configlib.load_config(str(REPO / spec))
+        for section in ("train", "window", "eval"):
+            assert set(c[section].keys()) == set(base[section].keys()), (spec, section)
+        assert set(c.model.keys()) == set(base.model.keys()), spec
+    sim = configlib.load_config(str(REPO / "configs/sim_sarm.py"))
+    assert sim.train.learning_rate == 3e-4 and sim.encoder.kind == "conv" and sim.model.d_model == 256
 
 
 def test_unknown_override_field_is_rejected_naming_valid_fields(tmp_path, toy_config):

@@ -6,9 +6,9 @@ Commands (one GPU; the project installed with its GPU extra, `pip install -e '.[
     PYTHONPATH=. python experiments/benchmarks/clip_throughput.py --budget-s=230 \
         --batch-sizes=256,1024,2048 --fp32-batch-sizes=1024 --large-batch-sizes=1024 --cache-episodes=32
     PYTHONPATH=. python experiments/benchmarks/clip_throughput.py --batch-sizes=512,1024 \
-        --dtypes=bfloat16 --attention=xla,cudnn --large=480x640
+        --dtypes=bfloat16 --large=480x640
 
-Rows (one per dtype x attention x input x batch):
+Rows (one per dtype x input x batch):
 - `pixels`: the towers alone on already-normalised 224x224 pixels (model cost);
 - `uint8 224x224`: uint8 frames -> preprocessing (no resize needed) -> embedding;
 - `uint8 HxW` (--large): uint8 frames -> Pillow-exact bicubic resize + crop -> embedding.
@@ -87,7 +87,7 @@ def _bench_cache(spec, params, args, s: int) -> None:
     eps = [Episode(episode_id=f"ep{i:04d}", task="lift the cube", fps=30.0, images={"top": np.roll(base, i, axis=0)},
                    joint_state=np.zeros((t, 8), np.float32), action=np.zeros((t, 7), np.float32))
            for i in range(args.cache_episodes)]
-    enc = C.CLIPEncoder(spec, params, dtype=jnp.dtype(args.cache_dtype), attention=args.cache_attention, name="bench")
+    enc = C.CLIPEncoder(spec, params, dtype=jnp.dtype(args.cache_dtype), name="bench")
     enc.encode_texts = lambda texts, normalize=False: jnp.zeros((len(texts), spec.projection_dim))  # image tower only
     jax.block_until_ready(enc.encode_images(base[: args.cache_batch]))  # compile outside the timing
     with tempfile.TemporaryDirectory() as tmp:
@@ -96,7 +96,7 @@ def _bench_cache(spec, params, args, s: int) -> None:
         cache = build_cache(ds, enc, batch_size=args.cache_batch, progress=False)
         secs = time.perf_counter() - t0
         n = cache.build_stats["encoded_frames"]
-        print(f"cache build ({args.cache_dtype}, {args.cache_attention}, batch {args.cache_batch}): {n:,} frames"
+        print(f"cache build ({args.cache_dtype}, batch {args.cache_batch}): {n:,} frames"
               f" of {s}x{s} in {secs:.2f} s = {n / secs:,.0f} frames/s (in-memory episodes, decode not timed;"
               f" batch packing, host-to-device copies and float16 memmap writes included)", flush=True)
 
@@ -105,7 +105,6 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch-sizes", default="256,1024,2048")
     ap.add_argument("--dtypes", default="bfloat16,float32")
-    ap.add_argument("--attention", default="xla,cudnn", help="xla, cudnn (cudnn is tried for bf16 only)")
     ap.add_argument("--large", default="480x640", help="HxW of the resized-input rows; '' to skip")
     ap.add_argument("--large-batch-sizes", default="1024")
     ap.add_argument("--fp32-batch-sizes", default="1024", help="batch sizes for float32 rows")
@@ -119,7 +118,6 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-frames", type=int, default=1000, help="frames per cache-benchmark episode")
     ap.add_argument("--cache-batch", type=int, default=1024)
     ap.add_argument("--cache-dtype", default="bfloat16")
-    ap.add_argument("--cache-attention", default="xla")
     args = ap.parse_args(argv)
 
     start = time.perf_counter()
@@ -148,48 +146,45 @@ def main(argv=None) -> int:
     inputs = [i for i in args.inputs.split(",") if i]
     large = _parse_size(args.large) if args.large else None
 
-    rows: list[tuple[str, str, str, int, float]] = []
+    rows: list[tuple[str, str, int, float]] = []
     skipped: list[str] = []
     embeds: dict[str, np.ndarray] = {}
     key = jax.random.PRNGKey(0)
     for dtype_name in [d for d in args.dtypes.split(",") if d]:
         dtype = jnp.dtype(dtype_name)
-        for attn in [a for a in args.attention.split(",") if a]:
-            if attn == "cudnn" and dtype == jnp.float32:
+        enc = C.CLIPEncoder(spec, params, dtype=dtype, name="bench")
+        plan = []
+        for inp in inputs:
+            if inp == "large" and large is None:
                 continue
-            enc = C.CLIPEncoder(spec, params, dtype=dtype, attention=attn, name="bench")
-            plan = []
-            for inp in inputs:
-                if inp == "large" and large is None:
-                    continue
-                bs = large_batches if inp == "large" else (batches if dtype != jnp.float32 else fp32_batches)
-                plan += [(inp, b) for b in bs]
-            for inp, b in plan:
-                label = f"{dtype_name:8s} {attn:5s} " + {"pixels": "pixels", "uint8": f"uint8 {s}x{s}",
-                                                          "large": f"uint8 {large[0]}x{large[1]}" if large else ""}[inp]
-                if time.perf_counter() - start > args.budget_s:
-                    skipped.append(f"{label} batch {b}")
-                    continue
-                try:
-                    if inp == "pixels":
-                        x = jax.random.normal(key, (b, s, s, 3), jnp.float32).astype(dtype)
-                        model = enc.model
-                        fn = jax.jit(lambda p, x: model.apply({"params": p}, x, method=C.CLIPModel.encode_image))
-                    else:
-                        h, w = (s, s) if inp == "uint8" else large
-                        x = jax.random.bits(key, (b, h, w, 3), jnp.uint8)
-                        fn = enc.image_fn()
-                    first, per = _time(fn, (enc.params, x), args.iters, args.warmup)
-                except Exception as e:  # report and go on: e.g. cuDNN rejecting a shape
-                    msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-                    print(f"{label} batch {b:5d}: FAILED {type(e).__name__}: {msg}", flush=True)
-                    continue
-                rate = b / per
-                rows.append((dtype_name, attn, inp, b, rate))
-                print(f"{label:30s} batch {b:5d}: {rate:10,.0f} images/s  ({per * 1e3:7.2f} ms/batch,"
-                      f" compile+first {first:5.1f} s)", flush=True)
-                if inp == "uint8" and f"{dtype_name}" not in embeds:
-                    embeds[dtype_name] = np.asarray(fn(enc.params, x[:64]))
+            bs = large_batches if inp == "large" else (batches if dtype != jnp.float32 else fp32_batches)
+            plan += [(inp, b) for b in bs]
+        for inp, b in plan:
+            label = f"{dtype_name:8s} " + {"pixels": "pixels", "uint8": f"uint8 {s}x{s}",
+                                           "large": f"uint8 {large[0]}x{large[1]}" if large else ""}[inp]
+            if time.perf_counter() - start > args.budget_s:
+                skipped.append(f"{label} batch {b}")
+                continue
+            try:
+                if inp == "pixels":
+                    x = jax.random.normal(key, (b, s, s, 3), jnp.float32).astype(dtype)
+                    model = enc.model
+                    fn = jax.jit(lambda p, x: model.apply({"params": p}, x, method=C.CLIPModel.encode_image))
+                else:
+                    h, w = (s, s) if inp == "uint8" else large
+                    x = jax.random.bits(key, (b, h, w, 3), jnp.uint8)
+                    fn = enc.image_fn()
+                first, per = _time(fn, (enc.params, x), args.iters, args.warmup)
+            except Exception as e:  # report and go on: e.g. out of memory at a large batch
+                msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+                print(f"{label} batch {b:5d}: FAILED {type(e).__name__}: {msg}", flush=True)
+                continue
+            rate = b / per
+            rows.append((dtype_name, inp, b, rate))
+            print(f"{label:30s} batch {b:5d}: {rate:10,.0f} images/s  ({per * 1e3:7.2f} ms/batch,"
+                  f" compile+first {first:5.1f} s)", flush=True)
+            if inp == "uint8" and f"{dtype_name}" not in embeds:
+                embeds[dtype_name] = np.asarray(fn(enc.params, x[:64]))
 
     if args.cache_episodes:
         _bench_cache(spec, params, args, s)
@@ -201,12 +196,12 @@ def main(argv=None) -> int:
               f" mean {cos.mean():.5f}")
     if skipped:
         print(f"not run (over --budget-s {args.budget_s:.0f}): " + "; ".join(skipped))
-    full = [r for r in rows if r[2] == "uint8"]
+    full = [r for r in rows if r[1] == "uint8"]
     if full:
-        best = max(full, key=lambda r: r[4])
-        verdict = "meets" if best[4] >= TARGET else "BELOW"
-        print(f"best uint8 {s}x{s} -> embedding: {best[4]:,.0f} images/s ({best[0]}, {best[1]} attention,"
-              f" batch {best[3]}) on {dev.device_kind}: {verdict} the {TARGET:,} images/s target")
+        best = max(full, key=lambda r: r[3])
+        verdict = "meets" if best[3] >= TARGET else "BELOW"
+        print(f"best uint8 {s}x{s} -> embedding: {best[3]:,.0f} images/s ({best[0]}, batch {best[2]})"
+              f" on {dev.device_kind}: {verdict} the {TARGET:,} images/s target")
     print(f"total {time.perf_counter() - start:.1f} s")
     return 0
 

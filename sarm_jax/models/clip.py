@@ -47,9 +47,6 @@ PREPROCESSOR_FILE = "preprocessor_config.json"
 TOKENIZER_FILES = ("vocab.json", "merges.txt")
 TOKENIZER_JSON = "tokenizer.json"
 
-ATTENTION_IMPLS = ("xla", "cudnn", "auto")
-
-
 class CLIPError(ValueError):
     """A CLIP checkpoint, tokenizer, config or input is missing or malformed."""
 
@@ -206,7 +203,6 @@ class Attention(nn.Module):
     num_heads: int
     causal: bool
     dtype: Any
-    implementation: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -214,11 +210,8 @@ class Attention(nn.Module):
         head = d // self.num_heads
         qkv = nn.Dense(3 * d, dtype=self.dtype, param_dtype=jnp.float32, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.num_heads, head), 3, axis=2)
-        impl = self.implementation
-        if impl == "auto":
-            gpu = jax.default_backend() == "gpu"
-            impl = "cudnn" if gpu and jnp.dtype(self.dtype) in (jnp.bfloat16, jnp.float16) else "xla"
-        out = jax.nn.dot_product_attention(q, k, v, is_causal=self.causal, implementation=impl)
+        # XLA's attention, the path the labelling figures were measured with (RESULTS.md).
+        out = jax.nn.dot_product_attention(q, k, v, is_causal=self.causal, implementation="xla")
         out = out.reshape(b, t, d)
         return nn.Dense(d, dtype=self.dtype, param_dtype=jnp.float32, name="out_proj")(out)
 
@@ -227,13 +220,12 @@ class EncoderLayer(nn.Module):
     spec: TowerSpec
     causal: bool
     dtype: Any
-    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         s = self.spec
         h = _layer_norm(s.layer_norm_eps, self.dtype, "layer_norm1")(x)
-        x = x + Attention(s.num_heads, self.causal, self.dtype, self.attention, name="self_attn")(h)
+        x = x + Attention(s.num_heads, self.causal, self.dtype, name="self_attn")(h)
         h = _layer_norm(s.layer_norm_eps, self.dtype, "layer_norm2")(x)
         h = nn.Dense(s.intermediate_size, dtype=self.dtype, param_dtype=jnp.float32, name="fc1")(h)
         h = _activation(s.hidden_act)(h)
@@ -245,12 +237,11 @@ class Encoder(nn.Module):
     spec: TowerSpec
     causal: bool
     dtype: Any
-    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for i in range(self.spec.num_layers):
-            x = EncoderLayer(self.spec, self.causal, self.dtype, self.attention, name=f"layers_{i}")(x)
+            x = EncoderLayer(self.spec, self.causal, self.dtype, name=f"layers_{i}")(x)
         return x
 
 
@@ -259,7 +250,6 @@ class VisionTower(nn.Module):
 
     spec: TowerSpec
     dtype: Any
-    attention: str = "xla"
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
@@ -281,7 +271,7 @@ class VisionTower(nn.Module):
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, d)), x], axis=1)
         x = x + self.param("position_embedding", init, (g * g + 1, d), jnp.float32).astype(self.dtype)
         x = _layer_norm(s.layer_norm_eps, self.dtype, "pre_layrnorm")(x)
-        x = Encoder(s, causal=False, dtype=self.dtype, attention=self.attention, name="encoder")(x)
+        x = Encoder(s, causal=False, dtype=self.dtype, name="encoder")(x)
         return _layer_norm(s.layer_norm_eps, self.dtype, "post_layernorm")(x[:, 0])
 
 
@@ -290,7 +280,6 @@ class TextTower(nn.Module):
 
     spec: TowerSpec
     dtype: Any
-    attention: str = "xla"
 
     @nn.compact
     def __call__(self, input_ids: jax.Array) -> jax.Array:
@@ -304,7 +293,7 @@ class TextTower(nn.Module):
         x = (jnp.take(tok, input_ids, axis=0) + pos[:t]).astype(self.dtype)
         # Right padding sits after the end-of-text token, and causal attention keeps it from
         # reaching the pooled position, so no padding mask is needed.
-        x = Encoder(s, causal=True, dtype=self.dtype, attention=self.attention, name="encoder")(x)
+        x = Encoder(s, causal=True, dtype=self.dtype, name="encoder")(x)
         x = _layer_norm(s.layer_norm_eps, self.dtype, "final_layer_norm")(x)
         if s.eos_token_id == 2:
             # transformers' legacy rule for old configs (openai's says eos=2): end-of-text is
@@ -320,13 +309,10 @@ class CLIPModel(nn.Module):
 
     spec: CLIPSpec
     dtype: Any = jnp.float32
-    attention: str = "xla"
 
     def setup(self):
-        if self.attention not in ATTENTION_IMPLS:
-            raise CLIPError(f"attention must be one of {ATTENTION_IMPLS}, got {self.attention!r}")
-        self.vision_model = VisionTower(self.spec.vision, self.dtype, self.attention)
-        self.text_model = TextTower(self.spec.text, self.dtype, self.attention)
+        self.vision_model = VisionTower(self.spec.vision, self.dtype)
+        self.text_model = TextTower(self.spec.text, self.dtype)
         dense = functools.partial(nn.Dense, self.spec.projection_dim, use_bias=False, dtype=self.dtype,
                                   param_dtype=jnp.float32)
         self.visual_projection = dense()
@@ -843,10 +829,8 @@ class CLIPEncoder:
     """
 
     def __init__(self, spec: CLIPSpec, params: Any, preprocess: ImagePreprocess | None = None,
-                 *, name: str = DEFAULT_NAME, dtype: Any = jnp.float32, attention: str = "xla",
+                 *, name: str = DEFAULT_NAME, dtype: Any = jnp.float32,
                  tokenizer: Any = None, tokenizer_digest: str = "", max_text_length: int | None = None):
-        if attention not in ATTENTION_IMPLS:
-            raise CLIPError(f"attention must be one of {ATTENTION_IMPLS}, got {attention!r}")
         preprocess = preprocess or ImagePreprocess.for_image_size(spec.vision.image_size)
         oh, ow = preprocess.output_size(spec.vision.image_size, spec.vision.image_size)
         if preprocess.do_center_crop and (oh, ow) != (spec.vision.image_size,) * 2:
@@ -855,11 +839,11 @@ class CLIPEncoder:
                 f" {spec.vision.image_size}x{spec.vision.image_size}"
             )
         self.spec, self.preprocess, self.name = spec, preprocess, name
-        self.dtype, self.attention = jnp.dtype(dtype), attention
+        self.dtype = jnp.dtype(dtype)
         self.tokenizer, self._tokenizer_digest = tokenizer, tokenizer_digest
         self.max_text_length = int(max_text_length or spec.text.max_position_embeddings)
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
-        self.model = CLIPModel(spec, dtype=self.dtype, attention=attention)
+        self.model = CLIPModel(spec, dtype=self.dtype)
         self._fingerprint: str | None = None
         self._image_fns: dict[bool, Callable] = {}
         self._text_fns: dict[bool, Callable] = {}
@@ -930,7 +914,7 @@ class CLIPEncoder:
 
 
 def load_encoder(path: str | os.PathLike, *, name: str | None = None, dtype: Any = jnp.float32,
-                 attention: str = "xla", require_tokenizer: bool = False) -> CLIPEncoder:
+                 require_tokenizer: bool = False) -> CLIPEncoder:
     """A `CLIPEncoder` from a local Hugging Face CLIP directory (never downloads).
 
     The tokenizer loads when its files are present (required if `require_tokenizer`);
@@ -942,6 +926,6 @@ def load_encoder(path: str | os.PathLike, *, name: str | None = None, dtype: Any
     has_tok = all((path / f).is_file() for f in TOKENIZER_FILES) or (path / TOKENIZER_JSON).is_file()
     tokenizer = load_tokenizer(path) if (has_tok or require_tokenizer) else None
     return CLIPEncoder(
-        spec, params, preprocess, name=name or path.resolve().name, dtype=dtype, attention=attention,
+        spec, params, preprocess, name=name or path.resolve().name, dtype=dtype,
         tokenizer=tokenizer, tokenizer_digest=_tokenizer_digest(path) if tokenizer is not None else "",
     )

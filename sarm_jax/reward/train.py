@@ -62,18 +62,54 @@ def _curve_plot(workdir: Path, history: list[dict]) -> None:
     atomic_write_text(workdir / "train_log.csv", buf.getvalue())
 
 
+def _evaluate_trained_elsewhere(config, data, workdir: Path) -> dict[str, float]:
+    """Evaluation only, of the model trained in `eval.checkpoint` (relative to the workdir)."""
+    source = Path(config.eval.checkpoint)
+    source = source if source.is_absolute() else (workdir / source).resolve()
+    model, learner = RewardModel.from_checkpoint(source)
+    print(f"evaluating the model trained in {source}")
+    return {"steps": float(int(learner.step)), **evaluate(config, model, data, learner, workdir)}
+
+
+def _holdout_batch(config, data, spec: WindowSpec, texts, batch_size: int):
+    """A fixed batch of hold-out windows (no augmentation) for the periodic evaluation, from the
+    hold-out episodes of the trained protocols (cross-validated sets hold others); or None."""
+    own = [e for e in data.holdout if e.protocol in data.protocols]
+    if not own:
+        return None
+    plain = WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0)
+    sampler = WindowSampler(own, plain, seed=config.seed + 1, protocols=data.protocol_names, wrong_instructions=())
+    inputs = WindowInputs(data, own, texts, config.encoder.kind, batch_texts=sampler.texts)
+    return inputs(sampler.sample(0, batch_size))
+
+
+def _resumed(ckpt: Checkpointer, learner):
+    """`learner` restored from the latest checkpoint, if there is one."""
+    if ckpt.latest_step() is None:
+        return learner
+    learner = ckpt.restore(learner)
+    print(f"resumed from the checkpoint at step {int(learner.step)}")
+    return learner
+
+
+def _history_until(path: Path, step: int) -> list[dict]:
+    """The logged history of an earlier run of this workdir, up to the step it resumes from."""
+    history = json.loads(path.read_text()) if path.exists() and step else []
+    return [h for h in history if h["step"] <= step]
+
+
+def _evaluate_batch(eval_step, learner, batch) -> dict[str, float]:
+    return {f"eval_{k}": float(v) for k, v in jax.device_get(eval_step(learner, batch)).items()}
+
+
 def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     workdir = Path(workdir)
     parallel.maybe_initialize_distributed()
     data = load_reward_data(config)
     for text in data.summaries.values():
         print(text)
-    if config.eval.get("checkpoint", ""):  # evaluation only, of a model trained elsewhere
-        source = Path(config.eval.checkpoint)
-        source = source if source.is_absolute() else (workdir / source).resolve()
-        model, learner = RewardModel.from_checkpoint(source)
-        print(f"evaluating the model trained in {source}")
-        return {"steps": float(int(learner.step)), **evaluate(config, model, data, learner, workdir)}
+    if config.eval.get("checkpoint", ""):
+        return _evaluate_trained_elsewhere(config, data, workdir)
     spec = WindowSpec.from_config(config.window)
     sampler = WindowSampler(data.train, spec, seed=config.seed, protocols=data.protocol_names)
     model = RewardModel(config, data.protocols, data.proportions, sampler.texts, spec)
@@ -82,8 +118,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     t = config.train
     batch_size = int(t.batch_size)
     log_every = max(1, int(t.get("log_every_steps", 50)))
-    steps_per_epoch = sampler.steps_per_epoch(batch_size)
-    total_steps = int(t.max_steps) if t.get("max_steps", -1) > 0 else int(t.epochs * steps_per_epoch)
+    total_steps = int(t.max_steps) if t.get("max_steps", -1) > 0 else int(t.epochs * sampler.steps_per_epoch(batch_size))
     mesh = parallel.make_mesh()
     local = batch_size // jax.process_count()
     offset = jax.process_index() * local
@@ -95,31 +130,20 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
           f"{total_steps} steps of batch {batch_size} on {mesh.devices.size} device(s)")
     ckpt = Checkpointer(workdir / "checkpoints")
     ckpt.save_metadata(model.metadata(example, total_steps))
-    start = 0
-    if ckpt.latest_step() is not None:
-        learner = ckpt.restore(learner)
-        start = int(learner.step)
-        print(f"resumed from the checkpoint at step {start}")
-    learner = parallel.replicate(learner, mesh)
+    learner = parallel.replicate(_resumed(ckpt, learner), mesh)
+    start = int(learner.step)
     update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
     eval_step = jax.jit(lambda l, b: l.evaluate(b))
 
-    # A fixed set of hold-out windows (no augmentation) for the periodic evaluation.
-    eval_batch = None
-    own_holdout = [e for e in data.holdout if e.protocol in data.protocols]  # cross-validated sets differ
-    if own_holdout:
-        ho_sampler = WindowSampler(own_holdout, WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0),
-                                   seed=config.seed + 1, protocols=data.protocol_names, wrong_instructions=())
-        ho_inputs = WindowInputs(data, own_holdout, sampler.texts, config.encoder.kind, batch_texts=ho_sampler.texts)
-        eval_batch = parallel.shard_batch(ho_inputs(ho_sampler.sample(0, batch_size)), mesh)
+    eval_batch = _holdout_batch(config, data, spec, sampler.texts, batch_size)
+    eval_batch = None if eval_batch is None else parallel.shard_batch(eval_batch, mesh)
 
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
     writer = SummaryWriter(str(workdir / "tensorboard"))
     history_path = workdir / "train_history.json"
-    history = json.loads(history_path.read_text()) if history_path.exists() and start else []
-    history = [h for h in history if h["step"] <= start]
+    history = _history_until(history_path, start)
     last_good = ckpt.latest_step()
     halt = int(t.get("halt_after_steps", -1))
     # Where the logged throughput counts from: (step, time) once the first dispatch has run, so
@@ -148,8 +172,7 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
             if done > timed[0]:  # not when the first logged step is the first step run
                 entry["samples_per_s"] = batch_size * (done - timed[0]) / max(1e-9, time.time() - timed[1])
             if eval_batch is not None and (done % t.eval_every_steps == 0 or done == total_steps):
-                ev = {k: float(v) for k, v in jax.device_get(eval_step(learner, eval_batch)).items()}
-                entry.update({f"eval_{k}": v for k, v in ev.items()})
+                entry.update(_evaluate_batch(eval_step, learner, eval_batch))
             for k, v in entry.items():
                 if k != "step":
                     writer.add_scalar(k, v, done)
@@ -166,9 +189,8 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     writer.close()
     atomic_write_json(history_path, history)
     _curve_plot(workdir, history)
-    metrics = {"steps": float(int(learner.step))}
-    if history:
-        metrics.update({k: v for k, v in history[-1].items() if k != "step"})
+    # The last logged metrics, and the evaluators' once training is complete.
+    metrics = {"steps": float(int(learner.step)), **{k: v for k, v in (history or [{}])[-1].items() if k != "step"}}
     if int(learner.step) >= total_steps:
         metrics.update(evaluate(config, model, data, learner, workdir))
     ckpt.close()
