@@ -1,8 +1,11 @@
-"""What the manipulation tasks share: the `State`, physics stepping, actions and observations.
+"""What the manipulation tasks share: the `State`, the `Env` interface, physics stepping,
+actions and observations.
 
 mujoco_playground style: a task has `default_config()`, pure `reset(rng) -> State` and
 `step(state, action) -> State`; `State` is a `flax.struct.dataclass`, so both functions jit and
-vmap.  Control runs at 30 Hz (`scene.CONTROL_HZ`); each control step runs `n_substeps`
+vmap.  `Env` is the abstract interface learners and wrappers program against;
+`ManipulationEnv` implements it for the arm-and-cubes scene and leaves each task two hooks,
+`sample_qpos` (episode set-up) and `transition` (reward, termination, metrics).  Control runs at 30 Hz (`scene.CONTROL_HZ`); each control step runs `n_substeps`
 physics steps with the actuator targets held.
 
 Action (float32 [7]): absolute joint-position targets for the six arm joints (radians) and the
@@ -13,14 +16,21 @@ policies and noisy scripted operators produce them.
 
 from __future__ import annotations
 
+import abc
+import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
-from sarm_jax.envs import ik, scene
+from sarm_jax.envs import versions
+
+versions.check_mujoco_versions()  # before importing mjx: a mismatched pair fails obscurely later
+
+from mujoco import mjx  # noqa: E402
+
+from sarm_jax.envs import ik, scene  # noqa: E402
 
 ACTION_SIZE = 7
 JOINT_STATE_SIZE = 14  # 7 positions (6 arm joints + gripper opening) and their 7 velocities
@@ -36,8 +46,36 @@ class State:
     info: dict[str, Any]
 
 
-class ManipulationEnv:
-    """Base class: builds the scene for `n_cubes`, steps physics, maps actions and observations."""
+class Env(abc.ABC):
+    """The interface of every task: pure, jittable `reset` and `step` plus the spaces' sizes."""
+
+    @abc.abstractmethod
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh episode drawn from `rng`."""
+
+    @abc.abstractmethod
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step of `action` [action_size] from `state`."""
+
+    @property
+    @abc.abstractmethod
+    def action_size(self) -> int:
+        """Length of the action vector."""
+
+    @property
+    @abc.abstractmethod
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        """Shape of each entry of `State.obs`."""
+
+
+class ManipulationEnv(Env):
+    """The arm-and-cubes tasks: builds the scene for `n_cubes`, steps physics, maps actions and
+    observations; a task implements `sample_qpos` and `transition`."""
+
+    # Set by each task (class or instance attributes): what annotations and labels need.
+    task: str  # the instruction text
+    protocols: dict[str, tuple[str, ...]]  # protocol name -> ordered subtask names
+    sparse_stage_map: Any  # [demonstrator stages] -> sparse subtask index
 
     def __init__(self, config, scene_config: scene.SceneConfig):
         self.config = config
@@ -61,6 +99,12 @@ class ManipulationEnv:
     @property
     def action_size(self) -> int:
         return ACTION_SIZE
+
+    @functools.cached_property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+        qvel = jnp.zeros(self.mj_model.nv, jnp.float32)
+        return {k: tuple(v.shape) for k, v in jax.eval_shape(self.observe, qpos, qvel).items()}
 
     @property
     def dt(self) -> float:
@@ -137,13 +181,14 @@ class ManipulationEnv:
         data = self._template.replace(qpos=qpos, qvel=jnp.zeros_like(self._template.qvel), ctrl=ctrl)
         return mjx.forward(self.mjx_model, data)
 
-    # ---- the task API: subclasses provide sample_qpos, initial_info and transition -------
+    # ---- the task hooks ------------------------------------------------------------------
+    @abc.abstractmethod
     def sample_qpos(self, rng) -> tuple[jax.Array, dict]:
-        raise NotImplementedError
+        """(qpos, task-specific info) of a fresh episode."""
 
+    @abc.abstractmethod
     def transition(self, info: dict, obs: dict) -> tuple[jax.Array, jax.Array, dict, dict]:
         """(reward, done, metrics, info) after a control step that produced `obs`."""
-        raise NotImplementedError
 
     def reset_parts(self, rng) -> tuple[jax.Array, dict, dict, dict]:
         """(qpos, obs, metrics, info) of a fresh episode: what both backends start from."""

@@ -15,6 +15,7 @@ outcome (SE / PSE / FE from simulator ground truth), success, seed.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pathlib
@@ -37,6 +38,21 @@ class GeneratorError(ValueError):
 
 def _set_seed(seed: int, name: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{seed}/{name}".encode()).digest()[:4], "little")
+
+
+@functools.lru_cache(maxsize=4)
+def _shared_env(task: str, overrides: tuple):
+    return make_env(task, **dict(overrides))
+
+
+def _task_env(spec):
+    """The set's env, one object per (task, overrides): the sets of a run share it, and with it
+    the rollouts' compiled functions (compiling them costs more than simulating a small set)."""
+    overrides = tuple(sorted(dict(spec.get("env", {}) or {}).items()))
+    try:
+        return _shared_env(spec.task, overrides)
+    except TypeError:  # an unhashable override value (a list): build the env unshared
+        return make_env(spec.task, **dict(overrides))
 
 
 def episode_plan(spec) -> list[tuple[str, str]]:
@@ -102,7 +118,7 @@ def generate_set(config, spec, root: pathlib.Path, progress=None) -> dict[str, f
     directory = root / spec.name
     if is_complete(directory):
         return {f"{spec.name}/skipped": 1.0}
-    env = make_env(spec.task, **dict(spec.get("env", {}) or {}))
+    env = _task_env(spec)
     unknown = [p for p in spec.protocols if p not in env.protocols]
     if unknown:
         raise GeneratorError(f"set {spec.name!r}: unknown protocols {unknown}; expected some of {sorted(env.protocols)}")

@@ -12,6 +12,8 @@ detail (same model, same solver settings), so a scripted demonstrator behaves al
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -20,6 +22,23 @@ import numpy as np
 
 from sarm_jax.envs import scene
 from sarm_jax.envs.base import ManipulationEnv, State
+
+
+@functools.lru_cache(maxsize=8)
+def _task_fns(env: ManipulationEnv):
+    """Jitted, vmapped `reset_parts` and observe-then-transition of `env`.
+
+    Built once per env: jit caches compilations per function object, so every HostBatch of
+    the same env and batch size (a generator's successive batches, repeated rollouts) reuses
+    them instead of compiling again.
+    """
+
+    def after(info, qpos, qvel):
+        obs = env.observe(qpos, qvel)
+        reward, done, metrics, info = env.transition(info, obs)
+        return obs, reward, done, metrics, info
+
+    return jax.jit(jax.vmap(env.reset_parts)), jax.jit(jax.vmap(after))
 
 
 class HostBatch:
@@ -36,14 +55,7 @@ class HostBatch:
         self._datas = [mujoco.MjData(m) for _ in range(max(1, nthread))]
         self._lo = m.actuator_ctrlrange[:, 0].copy()
         self._hi = m.actuator_ctrlrange[:, 1].copy()
-        self._reset = jax.jit(jax.vmap(env.reset_parts))
-
-        def after(info, qpos, qvel):
-            obs = env.observe(qpos, qvel)
-            reward, done, metrics, info = env.transition(info, obs)
-            return obs, reward, done, metrics, info
-
-        self._after = jax.jit(jax.vmap(after))
+        self._reset, self._after = _task_fns(env)
 
     def reset(self, rng: jax.Array) -> State:
         return self.reset_worlds(jax.random.split(rng, self.batch_size))

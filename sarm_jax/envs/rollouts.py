@@ -18,6 +18,7 @@ exactly.  Evaluation labels are ground truth from the simulator (`outcome_class`
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Sequence
 
 import jax
@@ -102,6 +103,14 @@ def _split3(keys):
     return k[:, 0], k[:, 1], k[:, 2]
 
 
+@functools.lru_cache(maxsize=8)
+def _demo_fns(env):
+    """Jitted, vmapped demonstrator `init` and `act` for `env`, built once per env so repeated
+    rollouts of the same batch size reuse the compilations."""
+    demo = demo_lib.Demonstrator(env)
+    return jax.jit(jax.vmap(demo.init)), jax.jit(jax.vmap(demo.act))
+
+
 def rollout_host(env, rng, profiles: Sequence[str], failures=None, horizon: int | None = None,
                  idle_tail: int = 45, nthread: int = 2) -> Rollouts:
     """Runs len(profiles) scripted episodes in parallel on the host backend.
@@ -113,11 +122,10 @@ def rollout_host(env, rng, profiles: Sequence[str], failures=None, horizon: int 
     b = len(profiles)
     k_env, k_knob, k_demo = _split3(world_keys(rng, b))
     hb = HostBatch(env, b, nthread=nthread)
-    demo = demo_lib.Demonstrator(env)
+    init, act = _demo_fns(env)
     state = hb.reset_worlds(k_env)
     knobs = stack_knobs(env, k_knob, profiles, failures)
-    ds = jax.jit(jax.vmap(demo.init))(k_demo, state.obs, knobs)
-    act = jax.jit(jax.vmap(demo.act))
+    ds = init(k_demo, state.obs, knobs)
     recs = []
     ended = np.zeros(b, bool)
     idle = np.zeros(b, np.int64)

@@ -38,18 +38,33 @@ def lift():
     return env, r, profiles, failures
 
 
+def _subset(r, sl):
+    return dataclasses.replace(r, **{f.name: getattr(r, f.name)[sl] for f in dataclasses.fields(r)})
+
+
 @pytest.fixture(scope="module")
-def unload():
+def unload_both():
+    """The expert set (key 8) and the poorer-operator set (key 9) in one batch: episodes depend
+    only on their own key, so this is the two sets run apart, for one compilation."""
     env = make_env("unload")
     failures = ["none"] * N_EXPERT + ["stop_after_one", "stop_after_one", "miss_giveup", "push_away"]
-    r = rollouts.rollout_host(env, jax.random.key(8), ["expert"] * len(failures), failures)
+    n = len(failures)
+    keys = jax.numpy.concatenate([jax.random.split(jax.random.key(8), n), jax.random.split(jax.random.key(9), 8)])
+    profiles = ["expert"] * n + ["average"] * 4 + ["poor"] * 4
+    r = rollouts.rollout_host(env, keys, profiles, failures + ["none"] * 8)
     return env, r, failures
 
 
 @pytest.fixture(scope="module")
-def unload_poorer():
-    env = make_env("unload")
-    return env, rollouts.rollout_host(env, jax.random.key(9), ["average"] * 4 + ["poor"] * 4)
+def unload(unload_both):
+    env, r, failures = unload_both
+    return env, _subset(r, slice(0, len(failures))), failures
+
+
+@pytest.fixture(scope="module")
+def unload_poorer(unload_both):
+    env, r, failures = unload_both
+    return env, _subset(r, slice(len(failures), None))
 
 
 def _check_demo_annotations(env, r, i):
