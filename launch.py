@@ -3,8 +3,13 @@
 Any field can be overridden with `--config.a.b=value`; unknown fields are rejected.  The job
 named by `config.job` does the work (see `sarm_jax.launcher`); a config that declares a sweep
 runs each variant into `workdir/<variant>/` and writes `summary.{csv,md}`.
+
+A user error (a bad config value, a malformed dataset or annotation file; see
+`launcher.USER_ERRORS`) prints one line `error: ...`; `--verbose_errors` or `SARM_TRACEBACK=1`
+shows its traceback instead.
 """
 
+import os
 import re
 import sys
 
@@ -16,7 +21,26 @@ from sarm_jax import configlib, launcher
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file, optionally path.py:variant.", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for outputs, checkpoints and metrics.")
 _ONLY = flags.DEFINE_list("only", [], "Run only these sweep variants.")
+_VERBOSE_ERRORS = flags.DEFINE_bool(
+    "verbose_errors", False, "Show the traceback of user errors (also: environment SARM_TRACEBACK=1)."
+)
 flags.mark_flags_as_required(["config", "workdir"])
+
+
+def _env_traceback() -> bool:
+    return os.environ.get("SARM_TRACEBACK", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _argv_verbose(argv: list[str]) -> bool:
+    """`--verbose_errors` as absl would read it, for use before absl has parsed the flags."""
+    on = False
+    for arg in argv[1:]:
+        name, eq, value = arg.lstrip("-").partition("=")
+        if name == "verbose_errors":
+            on = not eq or value.lower() in ("1", "true", "t", "yes", "y")
+        elif name == "noverbose_errors":
+            on = False
+    return on
 
 
 def _precheck(argv: list[str]) -> None:
@@ -34,6 +58,8 @@ def _precheck(argv: list[str]) -> None:
     try:
         configlib.check_override_keys(configlib.load_config(spec), keys)
     except configlib.ConfigError as e:
+        if _env_traceback() or _argv_verbose(argv):
+            raise
         sys.exit(f"error: {e}")
 
 
@@ -44,10 +70,9 @@ def main(argv):
     name = config_flags.get_config_filename(flags.FLAGS["config"])
     try:
         result = launcher.run(_CONFIG.value, _WORKDIR.value, _ONLY.value, config_name=name)
-    except configlib.MissingDataError as e:
-        logging.error("%s", e)
-        sys.exit(f"error: {e}")
-    except configlib.ConfigError as e:
+    except Exception as e:
+        if _VERBOSE_ERRORS.value or _env_traceback() or not launcher.is_user_error(e):
+            raise
         sys.exit(f"error: {e}")
     if isinstance(result, list):  # a sweep: fail loudly if any variant failed
         failed = [row["variant"] for row in result if row["status"] != "ok"]

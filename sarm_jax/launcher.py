@@ -14,18 +14,52 @@ import io
 import json
 import logging
 import re
+import sys
 import traceback
 from pathlib import Path
 from typing import Any, Sequence
 
 import ml_collections
 
-from sarm_jax import configlib
+from sarm_jax import config_checks, configlib
 from sarm_jax.fileio import atomic_write_json, atomic_write_text
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.json"
 _VARIANT_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+# Errors that mean bad user input (a config, a dataset, an annotation file, a checkpoint) or a
+# machine setup the user can fix; their messages name the field, file or episode, so
+# `launch.py` prints them as one line.  Named, not imported, so launching stays light: an
+# error of a module that was never imported cannot have been raised.
+USER_ERRORS = (
+    "sarm_jax.configlib:ConfigError",
+    "sarm_jax.configlib:MissingDataError",
+    "sarm_jax.data.annotations:AnnotationError",
+    "sarm_jax.data.embeddings:EmbeddingCacheError",
+    "sarm_jax.data.episode:EpisodeError",
+    "sarm_jax.data.example_wire:WireError",
+    "sarm_jax.data.frame_store:FrameStoreError",
+    "sarm_jax.data.lerobot:LeRobotError",
+    "sarm_jax.data.rlds:DatasetError",
+    "sarm_jax.data.sampling:SamplerError",
+    "sarm_jax.data.video:VideoError",
+    "sarm_jax.envs.generate:GeneratorError",
+    "sarm_jax.envs.render:RenderError",
+    "sarm_jax.evaluators.rollouts:EvaluationError",
+    "sarm_jax.models.clip:CLIPError",
+    "sarm_jax.reward.train:TrainingError",
+)
+
+
+def is_user_error(error: BaseException) -> bool:
+    """Whether `error` is one of `USER_ERRORS` (a message for the user, not a bug report)."""
+    for spec in USER_ERRORS:
+        module, _, name = spec.partition(":")
+        cls = getattr(sys.modules.get(module), name, None)
+        if isinstance(cls, type) and isinstance(error, cls):
+            return True
+    return False
 
 
 def write_config(config: ml_collections.ConfigDict, workdir: Path) -> None:
@@ -33,11 +67,16 @@ def write_config(config: ml_collections.ConfigDict, workdir: Path) -> None:
 
 
 def run_job(config: ml_collections.ConfigDict, workdir: str | Path, config_name: str = "this config") -> dict:
-    """Runs `config.job` into `workdir`; returns its final metrics (also in metrics.json)."""
+    """Runs `config.job` into `workdir`; returns its final metrics (also in metrics.json).
+
+    The config's values are range-checked, its data paths and job resolved, before the
+    workdir is created, so a bad config leaves nothing behind.
+    """
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    config_checks.check_config(config)
     configlib.check_data_paths(config, config_name)
     job = configlib.resolve_job(config.job)
+    workdir.mkdir(parents=True, exist_ok=True)
     write_config(config, workdir)
     metrics = job(config, str(workdir)) or {}
     metrics = {k: (v.item() if hasattr(v, "item") else v) for k, v in dict(metrics).items()}
@@ -76,14 +115,23 @@ def run_sweep(
     config: ml_collections.ConfigDict, workdir: str | Path, only: Sequence[str] | None = None,
     config_name: str = "this config",
 ) -> list[dict[str, Any]]:
+    """Runs the sweep's variants (those in `only`, if given) into `workdir/<variant>/`.
+
+    Every selected variant's values are range-checked before the workdir is created or any
+    variant runs, so a typo in the last variant does not surface after hours of the first.
+    """
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    write_config(config, workdir)
     variants = sweep_variants(config)
     names = [n for n, _ in variants]
     unknown = sorted(set(only or ()) - set(names))
     if unknown:
         raise configlib.ConfigError(f"--only names variants {unknown} that the sweep lacks; it has {names}")
+    errors = [f"sweep variant {name!r}: {'; '.join(errs)}" for name, cfg in variants
+              if (not only or name in only) and (errs := config_checks.range_errors(cfg))]
+    if errors:
+        raise configlib.ConfigError("; ".join(errors))
+    workdir.mkdir(parents=True, exist_ok=True)
+    write_config(config, workdir)
     rows = []
     for name, cfg in variants:
         if only and name not in only:

@@ -149,3 +149,30 @@ def test_progress_from_stage_tau_with_per_sample_priors():
     tau = np.array([[0.5, 1.0], [0.5, 1.0]])
     y = np.asarray(jax.jit(progress_from_stage_tau)(stage, tau, priors[:, None, :]))
     np.testing.assert_allclose(y, [[0.6 + 0.2, 1.0], [0.2 + 0.15, 1.0]], atol=1e-6)
+
+
+@pytest.mark.parametrize("mistakes,num_frames,message", [
+    ([(5,)], 10, "segment 0 must be a pair [start, end] of integer frames, got (5,)"),
+    ("abc", 10, "field 'mistakes' must be a list of [start, end] frame pairs, got 'abc'"),
+    ([(2, 3), (8, 10)], 10, "segment 1 [8, 10] must satisfy 0 <= start <= end < num_frames (10)"),
+    ([(-1, 2)], None, "segment 0 [-1, 2] must satisfy 0 <= start <= end < num_frames"),
+    ([(True, 2)], 10, "segment 0 must be a pair [start, end] of integer frames, got (True, 2)"),
+])
+def test_malformed_mistake_segments_raise_instead_of_excluding(mistakes, num_frames, message):
+    with pytest.raises(AnnotationError) as e:
+        check_trajectory(EP1, AB, num_frames, mistakes=mistakes, trajectory="ep7")
+    assert str(e.value).startswith("trajectory 'ep7': field 'mistakes'") and str(e.value).endswith(message)
+    with pytest.raises(AnnotationError, match="trajectory 'ep7': field 'mistakes'"):
+        validate_trajectories([EP1], AB, None if num_frames is None else [num_frames], [mistakes], ids=["ep7"])
+
+
+def test_valid_mistake_segments_in_any_sequence_form_exclude():
+    for mistakes in ([(2, 5)], [[9, 9]], np.array([[0, 9]], np.int32)):
+        assert check_trajectory(EP1, AB, 10, mistakes=mistakes).reason == ann.MISTAKE
+    assert check_trajectory(EP1, AB, 10, mistakes=np.zeros((0, 2), np.int32)).kept
+
+
+@pytest.mark.parametrize("num_frames", [0, -3, 10.0, True])
+def test_num_frames_must_be_an_integer_of_at_least_one(num_frames):
+    with pytest.raises(AnnotationError, match=r"^trajectory 'ep7': field 'num_frames' must be an integer >= 1, got "):
+        check_trajectory(EP1, AB, num_frames, trajectory="ep7")

@@ -91,3 +91,34 @@ def test_synthetic_defects_are_caught_with_their_reason():
             expected[d] = expected.get(d, 0) + 1
     assert ls.summaries["sparse"].not_kept == expected and len(expected) == 7
     np.testing.assert_allclose(ls.proportions["sparse"], [0.2, 0.3, 0.5], atol=0.02)
+
+
+@pytest.mark.parametrize("mistakes,message", [
+    ([[5]], "field 'mistakes': segment 0 must be a pair [start, end] of integer frames, got [5]"),
+    ("abc", "field 'mistakes' must be a list of [start, end] frame pairs, got 'abc'"),
+    ([[2, 3], [500, 99999]], "field 'mistakes': segment 1 [500, 99999] must satisfy 0 <= start <= end < num_frames (600)"),
+    ([[7, 6]], "field 'mistakes': segment 0 [7, 6] must satisfy 0 <= start <= end < num_frames (600)"),
+    ([[1.5, 3]], "field 'mistakes': segment 0 must be a pair [start, end] of integer frames, got [1.5, 3]"),
+])
+def test_malformed_mistakes_are_an_error_naming_episode_and_field(tmp_path, mistakes, message):
+    rec = {"episode_id": "e0", "task": "t", "num_frames": 600, "annotations": {"sparse": [["A", 0, 9], ["B", 10, 599]]},
+           "mistakes": mistakes}
+    (tmp_path / "a.jsonl").write_text(json.dumps(rec) + "\n")
+    with pytest.raises(ann.AnnotationError) as e:
+        read_annotation_records(tmp_path / "a.jsonl")
+    assert str(e.value) == f"{tmp_path / 'a.jsonl'}:1: trajectory 'e0': {message}"
+    # The same record given to build_labels directly (e.g. from dataset metadata) is no mistake segment either.
+    with pytest.raises(ann.AnnotationError) as e:
+        build_labels([rec], PROTOCOLS)
+    assert str(e.value) == f"trajectory 'e0': {message}"
+
+
+@pytest.mark.parametrize("num_frames", [0, -5])
+def test_num_frames_must_be_at_least_one(tmp_path, num_frames):
+    rec = {"episode_id": "e0", "task": "t", "num_frames": num_frames, "annotations": {"sparse": []}}
+    (tmp_path / "a.jsonl").write_text(json.dumps(rec) + "\n")
+    with pytest.raises(ann.AnnotationError) as e:
+        read_annotation_records(tmp_path / "a.jsonl")
+    assert str(e.value) == f"{tmp_path / 'a.jsonl'}:1: trajectory 'e0': field 'num_frames' must be an integer >= 1, got {num_frames}"
+    with pytest.raises(ann.AnnotationError, match=r"^trajectory 'e0': field 'num_frames' must be an integer >= 1"):
+        build_labels([rec], PROTOCOLS)

@@ -209,3 +209,42 @@ def test_parse_arg_types_and_errors():
         configlib.parse_arg("n", n=1)
     with pytest.raises(configlib.ConfigError, match="'package.module:function'"):
         configlib.resolve_job("sarm_jax.train")
+
+
+def _bad_annotations(tmp_path):
+    path = tmp_path / "ann.jsonl"
+    path.write_text(json.dumps({"episode_id": "e0", "task": "t", "num_frames": 600,
+                                "annotations": {"sparse": [["A", 0, 599]]}, "mistakes": [[5]]}) + "\n")
+    return path
+
+
+def test_data_error_prints_one_line_without_traceback(tmp_path):
+    path = _bad_annotations(tmp_path)
+    wd = tmp_path / "wd"
+    r = launch("--config=configs/label_demo.py:smoke", f"--workdir={wd}", "--config.synthetic.enabled=False",
+               f"--config.annotations={path}")
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines() == [
+        f"error: {path}:1: trajectory 'e0': field 'mistakes': segment 0 must be a pair [start, end] "
+        "of integer frames, got [5]"
+    ]
+    assert sorted(p.name for p in wd.iterdir()) == ["config.json"]  # no labels, no metrics
+    source = tmp_path / "not_lerobot"
+    source.mkdir()
+    r = launch("--config=configs/import_lerobot.py:smoke", f"--workdir={tmp_path / 'imp'}", f"--config.source={source}")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1] == f"error: {source}/meta/info.json: the LeRobot dataset info is missing"
+
+
+@pytest.mark.parametrize("how", ["flag", "env"])
+def test_verbose_errors_show_the_traceback(tmp_path, how, monkeypatch):
+    path = _bad_annotations(tmp_path)
+    args = ["--config=configs/label_demo.py:smoke", f"--workdir={tmp_path / 'wd'}",
+            "--config.synthetic.enabled=False", f"--config.annotations={path}"]
+    if how == "flag":
+        args.append("--verbose_errors")
+    else:
+        monkeypatch.setenv("SARM_TRACEBACK", "1")
+    r = launch(*args)
+    assert r.returncode == 1
+    assert "Traceback" in r.stderr and "AnnotationError: " in r.stderr and "field 'mistakes'" in r.stderr

@@ -100,6 +100,44 @@ def as_subtasks(subtasks: Iterable, trajectory=None) -> list[Subtask]:
     return [as_subtask(s, trajectory) for s in subtasks]
 
 
+def check_num_frames(value, trajectory=None) -> int:
+    """A trajectory's frame count: an integer >= 1."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise AnnotationError(f"{_where(trajectory)}field 'num_frames' must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def as_mistakes(mistakes, num_frames: int | None = None, trajectory=None) -> list[tuple[int, int]]:
+    """Serious-mistake segments as `(start, end)` pairs of inclusive frames, checked completely.
+
+    Each segment must be a pair of integers with `0 <= start <= end`, and `end < num_frames`
+    when `num_frames` is given.  A malformed segment would otherwise exclude the trajectory as if
+    it held a real mistake, so it raises instead.
+    """
+    if mistakes is None:
+        return []
+    where = f"{_where(trajectory)}field 'mistakes'"
+    if isinstance(mistakes, np.ndarray):
+        mistakes = mistakes.tolist()
+    if isinstance(mistakes, (str, bytes, Mapping)) or not isinstance(mistakes, Iterable):
+        raise AnnotationError(f"{where} must be a list of [start, end] frame pairs, got {mistakes!r}")
+    out = []
+    for i, seg in enumerate(mistakes):
+        pair = None if isinstance(seg, (str, bytes, Mapping)) or not isinstance(seg, Iterable) else list(seg)
+        if pair is None or len(pair) != 2 or any(
+            isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) for v in pair
+        ):
+            raise AnnotationError(f"{where}: segment {i} must be a pair [start, end] of integer frames, got {seg!r}")
+        start, end = int(pair[0]), int(pair[1])
+        last = "num_frames" if num_frames is None else f"num_frames ({num_frames})"
+        if start < 0 or end < start or (num_frames is not None and end >= num_frames):
+            raise AnnotationError(
+                f"{where}: segment {i} [{start}, {end}] must satisfy 0 <= start <= end < {last}"
+            )
+        out.append((start, end))
+    return out
+
+
 def check_protocol(protocol: Sequence[str]) -> tuple[str, ...]:
     if isinstance(protocol, str):
         raise AnnotationError(f"protocol must be a list of subtask names, got the string {protocol!r}")
@@ -136,9 +174,13 @@ def check_trajectory(
     """Whether a trajectory is usable for reward-model training, and if not, why.
 
     `num_frames` enables the range check; `mistakes` are the labelled serious-mistake segments.
+    A malformed `num_frames` or mistake segment raises `AnnotationError` (see `as_mistakes`).
     """
     protocol = check_protocol(protocol)
     subs = as_subtasks(subtasks, trajectory)
+    if num_frames is not None:
+        num_frames = check_num_frames(num_frames, trajectory)
+    mistakes = as_mistakes(mistakes, num_frames, trajectory)
     names = [s.name for s in subs]
     unknown = [n for n in names if n not in protocol]
     if unknown:
@@ -164,7 +206,6 @@ def check_trajectory(
             return Verdict(
                 OUT_OF_RANGE, f"{last.name!r} ends at frame {last.end}, the trajectory has {num_frames} frames"
             )
-    mistakes = list(mistakes or ())
     if mistakes:
         return Verdict(MISTAKE, f"{len(mistakes)} labelled mistake segment(s), e.g. {tuple(mistakes[0])}")
     return Verdict(None)
@@ -224,7 +265,7 @@ def validate_trajectories(
         v = check_trajectory(
             subs,
             protocol,
-            None if num_frames is None else int(num_frames[i]),
+            None if num_frames is None else num_frames[i],
             () if mistakes is None else mistakes[i],
             trajectory=ids[i],
         )

@@ -92,8 +92,8 @@ def build_labels(records: Sequence[Mapping], protocols: Mapping[str, Sequence[st
         members = [r for r in records if name in r["annotations"]]
         ids = [str(_field(r, "episode_id", "metadata record")) for r in members]
         subs = [r["annotations"][name] for r in members]
-        lengths = [int(_field(r, "num_frames", f"episode {i!r}")) for r, i in zip(members, ids)]
-        mistakes = [list(r.get("mistakes") or ()) for r in members]
+        lengths = [ann.check_num_frames(_field(r, "num_frames", f"episode {i!r}"), i) for r, i in zip(members, ids)]
+        mistakes = [r.get("mistakes") for r in members]
         verdicts, summary = ann.validate_trajectories(subs, protocol, lengths, mistakes, ids)
         summaries[name] = summary
         if not summary.kept:
@@ -146,12 +146,13 @@ def read_annotation_records(path) -> list[dict]:
                 )
             seen[rec["episode_id"]] = lineno
             try:
+                ann.check_num_frames(rec["num_frames"], rec["episode_id"])
                 rec["annotations"] = {
                     p: ann.as_subtasks(s, trajectory=rec["episode_id"]) for p, s in rec["annotations"].items()
                 }
+                rec["mistakes"] = ann.as_mistakes(rec.get("mistakes"), rec["num_frames"], rec["episode_id"])
             except ann.AnnotationError as e:
                 raise ann.AnnotationError(f"{where}: {e}") from None
-            rec["mistakes"] = [tuple(m) for m in rec.get("mistakes") or []]
             records.append(rec)
     return records
 

@@ -15,6 +15,7 @@ draws a batch of training windows.  Writes into the workdir:
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from sarm_jax import plotting
 from sarm_jax.data import labels as labels_lib
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.data.synthetic import synthetic_records
-from sarm_jax.fileio import atomic_write_json, atomic_write_text
+from sarm_jax.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 
 def _records(config, workdir: Path) -> list[dict]:
@@ -48,6 +49,10 @@ def run(config, workdir: str) -> dict[str, float]:
     workdir = Path(workdir)
     records = _records(config, workdir)
     label_set = labels_lib.build_labels(records, {k: tuple(v) for k, v in config.protocols.items()})
+    # The batch is drawn before any output is written, so bad window settings leave none behind.
+    spec = WindowSpec.from_config(config.window)
+    sampler = WindowSampler(label_set.episodes, spec, seed=config.seed, protocols=tuple(config.protocols.keys()))
+    batch = sampler.sample(0, config.batch_size)
     report = label_set.report()
     print(report)
     atomic_write_text(workdir / "label_summary.txt", report + "\n")
@@ -66,10 +71,9 @@ def run(config, workdir: str) -> dict[str, float]:
             boundaries=sorted(by_id[ep.episode_id]["annotations"][ep.protocol], key=lambda s: s.start),
         )
 
-    spec = WindowSpec.from_config(config.window)
-    sampler = WindowSampler(label_set.episodes, spec, seed=config.seed, protocols=tuple(config.protocols.keys()))
-    batch = sampler.sample(0, config.batch_size)
-    np.savez(workdir / "sample_batch.npz", **batch)
+    buf = io.BytesIO()
+    np.savez(buf, **batch)
+    atomic_write_bytes(workdir / "sample_batch.npz", buf.getvalue())
     # Show a window that has rewind slots, the part most implementations get wrong.
     b = int(np.argmax(batch["rewind_count"] * (~batch["perturbed"]) + (~batch["perturbed"])))
     ep = label_set.episodes[batch["episode"][b]]
