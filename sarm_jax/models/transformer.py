@@ -3,9 +3,19 @@
 Per window slot, each modality (one visual token per camera, one joint-state token) is projected
 to d_model; the task text is one more token; only slot 0 (the episode start) gets a learned
 positional embedding, so the model cannot read absolute time off the slot order.  A pre-LN
-transformer encoder processes the sequence with invalid (masked) slots removed from attention
-as keys; the outputs of each slot's tokens are concatenated into a per-slot fused
+transformer encoder processes the sequence under a slot-causal mask: every token of slot s
+attends to the text token and to all tokens of the valid slots at or before s; invalid (masked)
+slots are never keys.  The outputs of each slot's tokens are concatenated into a per-slot fused
 representation for the heads (`sarm_jax.reward`).
+
+Order comes from the mask.  With bidirectional attention and no positional embedding past slot
+0 the encoder is permutation-equivariant over slots: a rewind slot (the window's slots after
+the observation slots, showing earlier frames in reverse) would get exactly the output of the
+observation slot showing the same frame, and reversing the window's time order would not change
+the current frame's output, so a regression after progress could not be seen.  Under the mask a
+slot's output is a function of the ordered history up to it, and a rewind slot sees the whole
+forward history before it.  Slot indices stay invisible: moving masked slots elsewhere, the valid
+ones keeping their order, changes no output.
 
 Tokens are laid out slot-major (`[text, s0c0, s0c1, ..., s0state, s1c0, ...]`) and reshaped
 back with the same layout, so timesteps and modalities never mix (the opensarm fault).
@@ -18,6 +28,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class EncoderBlock(nn.Module):
@@ -36,14 +47,15 @@ class EncoderBlock(nn.Module):
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, key_mask, deterministic: bool):
+    def __call__(self, x, attn_mask, deterministic: bool):
+        """`attn_mask`: bool [B, 1, T, T] (query, key), the same for every head."""
         head_dim = self.d_model // self.num_heads
         h = nn.LayerNorm(dtype=self.dtype, name="ln_attn")(x)
         qkv = nn.DenseGeneral((3, self.num_heads, head_dim), use_bias=False, dtype=self.dtype, name="qkv")(h)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         q = q + self.param("q_bias", nn.initializers.zeros, (self.num_heads, head_dim)).astype(self.dtype)
         # XLA's attention, named: left to choose, jax may take cuDNN's, slower at these lengths.
-        attn = jax.nn.dot_product_attention(q, k, v, mask=key_mask[:, None, None, :], implementation="xla")
+        attn = jax.nn.dot_product_attention(q, k, v, mask=attn_mask, implementation="xla")
         attn = nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(attn)
         x = x + nn.Dropout(self.dropout)(attn, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln_mlp")(x)
@@ -83,8 +95,33 @@ class MLPHead(nn.Module):
         return nn.Dense(self.out, dtype=jnp.float32, name="out")(x)
 
 
+def slot_causal_mask(slot_mask, tokens_per_slot: int):
+    """The attention mask [B, 1, T, T] (query, key) of the sequence `[text, slot 0 tokens, ...,
+    slot W-1 tokens]`, T = 1 + W * tokens_per_slot, from the slot validity `slot_mask` [B, W].
+
+    A query of slot s sees the keys of slots 0..s that are valid, and the text token.  The text
+    token counts as slot 0: it is a key of every query, and as a query it sees only itself and
+    slot 0.  Were it to read later slots it would carry their content back into every earlier
+    slot from the second layer on, breaking causality; slot 0 (the episode start, always valid)
+    is history to every slot, so reading it leaks nothing.  (The public SARM implementations
+    repeat the text token per timestep in a modality-major layout, where a token-level causal
+    mask lets text and state tokens read later frames' camera tokens.)"""
+    b, w = slot_mask.shape
+    slot_of = np.concatenate([[0], np.repeat(np.arange(w), tokens_per_slot)])  # static [T]
+    causal = jnp.asarray(slot_of[None, :] <= slot_of[:, None])  # [T, T] (query, key)
+    key_valid = jnp.concatenate([jnp.ones((b, 1), bool), jnp.repeat(slot_mask, tokens_per_slot, axis=1)], axis=1)
+    return causal[None, None] & key_valid[:, None, None, :]
+
+
 class Backbone(nn.Module):
-    """Window -> per-slot fused representation [B, W, fused]."""
+    """Window -> per-slot fused representation [B, W, fused].
+
+    Attention is slot-causal (`slot_causal_mask`): slot s's output depends on the text, the
+    episode start and the valid slots 1..s in their order, never on later slots.  Observation
+    slots run forward in time and rewind slots follow them, so a rewind slot reads the full
+    forward history and then the frames already rewound: it differs from the observation slot
+    that shows the same frame, which is what makes a regression after progress visible.  The
+    mask is built once per forward and shared by all layers and heads."""
 
     d_model: int = 768
     num_layers: int = 8
@@ -125,10 +162,10 @@ class Backbone(nn.Module):
         else:
             text = nn.Dense(self.d_model, dtype=self.dtype, name="text_proj")(inputs["text"].astype(self.dtype))
         seq = jnp.concatenate([text[:, None], tokens.reshape(b, w * m, self.d_model)], axis=1)
-        key_mask = jnp.concatenate([jnp.ones((b, 1), bool), jnp.repeat(mask, m, axis=1)], axis=1)
+        attn_mask = slot_causal_mask(mask, m)
         x = seq
         for i in range(self.num_layers):
             x = EncoderBlock(self.d_model, self.num_heads, self.mlp_dim, self.dropout, self.dtype,
-                             name=f"block{i}")(x, key_mask, deterministic)
+                             name=f"block{i}")(x, attn_mask, deterministic)
         x = nn.LayerNorm(dtype=self.dtype, name="ln_final")(x)
         return x[:, 1:].reshape(b, w, m * self.d_model)

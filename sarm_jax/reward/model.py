@@ -24,8 +24,9 @@ from sarm_jax.reward.data import PROTOCOL_ORDER
 from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
 
 # Written into every checkpoint's metadata; bumped when a checkpoint of the previous format
-# would load into a different function.  1: attention biases on q, k and v; 2: on q alone.
-CHECKPOINT_FORMAT = 2
+# would load into a different function.  1: attention biases on q, k and v; 2: on q alone;
+# 3: slot-causal attention (`sarm_jax.models.transformer.slot_causal_mask`).
+CHECKPOINT_FORMAT = 3
 
 
 def compute_dtype(name: str):
@@ -123,5 +124,6 @@ def check_format(meta: dict, directory) -> None:
     found = meta.get("format", 2 if meta.get("config", {}).get("model", {}).get("attention_biases") == "q" else 1)
     if found != CHECKPOINT_FORMAT:
         raise ConfigError(f"{directory}: reward-model checkpoint format {found}, but this version reads format "
-                          f"{CHECKPOINT_FORMAT} only (format 1 had attention biases on queries, keys and values); "
-                          "train the model again")
+                          f"{CHECKPOINT_FORMAT} only (format 3: slot-causal attention, each frame slot sees the text "
+                          "and the slots at or before it; format 2: bidirectional attention over slots; format 1: "
+                          "bidirectional, with attention biases on queries, keys and values); train the model again")

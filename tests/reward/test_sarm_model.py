@@ -59,17 +59,25 @@ def test_masked_slots_change_neither_loss_nor_valid_outputs(learner):
 
 
 def test_only_slot_zero_is_positional(learner):
+    """Valid slots' outputs depend on the order of the valid slots, not on their slot indices:
+    moving the masked slots elsewhere, the valid ones keeping their order, changes nothing.
+    (Attention is slot-causal, so reordering valid slots does change outputs; see
+    test_causal_attention.py.)"""
     batch = make_batch()
     batch["mask"][:] = True
-    perm = np.array([0, 3, 1, 6, 2, 5, 4])  # shuffle every slot but the first
-    shuffled = {k: (v[:, perm] if v.ndim >= 2 and v.shape[1] == W else v) for k, v in batch.items()}
-    out, out_s = learner.predict(batch), learner.predict(shuffled)
+    batch["mask"][:, 2:4] = False
+    move = np.array([0, 1, 4, 5, 2, 3, 6])  # new slots 2, 3 <- valid 4, 5; new 4, 5 <- masked 2, 3
+    moved = {k: (v[:, move] if v.ndim >= 2 and v.shape[1] == W else v) for k, v in batch.items()}
+    valid = moved["mask"]
+    out, out_m = learner.predict(batch), learner.predict(moved)
     for key in ("tau", "progress", "stage_probs"):
-        np.testing.assert_allclose(np.asarray(out[key])[:, perm], np.asarray(out_s[key]), atol=1e-5)
-    # Moving the episode-start frame away from slot 0 does change the outputs.
-    swap = np.array([1, 0, 2, 3, 4, 5, 6])
-    swapped = {k: (v[:, swap] if v.ndim >= 2 and v.shape[1] == W else v) for k, v in batch.items()}
-    assert not np.allclose(np.asarray(out["tau"])[:, swap], np.asarray(learner.predict(swapped)["tau"]), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(out[key])[:, move][valid], np.asarray(out_m[key])[valid], atol=1e-5)
+    # The episode-start embedding is used.
+    tree = learner.param_tree()["stage"]
+    start = tree["backbone"]["start_pos_embed"]
+    flat = {**tree, "backbone": {**tree["backbone"], "start_pos_embed": jnp.zeros_like(start)}}
+    logits, logits_flat = (np.asarray(learner.stage_model.apply({"params": p}, batch)) for p in (tree, flat))
+    assert not np.allclose(logits, logits_flat, atol=1e-4)
 
 
 def test_each_sample_routes_to_its_own_protocol_head(learner):
