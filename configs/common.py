@@ -66,6 +66,7 @@ def reward_config() -> ml_collections.ConfigDict:
     c.train.checkpoint_every_steps = 1000
     c.train.halt_after_steps = -1  # > 0: stop after this step (the run resumes later)
     c.train.progress = True
+    c.train.resume = True  # False: start over, deleting the workdir's checkpoints
 
     c.evals = ("demo_mse", "rollouts")  # sarm_jax.evaluators, run in this order
     c.eval = ml_collections.ConfigDict()

@@ -60,3 +60,13 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def stored_metadata(directory: str | Path) -> dict | None:
+    """The metadata of the checkpoints in `directory`, or None when it holds no finished
+    checkpoint (or no metadata), so there is nothing to resume.  Reads only: creates nothing."""
+    directory = Path(directory)
+    path = directory / METADATA
+    if not path.exists() or not ocp.utils.checkpoint_steps(directory):
+        return None
+    return json.loads(path.read_text())

@@ -35,6 +35,7 @@ import numpy as np
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
+from sarm_jax.reward.compat import check_dataset
 from sarm_jax.reward.data import EmbeddingStore, RewardData, WindowInputs, load_frozen_encoder, open_store
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.predict import predict_frames
@@ -150,11 +151,8 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
         raise ConfigError(f"an encoder was passed, but the model's encoder is {cfg.encoder.kind!r},"
                           " not a frozen CLIP")
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
+    check_dataset(model, learner, ds)
     metas = [ds.metadata(i) for i in range(len(ds))]
-    unknown = sorted({m["task"] for m in metas} - set(model.texts))
-    if unknown and cfg.encoder.kind != "clip":
-        raise ConfigError(f"{ds.path}: tasks {unknown[:3]} were not in the reward model's training data, "
-                          "and its learned text table cannot embed them")
     texts = model.texts_for(m["task"] for m in metas)
     if encoder is None and cfg.encoder.kind == "clip":
         encoder = load_frozen_encoder(cfg)

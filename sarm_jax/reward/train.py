@@ -5,7 +5,8 @@
      them) and the hold-out splits (same priors), builds a frame store per dataset;
   2. trains (AdamW, warmup + cosine, gradient clipping, masked losses) with data parallelism
      over all devices, checkpointing every `train.checkpoint_every_steps` and resuming from
-     the latest checkpoint in the workdir;
+     the latest checkpoint in the workdir (after checking that the workdir's model is the one
+     this run builds, `reward.compat`; `train.resume=False` deletes its checkpoints instead);
   3. evaluates on the hold-out periodically and, at the end, runs the evaluators of
      `config.evals` (`sarm_jax.evaluators`), and writes the loss curves.
 
@@ -19,6 +20,7 @@ import csv
 import io
 import json
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -26,9 +28,11 @@ import jax
 
 from sarm_jax import parallel, plotting
 from sarm_jax.checkpoints import Checkpointer
+from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.evaluators import evaluate
 from sarm_jax.fileio import atomic_write_json, atomic_write_text
+from sarm_jax.reward import compat
 from sarm_jax.reward.data import WindowInputs, load_reward_data
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.sarm_learner import count_params
@@ -67,6 +71,9 @@ def _evaluate_trained_elsewhere(config, data, workdir: Path) -> dict[str, float]
     source = Path(config.eval.checkpoint)
     source = source if source.is_absolute() else (workdir / source).resolve()
     model, learner = RewardModel.from_checkpoint(source)
+    for name in data.stores:
+        compat.check_dataset(model, learner, EpisodeDataset.open(Path(config.data.datasets[name].path).expanduser(),
+                                                                 quiet=True), run_config=config)
     print(f"evaluating the model trained in {source}")
     return {"steps": float(int(learner.step)), **evaluate(config, model, data, learner, workdir)}
 
@@ -105,6 +112,8 @@ def _evaluate_batch(eval_step, learner, batch) -> dict[str, float]:
 def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     workdir = Path(workdir)
     parallel.maybe_initialize_distributed()
+    if not config.eval.get("checkpoint", ""):
+        compat.check_workdir(config, workdir)  # before the data work: the config alone
     data = load_reward_data(config)
     for text in data.summaries.values():
         print(text)
@@ -128,8 +137,13 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
     print(f"reward model ({model.kind}): {count_params(learner.params) / 1e6:.2f}M parameters, "
           f"{len(data.train)} train / {len(data.holdout)} hold-out episodes, {sampler.num_frames} train frames, "
           f"{total_steps} steps of batch {batch_size} on {mesh.devices.size} device(s)")
+    metadata = model.metadata(example, total_steps)
+    compat.check_workdir(config, workdir, metadata)  # nothing is written into the workdir before this
+    if not t.get("resume", True) and (workdir / "checkpoints").exists():
+        print(f"train.resume=False: deleting {workdir / 'checkpoints'} and starting over")
+        shutil.rmtree(workdir / "checkpoints")
     ckpt = Checkpointer(workdir / "checkpoints")
-    ckpt.save_metadata(model.metadata(example, total_steps))
+    ckpt.save_metadata(metadata)
     learner = parallel.replicate(_resumed(ckpt, learner), mesh)
     start = int(learner.step)
     update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
@@ -165,8 +179,10 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
             if not all(math.isfinite(v) for v in scalars.values()):
                 writer.close()
                 raise TrainingError(
-                    f"non-finite training loss at step {done} ({scalars}); stopped. The last good checkpoint "
-                    f"(step {last_good}) is kept in {ckpt.directory}. Lower train.learning_rate or check the data."
+                    f"non-finite training loss at step {done} ({scalars}); stopped. "
+                    + (f"The last good checkpoint (step {last_good}) is kept in {ckpt.directory}. " if last_good is not None
+                       else "No checkpoint was written yet. ")
+                    + "Lower train.learning_rate or check the data."
                 )
             entry = {"step": done, **scalars}
             if done > timed[0]:  # not when the first logged step is the first step run

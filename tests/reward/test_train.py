@@ -91,13 +91,20 @@ def test_checkpoint_of_another_format_is_refused(data_dir, tmp_path):
     train_and_evaluate(tiny_config(data_dir, max_steps=2, checkpoint_every_steps=2), str(tmp_path))
     meta_path = tmp_path / "checkpoints/model_metadata.json"
     meta = json.loads(meta_path.read_text())
-    assert meta["format"] == CHECKPOINT_FORMAT == 2
-    del meta["format"]  # written before the field, with biases on queries, keys and values
-    meta["config"]["model"]["attention_biases"] = "qkv"
+    assert meta["format"] == CHECKPOINT_FORMAT == 3
+    meta["format"] = 2  # bidirectional attention over slots
     meta_path.write_text(json.dumps(meta))
-    with pytest.raises(configlib.ConfigError, match=r"checkpoint format 1, but this version reads format 2 only"):
+    with pytest.raises(configlib.ConfigError, match=r"checkpoint format 2, but this version reads format 3 only "
+                                                    r"\(format 3: slot-causal .*format 2: bidirectional attention"):
         RewardModel.from_checkpoint(tmp_path)
-    meta["config"]["model"]["attention_biases"] = "q"  # the previous main's default: format 2
+    del meta["format"]  # written before the field: format 2 with query-only biases, else format 1
+    for biases, found in (("q", 2), ("qkv", 1)):
+        meta["config"]["model"]["attention_biases"] = biases
+        meta_path.write_text(json.dumps(meta))
+        with pytest.raises(configlib.ConfigError, match=rf"checkpoint format {found}, but this version reads format 3"):
+            RewardModel.from_checkpoint(tmp_path)
+    del meta["config"]["model"]["attention_biases"]
+    meta["format"] = 3
     meta_path.write_text(json.dumps(meta))
     model, learner = RewardModel.from_checkpoint(tmp_path)
     assert int(learner.step) == 2
@@ -266,3 +273,10 @@ def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path,
     b = c.train.batch_size
     # steps 2 (timed from 1), 3-4, 5 (after the save at 4): one second a step
     assert [h.get("samples_per_s") for h in history] == [b, b, b]
+
+
+def test_non_finite_loss_without_a_checkpoint_says_so(data_dir, tmp_path):
+    c = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=100, log_every_steps=1, learning_rate=math.inf)
+    with pytest.raises(TrainingError, match=r"stopped\. No checkpoint was written yet\."):
+        train_and_evaluate(c, str(tmp_path))
+    assert not list((tmp_path / "checkpoints").glob("[0-9]*"))
