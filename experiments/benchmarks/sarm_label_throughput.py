@@ -44,14 +44,12 @@ Modes
   loop's own `seconds` from the label json written by label_dataset (both heads; it includes
   the predict function's trace/compile) and the cache build's `build_stats` (decode + encode +
   write, including the CLIP image function's trace/compile).
-  Each cached call runs `--cached-repeats` times and each encode call (warm-up and main, and
-  per variant) `--encode-repeats` times from no cache; the fastest counts, and the steady rate
+  Each cached call runs `--cached-repeats` times and each encode call (warm-up and main)
+  `--encode-repeats` times from no cache; the fastest counts, and the steady rate
   from the median wall clocks is printed beside it (single runs vary widely).
   `--decode-threads` first times decoding alone with each thread count (`--decode-processes`:
   worker-process count); `--clip-probe` times the CLIP image function alone; `--cprofile`
-  writes the main thread's profile of the (first) encode call.  `--variants="decode_workers=8;assemble=device"` runs
-  the encode case again (warm-up and main datasets, caches removed first) under each set of
-  `config.data` fields, in the same process, after the main plan.
+  writes the main thread's profile of the (first) encode call.
 Everything is written under `<workdir>/sarm_label_bench/` (default: a temporary directory) and
 removed at the end unless `--keep`.  `--budget-s` skips the phases that would start after that
 many seconds (they are listed), so a run fits a time limit.

@@ -2,16 +2,13 @@
 
 Reading one array_record record of an RLDS episode (tens of MB) allocates about six buffers of
 the record's size inside array_record/riegeli and pybind11.  glibc serves each allocation that
-large with a fresh mmap and unmaps it on free, so every read page-faults all of them in again:
-on a 2-core CPU, 66,000 minor faults and ~90 of the 150 ms a 45 MB record takes, and the faults
-of parallel decode threads contend in the kernel.  `retained_heap()` makes glibc serve large
+large with a fresh mmap and unmaps it on free, so every read page-faults all of them in again
+(most of a large record's read time on a 2-core CPU), and the faults of parallel decode threads
+contend in the kernel.  `retained_heap()` makes glibc serve large
 allocations from its heap and keep freed memory there for the block, so the buffers of one
-read are reused by the next (measured there, 300-frame 224x224 episodes: 1 decode thread
-2,200 -> 3,000 frames/s, 2 threads 3,900 -> 5,200; the cache build with 2 decode threads and
-an instant encoder 3,500 -> 5,100).  In threads it helps less than it could: on an H100 host
-(16 cores) decoding alone under it ran at 1,917 / 4,592 / 5,718 frames/s with 1 / 4 / 15
-threads, and on the 2-core CPU a read in a worker thread still page-faults about 1.3x the
-record's size; `decode_pool` decodes in single-threaded worker processes instead.
+read are reused by the next (decode rates in experiments/benchmarks/RESULTS.md).  In threads
+it helps less than it could: a read in a worker thread still page-faults about 1.3x the
+record's size, so on many-core hosts `decode_pool` decodes in single-threaded worker processes.
 
 The settings are process-wide while the block runs (every thread's allocations); afterwards
 mmap use is restored and the kept memory returned to the system (`malloc_trim`); glibc no

@@ -143,9 +143,9 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     written to `output` (default <dataset>/progress/) as <name>.npz + <name>.json; returns the
     npz path.  A CLIP model's embedding cache is built first if missing or stale (`build_cache`),
     and episodes it finishes are labelled while later ones encode.
-    `encoder`: the model's frozen encoder, already loaded (`reward_data.load_frozen_encoder`), to
-    label several datasets without reloading and re-fingerprinting it each time (about 2.3 s of
-    each call on an H100 host for ViT-B/32); default: loaded here."""
+    `encoder`: the model's frozen encoder, already loaded (`reward.data.load_frozen_encoder`), to
+    label several datasets without reloading and re-fingerprinting it each time (seconds per
+    call for ViT-B/32); default: loaded here."""
     cfg = model.config
     if encoder is not None and cfg.encoder.kind != "clip":
         raise ConfigError(f"an encoder was passed, but the model's encoder is {cfg.encoder.kind!r},"
