@@ -13,7 +13,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: demo test setup lock system-deps clean
 
-# Main job (about 15-20 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
+# Main job (about 21 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
 # SARM and ReWiND trained and evaluated (table + pictures); per-frame progress labels.
 demo: $(STAMP)
 	$(PY) launch.py --config=configs/label_demo.py:smoke --workdir=$(WORKDIR)/annotation_labels
