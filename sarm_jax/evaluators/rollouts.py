@@ -101,7 +101,7 @@ def evaluate_rollouts(ctx: EvalContext) -> dict:
     if rollouts_cfg is None or not rollouts_cfg.get("path", ""):
         return out
     metas = add_eval_dataset(config, data, "rollouts", rollouts_cfg.path)
-    missing = [m["episode_id"] for m in metas if m["tags"].get("outcome") not in ("SE", "PSE", "FE")]
+    missing = [m["episode_id"] for m in metas if m["tags"].get("outcome") not in CLASSES]
     if missing:
         raise ConfigError(f"rollouts {missing[:3]} in {rollouts_cfg.path} have no tags['outcome'] in SE/PSE/FE")
     if vb:
@@ -114,7 +114,7 @@ def evaluate_rollouts(ctx: EvalContext) -> dict:
     truth = [m["tags"]["outcome"] for m in metas]
     report = rollout_report(predicted, truth)
     out["rollout_rho"] = report["rho"]
-    for c in ("SE", "PSE", "FE"):
+    for c in CLASSES:
         out[c] = f"{report[c + '_correct']}/{report[c + '_total']}"
     shown: dict[str, int] = {}
     for m, y, label in zip(metas, predicted, report["labels"]):

@@ -20,6 +20,7 @@ tasks with the model's, naming the dataset and each field.
 from __future__ import annotations
 
 import fnmatch
+import functools
 import json
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -57,14 +58,20 @@ class _NotSet:
 _ABSENT = _NotSet()
 
 
-def _default(key: str) -> Any:
-    """The value of `key` in the common reward config, or _ABSENT (also where the repository's
-    configs/ is not importable)."""
+@functools.lru_cache(maxsize=1)
+def _common_config() -> dict | None:
+    """The common reward config as JSON, built once; None where the repository's configs/ is
+    not importable."""
     try:
         from configs import common
     except ImportError:
-        return _ABSENT
-    node: Any = _plain(common.reward_config().to_dict())
+        return None
+    return _plain(common.reward_config().to_dict())
+
+
+def _default(key: str) -> Any:
+    """The value of `key` in the common reward config, or _ABSENT."""
+    node: Any = _common_config()
     for part in key.split("."):
         if not isinstance(node, dict) or part not in node:
             return _ABSENT
