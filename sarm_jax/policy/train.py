@@ -139,7 +139,10 @@ def _evaluate(config, evaluator, learner, step: int, workdir: Path) -> dict:
 
     env, max_steps, run = evaluator
     t0 = time.perf_counter()
-    results, trace = jax.device_get(run(learner, eval_keys(int(config.eval.seed), int(config.eval.worlds))))
+    # Acting does not depend on the training mode, a static field: with it fixed, BC and RA-BC
+    # policies of one shape share the compiled rollout.
+    policy = learner.replace(mode="bc")
+    results, trace = jax.device_get(run(policy, eval_keys(int(config.eval.seed), int(config.eval.worlds))))
     seconds = time.perf_counter() - t0
     summary = summarize(results, max_steps=max_steps, step_limits=tuple(config.eval.get("step_limits", ())) or None,
                         dt=float(env.dt))

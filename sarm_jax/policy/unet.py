@@ -12,6 +12,10 @@ residual blocks in the middle; L-1 decoder levels that concatenate the matching 
 apply two residual blocks and upsample by 2 (a transposed convolution); a final conv block and a
 1x1 convolution back to A channels. Convolutions have kernel ``kernel_size`` (5), GroupNorm
 ``n_groups`` (8) groups and Mish. The horizon must be divisible by 2^(L-1).
+
+The 1-D convolutions (`Conv1d`) are one matrix product over the k shifted copies of the input
+stacked along channels, with nn.Conv's parameter shapes and initialisers: for horizons of
+4-16 steps this beats XLA's convolution lowering (RESULTS.md, "Diffusion policy").
 """
 
 from __future__ import annotations
@@ -46,6 +50,34 @@ class StepEmbedding(nn.Module):
         return nn.Dense(self.dim, dtype=self.dtype)(jax.nn.mish(x))
 
 
+class Conv1d(nn.Module):
+    """``y[t] = sum_i x[s t + i - pad_left] W[i] + b`` over [B, T, C] (zero padding), i < k.
+
+    Parameters ``kernel`` [k, C, features] and ``bias`` [features] as nn.Conv's (LeCun-normal,
+    zeros); inputs and kernel cast to ``dtype``. ``padding`` (left, right) defaults to k // 2
+    on both sides ("same" for odd k at stride 1)."""
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    padding: tuple[int, int] | None = None
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        k, s, c = self.kernel_size, self.stride, x.shape[-1]
+        w = self.param("kernel", nn.initializers.lecun_normal(), (k, c, self.features)).astype(self.dtype)
+        b = self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(self.dtype)
+        x = x.astype(self.dtype)
+        left, right = (k // 2, k // 2) if self.padding is None else self.padding
+        if k == 1 and left == right == 0:
+            return x[:, ::s] @ w[0] + b
+        x = jnp.pad(x, ((0, 0), (left, right), (0, 0)))
+        n = (x.shape[1] - k) // s + 1
+        cols = jnp.concatenate([x[:, i:i + s * (n - 1) + 1:s] for i in range(k)], axis=-1)  # [B, n, k C]
+        return cols @ w.reshape(k * c, self.features) + b
+
+
 class Conv1dBlock(nn.Module):
     """Conv (same padding) -> GroupNorm -> Mish."""
 
@@ -56,7 +88,7 @@ class Conv1dBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = nn.Conv(self.features, (self.kernel_size,), padding=[(self.kernel_size // 2,) * 2], dtype=self.dtype)(x)
+        x = Conv1d(self.features, self.kernel_size, dtype=self.dtype)(x)
         # torch's GroupNorm epsilon; the statistics are reduced in float32 under bfloat16 too.
         x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
         return jax.nn.mish(x)
@@ -78,7 +110,7 @@ class ConditionalResidualBlock1D(nn.Module):
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         h = scale * h + bias
         h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype)(h)
-        skip = x if x.shape[-1] == self.features else nn.Conv(self.features, (1,), dtype=self.dtype)(x)
+        skip = x if x.shape[-1] == self.features else Conv1d(self.features, 1, dtype=self.dtype)(x)
         return h + skip
 
 
@@ -115,7 +147,7 @@ class ConditionalUnet1D(nn.Module):
             h = block(d)(h, cond)
             skips.append(h)
             if i < levels - 1:
-                h = nn.Conv(d, (3,), strides=(2,), padding=[(1, 1)], dtype=self.dtype)(h)
+                h = Conv1d(d, 3, stride=2, padding=(1, 1), dtype=self.dtype)(h)
         for _ in range(2):
             h = block(self.down_dims[-1])(h, cond)
         for d in reversed(self.down_dims[:-1]):
@@ -125,4 +157,4 @@ class ConditionalUnet1D(nn.Module):
             # Kernel 4, stride 2: torch's ConvTranspose1d(d, d, 4, 2, padding=1), length x2.
             h = nn.ConvTranspose(d, (4,), strides=(2,), padding=[(2, 2)], dtype=self.dtype)(h)
         h = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype)(h)
-        return nn.Conv(self.action_dim, (1,), dtype=self.dtype)(h)
+        return Conv1d(self.action_dim, 1, dtype=self.dtype)(h)

@@ -1,6 +1,7 @@
 """PolicyLearner: denoiser shapes, BC = RA-BC at weight 1, zero gradient at weight 0, RA-BC
 statistics and logs, Chi's EMA sequence, DDIM actions, checkpoints and error messages."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +12,7 @@ from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.policy import ema
 from sarm_jax.policy.learner import PolicyLearner
 from sarm_jax.policy.transformer import TransformerDenoiser
-from sarm_jax.policy.unet import ConditionalUnet1D
+from sarm_jax.policy.unet import ConditionalUnet1D, Conv1d
 
 # The issue's known values: deltas, kappa 0.01 -> these weights (mu 0.010875, sigma 0.0224336).
 DELTAS = [0.05, 0.02, 0, -0.01, 0.03, 0.005, 0.012, -0.02]
@@ -31,6 +32,19 @@ def bc():
 @pytest.fixture(scope="module")
 def ra():
     return create("rabc")
+
+
+@pytest.mark.parametrize("k, stride, padding", [(5, 1, None), (3, 2, (1, 1)), (1, 1, None), (4, 1, (3, 0))])
+def test_conv1d_equals_flax_conv_on_the_same_parameters(k, stride, padding):
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 16, 6))
+    ref = nn.Conv(10, (k,), strides=(stride,), padding=[padding or (k // 2, k // 2)])
+    params = ref.init(jax.random.PRNGKey(1), x)
+    ours = Conv1d(10, k, stride=stride, padding=padding)
+    assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, params)
+    want = ref.apply(params, x)
+    got = ours.apply(params, x)
+    assert got.shape == want.shape == (3, (16 + sum(padding or (k // 2, k // 2)) - k) // stride + 1, 10)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-6)
 
 
 def test_denoisers_map_chunks_to_chunks_and_transformer_is_causal():
