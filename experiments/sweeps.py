@@ -17,9 +17,11 @@ Sweeps:
                      hold-out, sparse-only on the dense one); SARM (VB) evaluates the SARM model
                      on copies whose frame brightness is perturbed by up to +-0.3.  Default base:
                      configs/synthetic_sarm.py.
-  frame_gap          gap between observation steps 15 / 30 (paper default) / 60 frames.
+  frame_gap          gap between observation steps: half, the base's, double (the recipe's 30:
+                     15 / 30 / 60 frames; a base gap of 1, the simulated cube-lift's: 1 / 2 / 4).
   layers             4 / 8 (paper default) / 12 transformer layers.
-  observation_steps  4 / 8 / 12 steps at a fixed 8 s horizon (gap 60 / 30 / 20 at 30 fps).
+  observation_steps  4 / 8 / 12 steps over the base's window span (steps x gap; the recipe's
+                     8 x 30 = 8 s at 30 fps: gap 60 / 30 / 20), gaps rounded, at least 1.
   joint_state        with and without the joint-state token.
   wrist_cameras      the top camera alone, or with both wrist cameras.
 The ablations' default base is the paper's recipe, configs/tshirt_sarm.py.
@@ -30,8 +32,6 @@ from pathlib import Path
 from sarm_jax.configlib import ConfigError, load_config, parse_arg
 
 REPO = Path(__file__).resolve().parents[1]
-FPS = 30
-HORIZON_SECONDS = 8
 
 SWEEPS = {
     "table1": [
@@ -42,31 +42,43 @@ SWEEPS = {
         ("wo_rewind", {"window.rewind_prob": 0.0}),
         ("SARM_VB", {"eval.brightness": 0.3, "eval.checkpoint": "../SARM"}),
     ],
-    "frame_gap": [(f"gap{g}", {"window.frame_gap": g}) for g in (15, 30, 60)],
     "layers": [(f"layers{n}", {"model.num_layers": n}) for n in (4, 8, 12)],
-    "observation_steps": [
-        (f"steps{n}", {"window.observation_steps": n, "window.frame_gap": HORIZON_SECONDS * FPS // n})
-        for n in (4, 8, 12)
-    ],
     "joint_state": [("joint_state", {"data.use_joint_state": True}),
                     ("vision_only", {"data.use_joint_state": False})],
     "wrist_cameras": [("top_only", {"data.cameras": ("top",)}),
                       ("top_and_wrists", {"data.cameras": ("top", "left_wrist", "right_wrist")})],
 }
 DEFAULT_BASE = {"table1": "configs/synthetic_sarm.py"}
+
+
+def window_sweeps(window) -> dict:
+    """The sweeps over the observation window, on the base config's own time scale."""
+    g, n = int(window.frame_gap), int(window.observation_steps)
+    gaps = (g // 2, g, 2 * g) if g >= 2 else (g, 2 * g, 4 * g)
+    span = n * g
+    return {
+        "frame_gap": [(f"gap{x}", {"window.frame_gap": x}) for x in gaps],
+        "observation_steps": [(f"steps{k}", {"window.observation_steps": k,
+                                             "window.frame_gap": max(1, round(span / k))}) for k in (4, 8, 12)],
+    }
+
+
+WINDOW_SWEEPS = ("frame_gap", "observation_steps")
 SUMMARY_COLUMNS = {"table1": ("demo_mse", "rollout_rho", "SE", "PSE", "FE", "holdout_episodes", "steps")}
 
 
 def get_config(arg=None):
-    a = parse_arg(arg, base="", base_arg="", **{name: False for name in SWEEPS})
-    chosen = [name for name in SWEEPS if a[name]]
+    names = sorted({*SWEEPS, *WINDOW_SWEEPS})
+    a = parse_arg(arg, base="", base_arg="", **{name: False for name in names})
+    chosen = [name for name in names if a[name]]
     if len(chosen) != 1:
-        raise ConfigError(f"name one sweep after ':' (e.g. experiments/sweeps.py:table1); sweeps: {sorted(SWEEPS)}")
+        raise ConfigError(f"name one sweep after ':' (e.g. experiments/sweeps.py:table1); sweeps: {names}")
     name = chosen[0]
     base = Path(a.base or DEFAULT_BASE.get(name, "configs/tshirt_sarm.py"))
     base = base if base.is_absolute() else REPO / base
     config = load_config(f"{base}:{a.base_arg}" if a.base_arg else str(base))
-    config.sweep = [{"name": variant, "overrides": dict(overrides)} for variant, overrides in SWEEPS[name]]
+    variants = window_sweeps(config.window)[name] if name in WINDOW_SWEEPS else SWEEPS[name]
+    config.sweep = [{"name": variant, "overrides": dict(overrides)} for variant, overrides in variants]
     if name == "table1":
         # Every variant reads the same generated datasets and rollouts, one level above its workdir.
         for dataset in config.data.datasets.keys():

@@ -93,13 +93,13 @@ def test_other_config_kinds(spec, field, value, message):
 def test_every_shipped_config_and_sweep_variant_passes():
     sys.path.insert(0, str(REPO))
     try:
-        from experiments.sweeps import SWEEPS
+        from experiments.sweeps import SWEEPS, WINDOW_SWEEPS
     finally:
         sys.path.remove(str(REPO))
     specs = [f"{f}{arg}" for f in sorted(glob.glob(str(REPO / "configs/*.py")))
              if not f.endswith(("__init__.py", "common.py")) for arg in ("", ":smoke")]
     specs += [f"{REPO / 'experiments/sweeps.py'}:{name},base={REPO / 'configs/sim_sarm.py'},base_arg=smoke"
-              for name in SWEEPS]
+              for name in sorted({*SWEEPS, *WINDOW_SWEEPS})]
     for spec in specs:
         c = configlib.load_config(spec)
         for name, cfg in launcher.sweep_variants(c) if c.get("sweep", None) else [("", c)]:

@@ -166,6 +166,21 @@ def test_paper_ablation_sweeps_resolve_against_the_recipe(name, key, values):
         assert [v.window.observation_steps * v.window.frame_gap for _, v in variants] == [240] * 3
 
 
+@pytest.mark.parametrize("base_arg, gaps, span", [("", (1, 2, 4), 8), ("unload", (1, 2, 4), 16)])
+def test_window_sweeps_follow_a_simulated_base_time_scale(base_arg, gaps, span):
+    """On the simulated tasks (gap 1 / 2, episodes of a few seconds) the window sweeps scale
+    with the base's gap and span instead of the recipe's 15/30/60 frames."""
+    arg = f",base_arg={base_arg}" if base_arg else ""
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:frame_gap,base=configs/sim_sarm.py{arg}")
+    base_gap = c.window.frame_gap
+    got = [v.window.frame_gap for _, v in launcher.sweep_variants(c)]
+    assert got == ([base_gap // 2, base_gap, 2 * base_gap] if base_gap >= 2 else list(gaps))
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:observation_steps,base=configs/sim_sarm.py{arg}")
+    windows = [(v.window.observation_steps, v.window.frame_gap) for _, v in launcher.sweep_variants(c)]
+    assert [n for n, _ in windows] == [4, 8, 12] and (8, base_gap) in windows
+    assert all(g == max(1, round(span / n)) for n, g in windows) and 8 * base_gap == span
+
+
 @pytest.mark.parametrize("arg", ["", "layers,frame_gap", "base=configs/sim_sarm.py"])
 def test_sweeps_module_needs_exactly_one_sweep_name(arg):
     with pytest.raises(configlib.ConfigError, match=r"name one sweep after ':'.*'frame_gap', 'joint_state'"):
