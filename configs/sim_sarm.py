@@ -4,6 +4,7 @@ Command:
   python launch.py --config=configs/sim_sarm.py --workdir=workdirs/sim_sarm               # cube-lift
   python launch.py --config=configs/sim_sarm.py:unload --workdir=workdirs/sim_sarm_unload
   python launch.py --config=configs/sim_sarm.py:demo --workdir=workdirs/demo              # ~CPU minutes
+  python launch.py --config=configs/sim_sarm.py:state --workdir=workdirs/sim_sarm_state   # no pixels
   python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py --workdir=workdirs/table1
 
 Generates (once, resumably, into <workdir>/data/) the task's mixed-quality demonstrations of
@@ -21,12 +22,17 @@ Variants (after ':'):
            on a 2-core CPU: about 40 minutes for the Table-1 sweep)
   smoke    a handful of episodes, a tiny model, a few steps (tests)
   rewind   the ReWiND baseline on the same data
+  state    SARM on simulator state instead of pixels (encoder.kind "env_state"): each frame's
+           environment state (the datasets' `environment_state` extra, the env's privileged
+           observation) through a 2-layer MLP, with the joint state; the model the online RA-QL
+           loop scores MJX worlds with, no rendering (sarm_jax/rl/inloop_reward.py).  Combines
+           with the others (e.g. `:smoke,state`); the data are the same sets, images unused.
 """
 
 import ml_collections
 
 from configs import common
-from sarm_jax.configlib import parse_arg
+from sarm_jax.configlib import ConfigError, parse_arg
 
 MIXED = {"expert": 0.4, "average": 0.4, "poor": 0.2}
 
@@ -65,7 +71,10 @@ def _eval_failures(task, per_class):
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, unload=False, demo=False, small=False, smoke=False, rewind=False, resolution=64)
+    arg = parse_arg(arg, unload=False, demo=False, small=False, smoke=False, rewind=False, state=False,
+                    resolution=64)
+    if arg.state and arg.rewind:
+        raise ConfigError("the state variant is SARM's (encoder.kind 'env_state'); the ReWiND baseline reads pixels")
     task = "unload" if arg.unload else "cube_lift"
     n_sparse, n_dense, per_class = 500, 200, EVAL_PER_CLASS
     if arg.demo:
@@ -103,4 +112,7 @@ def get_config(arg=None):
         for name in ("sparse", "dense"):
             c.data.datasets[name].generate.render_processes = 1
         c.eval.rollouts.generate.render_processes = 1
+    if arg.state:
+        # The embedding MLP as wide as the transformer.
+        c.encoder = ml_collections.ConfigDict({"kind": "env_state", "hidden_dim": c.model.d_model})
     return c

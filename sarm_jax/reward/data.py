@@ -3,7 +3,8 @@
 One run trains on the union of several datasets, each annotated under its own protocol (the
 paper: a sparse dataset and a dense one).  Priors are estimated on the training splits; the
 hold-out episodes are labelled with the same priors.  Per-frame arrays come from a `FrameStore`
-per dataset, so building a batch is a gather of rows, never a decode.
+per dataset, so building a batch is a gather of rows, never a decode.  The env_state encoder
+reads each frame's `environment_state` extra beside the joint state (`EnvStateStore`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from sarm_jax.data import annotations as ann
 from sarm_jax.data.frame_store import FrameStore
 from sarm_jax.data.labels import EpisodeLabels, build_labels
 from sarm_jax.data.rlds import EpisodeDataset, format_summary
+from sarm_jax.policy.observations import ENV_STATE as ENV_STATE_EXTRA
+from sarm_jax.reward.sarm import ENV_STATE
 
 # Protocols in a fixed order: the model's head index of a protocol is its position here.
 PROTOCOL_ORDER = ("sparse", "dense")
@@ -47,6 +50,58 @@ class EmbeddingStore:
         return np.asarray(self.cache.text_embeddings(texts), np.float32)
 
 
+def reads_images(kind: str) -> bool:
+    """Whether an encoder kind reads camera frames (clip, conv) rather than simulator state."""
+    return kind in ("clip", "conv")
+
+
+class EnvStateStore:
+    """A dataset's joint state (its `FrameStore`) and per-frame environment state, through the
+    `FrameStore` interface; `gather` adds "env_state" [..., P].
+
+    The environment state is read once, when the store opens, into one array with the frame
+    store's row order (tens of floats a frame)."""
+
+    def __init__(self, frames: FrameStore, env_state: np.ndarray):
+        if len(env_state) != int(frames.lengths.sum()):
+            raise ConfigError(f"{frames.root}: {int(frames.lengths.sum())} frames, but {len(env_state)} rows of"
+                              f" {ENV_STATE_EXTRA!r}")
+        self.frames = frames
+        self.root = frames.root
+        self.env_state = env_state
+
+    @classmethod
+    def open(cls, ds, frames: FrameStore, name: str) -> "EnvStateStore":
+        """The store of dataset `ds` (named `name` in the config) over its built frame store."""
+        check_env_state(ds, name)
+        rows = [ds.episode(ds.index_of(e)).extras[ENV_STATE_EXTRA] for e in frames.episode_ids]
+        return cls(frames, np.concatenate(rows).astype(np.float32, copy=False))
+
+    def flat_index(self, episode_ids, frames):
+        return self.frames.flat_index(episode_ids, frames)
+
+    def gather(self, rows, cameras=()):
+        out = self.frames.gather(rows)
+        out[ENV_STATE] = self.env_state[rows.reshape(-1)].reshape(rows.shape + self.env_state.shape[1:])
+        return out
+
+
+def check_env_state(ds, name: str, size: int | None = None) -> None:
+    """Raises ConfigError, in one line naming the dataset, an episode and the field, when the
+    episodes of `ds` carry no per-frame environment state, or (with `size`, what a trained
+    model reads) one of another size.  The dataset schema gives every episode the same extras."""
+    first = ds.episode_ids[0] if len(ds) else "(none)"
+    where = f"dataset {name!r} ({ds.path}), episode {first!r}"
+    shape = ds.schema.extras.get(ENV_STATE_EXTRA)
+    if shape is None:
+        raise ConfigError(
+            f"{where}: no field 'extras/{ENV_STATE_EXTRA}', which encoder.kind {ENV_STATE!r} reads (its extras:"
+            f" {sorted(ds.schema.extras) or 'none'}); the simulated generator (sarm_jax/envs/generate.py) writes it")
+    if size is not None and tuple(shape) != (size,):
+        raise ConfigError(f"{where}: field 'extras/{ENV_STATE_EXTRA}' has per-frame shape {list(shape)}, but the"
+                          f" reward model reads [{size}] (another task or env version)")
+
+
 def load_frozen_encoder(config):
     from sarm_jax.models import clip
 
@@ -67,10 +122,12 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
     (other stores are built before use)."""
     kind = config.encoder.kind
     cameras = tuple(config.data.cameras)
-    missing = [c for c in cameras if c not in ds.schema.cameras] if kind != "state" else []
+    missing = [c for c in cameras if c not in ds.schema.cameras] if reads_images(kind) else []
     if missing:
         raise ConfigError(f"dataset {name!r} ({ds.path}) lacks cameras {missing}; it has {list(ds.schema.cameras)}")
     cache_dir = config.data.get("cache_dir", "") or ""
+    if kind == ENV_STATE:
+        check_env_state(ds, name)  # before any store is built
     if kind == "clip":
         from sarm_jax.data.embeddings import build_cache
 
@@ -79,8 +136,9 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
                                           progress=bool(config.get("train", {}).get("progress", True))))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
     conv = kind == "conv"
-    return FrameStore.build(ds, base / f"frame_store_{name}", cameras=cameras if conv else (),
-                            image_size=config.encoder.get("image_size", None) if conv else None)
+    store = FrameStore.build(ds, base / f"frame_store_{name}", cameras=cameras if conv else (),
+                             image_size=config.encoder.get("image_size", None) if conv else None)
+    return EnvStateStore.open(ds, store, name) if kind == ENV_STATE else store
 
 
 @dataclasses.dataclass
@@ -142,7 +200,7 @@ def load_reward_data(config) -> RewardData:
         unknown = [n for n in chosen if n not in names]
         if unknown:
             raise ConfigError(f"{field} names datasets {unknown} that data.datasets lacks; it has {names}")
-    cameras = tuple(config.data.cameras) if config.encoder.kind != "state" else ()
+    cameras = tuple(config.data.cameras) if reads_images(config.encoder.kind) else ()
     train_records, holdout_records, stores, summaries, datasets = {}, [], {}, {}, {}
     declared = {k: tuple(v) for k, v in (config.get("protocols") or {}).items()}
     for name in names:
@@ -252,28 +310,23 @@ class WindowInputs:
         ep = batch["episode"]
         rows = self._offset[ep][:, None] + batch["indices"]
         b, w = rows.shape
-        state = None
-        frames = None
+        per_frame = {}  # "state", and "frames" or "env_state" where the encoder reads them
         for s, store in enumerate(self._stores):
             sel = self._store_idx[ep] == s
             if not sel.any():
                 continue
-            got = store.gather(rows[sel], self.data.cameras if self.encoder in ("conv", "clip") else ())
-            if state is None:
-                state = np.zeros((b, w) + got["state"].shape[2:], np.float32)
-            state[sel] = got["state"]
-            if "frames" in got:
-                if frames is None:
-                    frames = np.zeros((b, w) + got["frames"].shape[2:], got["frames"].dtype)
-                frames[sel] = got["frames"]
+            got = store.gather(rows[sel], self.data.cameras if reads_images(self.encoder) else ())
+            for key, value in got.items():
+                if key not in per_frame:
+                    per_frame[key] = np.zeros((b, w) + value.shape[2:], np.float32 if key == "state" else value.dtype)
+                per_frame[key][sel] = value
         out = {
-            "state": state,
+            "state": per_frame.pop("state"),
             "mask": batch["mask"],
             "text_id": self._text_map[batch["text_id"]],
             "protocol": batch["protocol"] if protocol is None else protocol,
         }
-        if frames is not None:
-            out["frames"] = frames
+        out.update(per_frame)
         if self._text_table is not None:
             out["text"] = self._text_table[out["text_id"]]
         for key in ("stage", "tau", "progress"):

@@ -44,9 +44,11 @@ from sarm_jax.data.frame_store import dataset_fingerprint
 from sarm_jax.data.rlds import DatasetError, EpisodeDataset
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
 from sarm_jax.reward.compat import check_dataset
-from sarm_jax.reward.data import EmbeddingStore, RewardData, WindowInputs, load_frozen_encoder, open_store
+from sarm_jax.reward.data import (EmbeddingStore, RewardData, WindowInputs, check_env_state, load_frozen_encoder,
+                                  open_store, reads_images)
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.predict import predict_frames
+from sarm_jax.reward.sarm import ENV_STATE, env_state_dim
 
 
 class LabelFileError(DatasetError):
@@ -183,7 +185,7 @@ def _store_name(cfg, path: Path) -> str:
 def _label_inputs(model, store, episodes, texts) -> WindowInputs:
     """Model inputs of the windows of `episodes` (ids "label/<episode>"), read from `store`."""
     cfg = model.config
-    cameras = tuple(cfg.data.cameras) if cfg.encoder.kind != "state" else ()
+    cameras = tuple(cfg.data.cameras) if reads_images(cfg.encoder.kind) else ()
     data = RewardData(model.protocol_names, model.proportions, [], [], {"label": store}, cameras, {})
     return WindowInputs(data, episodes, texts, cfg.encoder.kind)
 
@@ -210,6 +212,8 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
                           " not a frozen CLIP")
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     check_dataset(model, learner, ds)
+    if cfg.encoder.kind == ENV_STATE:
+        check_env_state(ds, _store_name(cfg, Path(ds.path)), env_state_dim(learner.param_tree()))
     metas = [ds.metadata(i) for i in range(len(ds))]
     texts = model.texts_for(m["task"] for m in metas)
     if encoder is None and cfg.encoder.kind == "clip":

@@ -20,7 +20,9 @@ import numpy as np
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.sampling import WindowSpec
+from sarm_jax.models.param_storage import as_layout, as_tree_layout
 from sarm_jax.reward.data import PROTOCOL_ORDER
+from sarm_jax.reward.sarm import ENV_STATE
 from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
 
 # Written into every checkpoint's metadata; bumped when a checkpoint of the previous format
@@ -45,12 +47,17 @@ def on_gpu() -> bool:
 
 
 def backbone_config(config, text_vocab: int) -> dict:
+    """The backbone's fields (`reward.sarm.backbone_module`); the env_state encoder adds
+    `env_hidden`, its embedding MLP's width (`encoder.hidden_dim`, default d_model)."""
     m = config.model
-    return dict(
+    out = dict(
         d_model=m.d_model, num_layers=m.num_layers, num_heads=m.num_heads, mlp_dim=m.mlp_dim,
         dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
         text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
     )
+    if config.encoder.kind == ENV_STATE:
+        out["env_hidden"] = int(config.encoder.get("hidden_dim", m.d_model))
+    return out
 
 
 class RewardModel:
@@ -84,6 +91,9 @@ class RewardModel:
         key = jax.random.PRNGKey(self.config.seed)
         m = self.config.model
         if self.kind == "rewind":
+            if backbone["encoder"] == ENV_STATE:
+                raise ConfigError(f"encoder.kind {ENV_STATE!r} is built for SARM (model.kind 'sarm'); the ReWiND"
+                                  " baseline reads images or joint state only (encoder.kind 'conv', 'clip' or 'state')")
             from sarm_jax.reward.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, m.head_dim, m.head_layers, packed=on_gpu())
         return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx, m.head_dim,
@@ -111,9 +121,12 @@ class RewardModel:
         config = ml_collections.ConfigDict(meta["config"])
         model = cls(config, meta["protocols"], meta["proportions"], meta["texts"], WindowSpec.from_config(config.window))
         example = {k: np.zeros([1] + shape, dtype) for k, (shape, dtype) in meta["example_shapes"].items()}
-        learner = ckpt.restore(model.create_learner(example, meta["total_steps"]), step)
+        # The template gives the restore only its structure, shapes and dtypes, so it is traced,
+        # not run: initialising parameters eagerly compiles every initializer op by op (seconds).
+        abstract = jax.eval_shape(lambda e: model.create_learner(e, meta["total_steps"]), example)
+        restored = ckpt.restore(jax.eval_shape(as_tree_layout, abstract), step)
         ckpt.close()
-        return model, learner
+        return model, as_layout(jax.device_put(restored), abstract.layout)
 
 
 

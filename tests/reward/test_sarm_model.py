@@ -155,6 +155,42 @@ def test_conv_encoder_on_pixels():
     assert out.shape == (B, W)
 
 
+def test_env_state_encoder_embeds_the_simulator_state_per_frame():
+    """encoder "env_state": each slot's environment state [B, W, P], through a 2-layer MLP, takes
+    an image feature's place beside the joint state.  Masked slots change nothing, a valid slot's
+    state changes the output, and the fused GPU loss (both backbones, embeddings included, stacked
+    and vmapped) is the separate models' loss."""
+    from sarm_jax.models.param_storage import PairedLayout, as_layout
+    from sarm_jax.reward.sarm import env_state_dim
+    batch = make_batch()
+    del batch["frames"], batch["text"]
+    batch["text_id"] = np.array([0, 1, 2, 0], np.int32)
+    batch["env_state"] = np.random.default_rng(1).normal(size=(B, W, 6)).astype(np.float32)
+    args = (jax.random.PRNGKey(0), batch, NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
+            dict(BACKBONE, encoder="env_state", env_hidden=8, text_vocab=3), make_optimizer(1e-3, 1e-3, 100, 5, 1.0))
+    # Created and evaluated under jit: one compile each, not one per op.
+    plain = jax.jit(lambda: SARMLearner.create(*args, head_dim=16))()
+    stage = plain.params["stage"]["backbone"]
+    assert stage["env_embed"]["dense0"]["kernel"].shape == (6, 8)
+    assert stage["env_embed"]["dense1"]["kernel"].shape == (8, 8)
+    assert stage["transformer"]["visual_proj"]["kernel"].shape == (8, BACKBONE["d_model"])
+    assert env_state_dim(plain.params) == 6
+    assert env_state_dim({"backbone": {"visual_proj": {"kernel": np.zeros((4, 4))}}}) is None
+    predict = jax.jit(lambda l, x: l.predict(x)["progress"])
+    y = np.asarray(predict(plain, batch))
+    other = {k: v.copy() for k, v in batch.items()}
+    other["env_state"][~batch["mask"]] = 100.0
+    np.testing.assert_allclose(np.asarray(predict(plain, other))[batch["mask"]], y[batch["mask"]], atol=1e-5)
+    other["env_state"][:, -3] += 1.0  # a valid slot of every window
+    assert not np.allclose(np.asarray(predict(plain, other))[:, -3], y[:, -3], atol=1e-4)
+    # The fused learner of the same parameters, as SARMLearner.create(fused=True) stores them.
+    fused = as_layout(plain, PairedLayout.of(plain.params, ("stage", "subtask"), "backbone"))
+    assert fused.fused and env_state_dim(fused.param_tree()) == 6
+    loss = jax.jit(lambda l, b: l.loss(l.params, b, jax.random.PRNGKey(3))[0])
+    expect = float(loss(plain, batch))
+    assert expect > 0 and float(loss(fused, batch)) == pytest.approx(expect, rel=1e-5)
+
+
 def _args(backbone=BACKBONE, mu_dtype=None, warmup=5):
     return (jax.random.PRNGKey(0), make_batch(), NUM_STAGES, pad_priors([np.full(3, 1 / 3), np.full(5, 0.2)]),
             backbone, make_optimizer(1e-3, 1e-3, 100, warmup, 1.0, mu_dtype=mu_dtype))
@@ -181,6 +217,8 @@ def test_fused_backbones_give_the_same_step_as_separate_models(gt_prob, dropout)
     # The fused step is only used for training; prediction is the sequential inference path.
     np.testing.assert_array_equal(np.asarray(plain.predict(batch)["progress"]),
                                   np.asarray(fused.predict(batch)["progress"]))
+    if dropout:
+        return  # the update path is the same code with or without dropout: compiled once, below
     step = jax.jit(lambda l, b: l.update(b))
     for _ in range(2):
         plain, i1 = step(plain, batch)
