@@ -26,13 +26,14 @@ Variants (after ':'):
            environment state (the datasets' `environment_state` extra, the env's privileged
            observation) through a 2-layer MLP, with the joint state; the model the online RA-QL
            loop scores MJX worlds with, no rendering (sarm_jax/rl/inloop_reward.py).  Combines
-           with the others (e.g. `:smoke,state`); the data are the same sets, images unused.
+           with the others (e.g. `:smoke,state`; `:state,rewind` is ReWiND on the same inputs);
+           the data are the same sets, images unused.
 """
 
 import ml_collections
 
 from configs import common
-from sarm_jax.configlib import ConfigError, parse_arg
+from sarm_jax.configlib import parse_arg
 
 MIXED = {"expert": 0.4, "average": 0.4, "poor": 0.2}
 
@@ -73,8 +74,6 @@ def _eval_failures(task, per_class):
 def get_config(arg=None):
     arg = parse_arg(arg, unload=False, demo=False, small=False, smoke=False, rewind=False, state=False,
                     resolution=64)
-    if arg.state and arg.rewind:
-        raise ConfigError("the state variant is SARM's (encoder.kind 'env_state'); the ReWiND baseline reads pixels")
     task = "unload" if arg.unload else "cube_lift"
     n_sparse, n_dense, per_class = 500, 200, EVAL_PER_CLASS
     if arg.demo:

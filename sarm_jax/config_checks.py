@@ -78,6 +78,7 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("model.dropout", fraction(below_one=True)),  # a rate of 1 zeroes every activation
     ("model.stage_conditioning_gt_prob", fraction()),
     ("encoder.image_size", integer(1)),
+    ("encoder.hidden_dim", integer(1)),
     # Observation windows (every config that samples windows).
     ("window.observation_steps", integer(1)),
     ("window.frame_gap", integer(1)),

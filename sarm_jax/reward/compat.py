@@ -162,6 +162,7 @@ def model_inputs(model, learner) -> dict:
     import jax
 
     from sarm_jax.models.param_storage import as_tree_layout
+    from sarm_jax.reward.data import reads_images
 
     cfg = model.config
     params = jax.eval_shape(lambda l: as_tree_layout(l).params, learner)
@@ -169,7 +170,7 @@ def model_inputs(model, learner) -> dict:
             if "state_proj" in jax.tree_util.keystr(path) and jax.tree_util.keystr(path).endswith("['kernel']")}
     return {
         "encoder": cfg.encoder.kind,
-        "cameras": list(cfg.data.cameras) if cfg.encoder.kind != "state" else [],
+        "cameras": list(cfg.data.cameras) if reads_images(cfg.encoder.kind) else [],
         "joint_state_dim": dims.pop() if len(dims) == 1 else None,
         "protocols": {p: list(v) for p, v in model.protocol_names.items()},
         "tasks": list(model.texts),

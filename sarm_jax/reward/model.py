@@ -91,9 +91,6 @@ class RewardModel:
         key = jax.random.PRNGKey(self.config.seed)
         m = self.config.model
         if self.kind == "rewind":
-            if backbone["encoder"] == ENV_STATE:
-                raise ConfigError(f"encoder.kind {ENV_STATE!r} is built for SARM (model.kind 'sarm'); the ReWiND"
-                                  " baseline reads images or joint state only (encoder.kind 'conv', 'clip' or 'state')")
             from sarm_jax.reward.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, m.head_dim, m.head_layers, packed=on_gpu())
         return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx, m.head_dim,

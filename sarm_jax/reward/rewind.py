@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import optax
 
 from sarm_jax.models.param_storage import PackedLayout, param_tree, store
-from sarm_jax.models.transformer import Backbone, MLPHead
+from sarm_jax.models.transformer import MLPHead
+from sarm_jax.reward.sarm import backbone_module
 from sarm_jax.reward.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
 
 
@@ -27,7 +28,7 @@ class ReWiNDModel(nn.Module):
 
     @nn.compact
     def __call__(self, inputs, deterministic: bool = True):
-        fused = Backbone(**self.backbone, name="backbone")(inputs, None, deterministic)
+        fused = backbone_module(self.backbone)(inputs, None, deterministic)
         return jax.nn.sigmoid(MLPHead(self.head_dim, self.head_layers, 1, name="head")(fused)[..., 0])
 
 

@@ -189,6 +189,11 @@ def test_env_state_encoder_embeds_the_simulator_state_per_frame():
     loss = jax.jit(lambda l, b: l.loss(l.params, b, jax.random.PRNGKey(3))[0])
     expect = float(loss(plain, batch))
     assert expect > 0 and float(loss(fused, batch)) == pytest.approx(expect, rel=1e-5)
+    # ReWiND's single progress model reads the same inputs through the same backbone.
+    from sarm_jax.reward.rewind import ReWiNDLearner
+    rewind = jax.jit(lambda: ReWiNDLearner.create(jax.random.PRNGKey(0), batch, args[4], args[5], head_dim=16))()
+    assert rewind.params["backbone"]["env_embed"]["dense0"]["kernel"].shape == (6, 8)
+    assert np.asarray(jax.jit(lambda l, x: l.predict(x)["progress"])(rewind, batch)).shape == (B, W)
 
 
 def _args(backbone=BACKBONE, mu_dtype=None, warmup=5):

@@ -176,5 +176,5 @@ def test_a_dataset_without_environment_state_is_one_clear_error(trained, tmp_pat
     with pytest.raises(ConfigError, match=r"episode 'other0': field 'extras/environment_state' has per-frame shape"
                                           r" \[9\], but the reward model reads \[22\]"):
         label_dataset(model, learner, path, output=tmp_path / "labels")
-    with pytest.raises(ConfigError, match="the state variant is SARM's"):
-        configlib.load_config(str(REPO / "configs/sim_sarm.py") + ":state,rewind")
+    rewind = configlib.load_config(str(REPO / "configs/sim_sarm.py") + ":smoke,state,rewind")
+    assert (rewind.model.kind, rewind.encoder.kind) == ("rewind", "env_state")
