@@ -4,7 +4,11 @@ BC-pretrained diffusion policy with SARM rewards, against continued BC from the 
 Commands:
   python launch.py --config=configs/raql.py:offline --workdir=workdirs/raql_offline \
       --config.pretrained=workdirs/policy_bc_all --config.data.labels=<dataset>/progress/sarm.npz
+  python launch.py --config=configs/raql.py:online --workdir=workdirs/raql_online \
+      --config.pretrained=workdirs/policy_bc_all --config.data.labels=<dataset>/progress/sarm.npz \
+      --config.online.reward_model=workdirs/sim_sarm_state
   python launch.py --config=configs/raql.py:smoke --workdir=/tmp/raql_smoke
+  python launch.py --config=configs/raql.py:online,smoke --workdir=/tmp/raql_online_smoke
 
 `pretrained` is the workdir of a configs/policy_sim.py run: its `checkpoints/` (latest step) and
 `checkpoints/model_metadata.json` (the policy's config) are restored into a `PolicyLearner`.
@@ -17,14 +21,33 @@ in `rl`) and "bc" (`PolicyLearner.update`). Evaluation: `eval.worlds` MJX worlds
 `eval.every_steps` (the paper: 10 rollouts every 500 steps; 0 worlds: none), success rate and
 discounted return per arm.
 
-Outputs: <arm>/checkpoints/ (the final learner of each arm, "raql" and "bc"), train_log.json
-(both arms' logged losses and evaluations), <arm>/eval_<step>.json (`policy.train`'s
-evaluation summary), metrics.json (written by the launcher).
+The "online" arm (`arms`; `sarm_jax.rl.online`, settings in `online`) starts from the same
+checkpoint and critics as "raql" and alternates rounds: `online.collect_steps` control steps of
+the current EMA actor in `online.worlds` auto-resetting MJX worlds (episodes of
+`online.max_steps`, 0: the task's limit), their chunk transitions into a device replay buffer
+of `online.capacity` (`sarm_jax.rl.replay`), then `online.updates_per_round` RA-QL updates on
+batches whose `online.online_fraction` comes from the buffer and the rest from the offline
+transitions, until `train.num_steps` updates; evaluated as the other arms.
 
-Variants (after ':'): offline (default; the paper's 10k steps) | smoke (no checkpoint needed: the
-tiny UNet policy of configs/policy_sim.py:smoke BC-trained here for 20 steps on the smoke
-cube-lift set generated into the workdir, rewards "given" = 1 on the step that ends a
-successful episode (no label file), 20 updates per arm, no evaluation).
+Rewards: `data.reward` is the per-step kind ("delta" | "progress" of a per-frame progress,
+"given": 1 on the step that ends a successful episode (offline only), "sim": the simulator's
+reward, recomputed from the stored frames offline); the progress comes from
+`data.progress_source`: "model" (offline the labels of `data.labels`, from whole-dataset
+labelling; online a reward model in the loop, `online.reward_model`: a SARM or ReWiND training
+workdir whose encoder reads simulator state, e.g. configs/sim_sarm.py:state, the model that
+wrote `data.labels`) or "height" (the built-in cube-height progress of `sarm_jax.rl.online`, for
+smoke runs). Every arm trains on the same offline transitions.
+
+Outputs: <arm>/checkpoints/ (the final learner of each arm of `arms`), train_log.json (every
+arm's logged losses and evaluations, and the online arm's collection rounds), <arm>/eval_<step>.json
+(`policy.train`'s evaluation summary), metrics.json (written by the launcher).
+
+Variants (after ':'): offline (default; the paper's 10k steps) | online (offline's arms plus the
+online arm in 1,024 worlds) | smoke (no checkpoint needed: the tiny UNet policy of
+configs/policy_sim.py:smoke BC-trained here for 20 steps on the smoke cube-lift set generated
+into the workdir, rewards "given" = 1 on the step that ends a successful episode (no label
+file), 20 updates per arm, no evaluation); online,smoke runs the three arms at that size with
+the online arm in 4 worlds of 40-step episodes and delta rewards of the cube-height progress.
 """
 
 import ml_collections
@@ -52,17 +75,39 @@ def rl_config() -> ml_collections.ConfigDict:
     return r
 
 
+def online_config() -> ml_collections.ConfigDict:
+    """The online arm's settings ([ours] unless marked)."""
+    o = ml_collections.ConfigDict()
+    o.worlds = 1024  # [issue] >= 1,024 MJX worlds collecting in parallel
+    o.collect_steps = 32  # control steps per world per round (one lax.scan)
+    o.updates_per_round = 20  # RA-QL updates after each round (~1,600 env steps per update)
+    o.capacity = 1_000_000  # replay rows (chunk transitions), ~1 KB each on the device
+    o.online_fraction = 0.5  # [RLPD] half of each batch from the buffer, half offline
+    o.reward_model = ""  # the reward model's training workdir (data.progress_source "model")
+    o.max_steps = 0  # episode limit of the collection worlds; 0: the task's (cube-lift: 1,000)
+    o.selection = "ema"  # action selection while collecting (`DiffQLLearner.act`)
+    o.n_candidates = 50
+    o.starts = "all"  # transitions at every frame, as offline; "query": at fresh chunks only
+    o.seed = 20_000  # collection worlds: `online.collect_keys(seed, worlds)`
+    return o
+
+
 def get_config(arg=None):
-    a = parse_arg(arg, offline=False, smoke=False)
+    a = parse_arg(arg, offline=False, online=False, smoke=False)
     if a.offline and a.smoke:
         raise ConfigError("choose one of 'offline' or 'smoke'")
+    if a.offline and a.online:
+        raise ConfigError("choose one of 'offline' or 'online'")
     c = ml_collections.ConfigDict()
     c.job = "sarm_jax.jobs.train_raql:run"
     c.seed = 0
     c.pretrained = ""  # workdir of a configs/policy_sim.py run (required unless smoke)
     c.gamma = 0.995  # [paper]
     c.rl = rl_config()
-    c.data = ml_collections.ConfigDict({"path": "", "labels": "", "label_key": "progress_sparse", "reward": "delta"})
+    c.arms = ("raql", "bc")  # of "raql", "bc", "online"
+    c.data = ml_collections.ConfigDict({"path": "", "labels": "", "label_key": "progress_sparse", "reward": "delta",
+                                        "progress_source": "model"})
+    c.online = online_config()
     c.train = ml_collections.ConfigDict({
         "batch_size": 256,  # [DQL]
         "num_steps": 10_000,  # [paper] 10k fine-tuning steps per arm
@@ -90,10 +135,17 @@ def get_config(arg=None):
         c.policy_config = policy_sim.get_config("smoke")
         c.data = policy_sim.data_entry("cube_lift", smoke=True)
         c.data.reward = "given"  # success tags as a sparse reward: no reward model needed
+        c.data.progress_source = "model"
         c.pretrain.steps = 20
         c.rl.critic_hidden = (32, 32, 32)
         c.rl.num_inference_steps = 2
         c.rl.ema_start = 5
         c.train.update(batch_size=8, num_steps=20, log_every_steps=5, checkpoint_every_steps=10, progress=False)
         c.eval.worlds = 0
+    if a.online:
+        c.arms = ("raql", "bc", "online")
+        if a.smoke:
+            c.data.update(reward="delta", progress_source="height")  # no reward model needed
+            c.online.update(worlds=4, collect_steps=16, updates_per_round=5, capacity=4096, max_steps=40,
+                            n_candidates=4)
     return c

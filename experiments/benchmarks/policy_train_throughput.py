@@ -37,19 +37,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from configs.policy_common import policy_config  # noqa: E402
+from experiments.benchmarks.args import int_list  # noqa: E402
 from sarm_jax.policy.learner import PolicyLearner, train_step  # noqa: E402
 
 # One jitted step for both modes (the mode is static: each compiles once), donating the learner.
 STEP = jax.jit(train_step, donate_argnums=0)
 
 KEYS = ("bc_steps_per_s", "rabc_steps_per_s", "rabc_overhead_pct", "act_latency_ms_median")
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of integers, got {text!r}") from None
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -60,7 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--obs_dim", type=int, default=20)
     p.add_argument("--action_dim", type=int, default=4)
     p.add_argument("--kind", choices=("unet", "transformer"), default="unet")
-    p.add_argument("--down_dims", type=_ints, default=(256, 512, 1024))
+    p.add_argument("--down_dims", type=int_list, default=(256, 512, 1024))
     p.add_argument("--horizon", type=int, default=16)
     p.add_argument("--inference_steps", type=int, default=10)
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto")

@@ -51,3 +51,18 @@ def memory_dataset(lengths, success, progress=None, seed=0) -> PolicyDataset:
         success=np.asarray(success, bool), n_obs_steps=N_OBS, horizon=HORIZON, n_action_steps=N_ACT,
         progress=None if progress is None else np.asarray(progress, np.float32),
         tags=[{"success": "true" if s else "false"} for s in success])
+
+
+def episodes_dataset(obs, action, lengths, success, progress=None, n_obs=N_OBS, horizon=HORIZON,
+                     n_action_steps=N_ACT) -> PolicyDataset:
+    """A `PolicyDataset` held in memory of given frames: ``obs`` [N, D] and ``action`` [N, A] of
+    episodes of ``lengths`` frames back to back, tagged ``success``, with per-frame ``progress``."""
+    lengths = np.asarray(lengths, np.int64)
+    ids = [f"ep{i}" for i in range(len(lengths))]
+    return PolicyDataset(
+        path=pathlib.Path("memory"), episode_ids=ids, dataset_index=np.arange(len(ids)),
+        offsets=np.concatenate([[0], np.cumsum(lengths)]),
+        obs=np.asarray(obs, np.float32), action=np.asarray(action, np.float32),
+        success=np.asarray(success, bool), n_obs_steps=n_obs, horizon=horizon, n_action_steps=n_action_steps,
+        progress=None if progress is None else np.asarray(progress, np.float32),
+        tags=[{"success": "true" if s else "false"} for s in success])

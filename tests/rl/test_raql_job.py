@@ -4,11 +4,15 @@ the RA-QL actor equals continued BC bit for bit: the issue's "eta = 0 is exactly
 through `DiffQLLearner.update` vs `PolicyLearner.update`), success
 rewards come from the tags, and the config refuses what it cannot run."""
 
+import json
+
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-from rl_helpers import ACTION_DIM, OBS_DIM, STATS, memory_dataset, tiny_policy_config, tiny_rl_config
+from rl_helpers import (ACTION_DIM, HORIZON, N_ACT, N_OBS, OBS_DIM, STATS, episodes_dataset, memory_dataset,
+                        tiny_policy_config, tiny_rl_config)
 
 from configs import raql
 from sarm_jax.checkpoints import Checkpointer
@@ -92,3 +96,122 @@ def test_finetune_refuses_a_schedule(tmp_path):
     c.train.lr_schedule = "cosine"
     with pytest.raises(ConfigError, match="train.lr_schedule must be 'constant' for fine-tuning"):
         train_raql.finetune(c, tmp_path, None, None)
+
+
+# ---- the online arm -------------------------------------------------------------------------
+def fake_collector(steps: int):
+    """A collector with `make_collector`'s contract and no simulation: worlds whose episodes last
+    6 frames (even ones end in success), random frames, delta rewards of the frame's first entry;
+    its info reports the update count of the learner it was given."""
+    from sarm_jax.rl import online
+
+    def init(keys):
+        b = keys.shape[0]
+        return {"t": jnp.zeros((), jnp.int32), "keys": keys,
+                "tail": online.empty_tail(b, N_OBS, N_ACT, HORIZON, OBS_DIM, ACTION_DIM)}
+
+    def collect(state, learner):
+        b = state["keys"].shape[0]
+        t = state["t"] + jnp.arange(steps)
+        width = OBS_DIM + ACTION_DIM
+        draw = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(jax.random.key(0), i), (b, width),
+                                                     minval=-1, maxval=1))(t).swapaxes(0, 1)
+        done = jnp.broadcast_to(t % 6 == 5, (b, steps))
+        seg = {"obs": draw[..., :OBS_DIM], "action": draw[..., OBS_DIM:], "phi": draw[..., 0],
+               "reward": jnp.zeros((b, steps)), "done": done, "success": done & ((t // 6) % 2 == 0),
+               "new_chunk": jnp.broadcast_to(t % 6 % N_ACT == 0, (b, steps))}
+        batch, mask, _, tail = online.segment_transitions(state["tail"], seg, n_obs=N_OBS, n_action_steps=N_ACT,
+                                                          horizon=HORIZON, gamma=0.995)
+        info = {"episodes": done.sum(), "successes": seg["success"].sum(), "transitions": mask.sum(),
+                "learner_step": learner.step, "where": jnp.zeros(3)}
+        return dict(state, t=state["t"] + steps, tail=tail), batch, mask, info
+
+    collect.init = init
+    return collect
+
+
+def test_online_arm_rounds_buffer_and_evaluations(tmp_path, actor):
+    c = raql.get_config("online")
+    c.arms = ("raql", "online")
+    c.rl = tiny_rl_config(eta=0.1)
+    c.data.reward = "given"
+    c.train.update(batch_size=8, num_steps=7, log_every_steps=2)
+    c.online.update(worlds=2, collect_steps=5, updates_per_round=3, capacity=64, online_fraction=0.5)
+    c.eval.every_steps = 3
+    calls = []
+
+    def evaluate(learner, step, arm):
+        calls.append((arm, step))
+        return {"success_rate": 0.25}
+
+    data = memory_dataset([12, 10], [True, False])
+    metrics, learners = train_raql.finetune(c, tmp_path, actor, train_raql.make_transitions(c, data), evaluate,
+                                            fake_collector(5))
+    rounds = json.loads((tmp_path / "train_log.json").read_text())["collection"]
+    # Round 0 completes no start (6 steps of lookahead): a second round comes before any update.
+    # Per world: 5 transitions per finished 6-frame episode, none of an open episode this short.
+    assert [r["step"] for r in rounds] == [0, 0, 3, 6]
+    assert [r["learner_step"] for r in rounds] == [0, 0, 3, 6]  # collected with the current learner
+    assert [r["buffer_size"] for r in rounds] == [0, 10, 20, 30]
+    assert [r["transitions"] for r in rounds] == [0, 10, 10, 10]
+    assert [r["episodes"] for r in rounds] == [0, 2, 2, 2]  # episodes end at steps 5, 11, 17
+    assert rounds[-1]["env_steps"] == 2 * 5 * 4 and rounds[-1]["total_episodes"] == 6
+    assert rounds[-1]["total_successes"] == 4
+    assert "where" not in rounds[0]
+    assert int(learners["online"].step) == int(learners["raql"].step) == 7
+    assert [s for a, s in calls if a == "online"] == [0, 3, 6, 7]
+    assert [s for a, s in calls if a == "raql"] == [0, 3, 6, 7]
+    assert metrics["online/buffer_size"] == 30 and np.isfinite(metrics["online/critic_loss"])
+    assert metrics["online/eval_success_rate"] == 0.25
+    for arm in ("raql", "online"):
+        assert Checkpointer(tmp_path / arm / "checkpoints").latest_step() == 7
+    assert not (tmp_path / "bc").exists()
+    with pytest.raises(ValueError, match="needs a collector"):
+        train_raql.finetune(c, tmp_path, actor, None)
+
+
+def test_sim_and_height_rewards_of_stored_frames():
+    from sarm_jax.envs import make_env
+    from sarm_jax.rl import online
+
+    env = make_env("cube_lift")
+    lift = env.config.lift_height
+    obs = np.zeros((4, online.CUBE_Z + 4), np.float32)
+    obs[:, online.CUBE_Z] = [0.025, lift + 0.01, 0.025, lift]
+    data = episodes_dataset(obs, np.zeros((4, 2)), [4], [True])
+    c = raql.get_config("offline")
+    c.gamma = 0.5
+    c.data.reward = "sim"  # r_j = 1 where frame j+1 has the cube at or above the lift height
+    tr = train_raql.make_transitions(c, data, env)
+    assert tr.reward[0] == pytest.approx(1 + 0.5 * 0 + 0.25 * 1) and list(tr.not_done) == [0, 0, 0]
+    c.gamma = 1.0
+    c.data.update(reward="delta", progress_source="height")  # telescopes: phi[3] - phi[t], phi = [0, 1, 0, 1]
+    tr = train_raql.make_transitions(c, data, env)
+    np.testing.assert_array_equal(tr.next_frames, [3, 3, 3])
+    np.testing.assert_allclose(tr.reward, [1.0, 0.0, 1.0], atol=1e-6)
+
+
+def test_reward_settings_refused():
+    c = raql.get_config("online")
+    c.data.labels = "labels.npz"
+    with pytest.raises(ConfigError, match="set online.reward_model"):
+        train_raql.check_rewards(c)
+    c.online.reward_model = "sarm_workdir"
+    train_raql.check_rewards(c)
+    c.data.reward = "given"
+    with pytest.raises(ConfigError, match="the online arm needs data.reward 'delta', 'progress' or 'sim'"):
+        train_raql.check_rewards(c)
+    c.data.update(reward="delta", progress_source="height")
+    with pytest.raises(ConfigError, match="leave data.labels empty"):
+        train_raql.check_rewards(c)
+    c.data.update(labels="", reward="sim")
+    train_raql.check_rewards(c)
+    c.arms = ("raql", "offline")
+    with pytest.raises(ConfigError, match="arms must be distinct names of"):
+        train_raql.check_rewards(c)
+    s = raql.get_config("online,smoke")
+    assert s.arms == ("raql", "bc", "online") and s.online.worlds == 4 and s.data.progress_source == "height"
+    train_raql.check_rewards(s)
+    assert raql.get_config("online").online.worlds >= 1024
+    with pytest.raises(ConfigError, match="choose one of 'offline' or 'online'"):
+        raql.get_config("offline,online")
