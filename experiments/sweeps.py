@@ -24,6 +24,9 @@ Sweeps:
                      8 x 30 = 8 s at 30 fps: gap 60 / 30 / 20), gaps rounded, at least 1.
   joint_state        with and without the joint-state token.
   wrist_cameras      the top camera alone, or with both wrist cameras.
+  raql_eta           RA-QL's Q-term weight eta 0.05 / 0.2 / 1.0 (Diffusion-QL tunes it per task;
+                     good data wants a small one).  Default base: configs/raql.py (pass
+                     base_arg=offline or online and the run's --config.pretrained / data fields).
 The ablations' default base is the paper's recipe, configs/tshirt_sarm.py.
 """
 
@@ -47,8 +50,9 @@ SWEEPS = {
                     ("vision_only", {"data.use_joint_state": False})],
     "wrist_cameras": [("top_only", {"data.cameras": ("top",)}),
                       ("top_and_wrists", {"data.cameras": ("top", "left_wrist", "right_wrist")})],
+    "raql_eta": [(f"eta{e}", {"rl.eta": e}) for e in (0.05, 0.2, 1.0)],
 }
-DEFAULT_BASE = {"table1": "configs/synthetic_sarm.py"}
+DEFAULT_BASE = {"table1": "configs/synthetic_sarm.py", "raql_eta": "configs/raql.py"}
 
 
 def window_sweeps(window) -> dict:

@@ -99,7 +99,8 @@ def test_every_shipped_config_and_sweep_variant_passes():
     specs = [f"{f}{arg}" for f in sorted(glob.glob(str(REPO / "configs/*.py")))
              if not f.endswith(("__init__.py", "common.py")) for arg in ("", ":smoke")]
     specs += [f"{REPO / 'experiments/sweeps.py'}:{name},base={REPO / 'configs/sim_sarm.py'},base_arg=smoke"
-              for name in sorted({*SWEEPS, *WINDOW_SWEEPS})]
+              for name in sorted({*SWEEPS, *WINDOW_SWEEPS} - {"raql_eta"})]
+    specs.append(f"{REPO / 'experiments/sweeps.py'}:raql_eta,base_arg=smoke")
     for spec in specs:
         c = configlib.load_config(spec)
         for name, cfg in launcher.sweep_variants(c) if c.get("sweep", None) else [("", c)]:

@@ -156,6 +156,7 @@ def test_sweep_variant_with_unknown_field_is_rejected():
     ("joint_state", "data.use_joint_state", [True, False]),
     ("wrist_cameras", "data.cameras", [("top",), ("top", "left_wrist", "right_wrist")]),
     ("observation_steps", "window.observation_steps", [4, 8, 12]),
+    ("raql_eta", "rl.eta", [0.05, 0.2, 1.0]),
 ])
 def test_paper_ablation_sweeps_resolve_against_the_recipe(name, key, values):
     c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{name}")
