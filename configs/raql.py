@@ -1,6 +1,28 @@
 r"""RA-QL (paper Appendix, "Reinforcement Learning Example"): Diffusion-QL fine-tuning of a
 BC-pretrained diffusion policy with SARM rewards, against continued BC from the same checkpoint.
 
+Pre-training (`:pretrain`, job `sarm_jax.jobs.raql_pretrain:run`), then fine-tuning from it:
+  python launch.py --config=configs/raql.py:pretrain --workdir=workdirs/raql_pretrain
+  python launch.py --config=configs/raql.py:offline --workdir=workdirs/raql_pretrain/raql_offline \
+      --config.pretrained=workdirs/raql_pretrain/policy \
+      --config.data.path=workdirs/raql_pretrain/data/lift_rl_demos \
+      --config.data.labels=workdirs/raql_pretrain/data/lift_rl_demos/progress/sarm.npz
+  python launch.py --config=configs/raql.py:pretrain,smoke --workdir=/tmp/raql_pretrain_smoke  # CPU, ~1-2 min
+The pretrain job writes that follow-up command, with absolute paths, to
+<workdir>/next_command.txt (and prints it; next_command_online.txt: the same for `:online`
+with `--config.online.reward_model=<workdir>/reward_sarm`).  Its stages, each skipped when its
+metrics.json exists (a rerun continues where it stopped): data/ (only the `lift_rl_demos` set
+of configs/make_sim_dataset.py:cube_lift: 300 expert demonstrations, the first 100 annotated
+under the sparse and dense protocols), policy/ (BC pre-training of the diffusion transformer
+policy on all 300: configs/policy_sim.py with the `policy` overrides below), reward_sarm/ (SARM
+of configs/sim_sarm.py:state, encoder "env_state", on the annotated episodes: 90 trained on,
+the set's deterministic 10% hold-out of them for the Demo MSE; rollout evaluation on sim_sarm's
+own SE/PSE/FE set, generated into data/reward_rollouts), label_sarm/ (every frame of the expert
+set labelled: data/lift_rl_demos/progress/sarm.npz, what `:offline` reads as `data.labels`),
+and metrics.json (per stage its final metrics), outputs.json (the paths).  `pretrain,smoke`:
+8 expert episodes (6 annotated) at 32x32, a 1-layer transformer trained 6 steps with no MJX
+evaluation, the smoke SARM (4 steps, Demo MSE only) and a follow-up command sized like `:smoke`.
+
 Commands:
   python launch.py --config=configs/raql.py:offline --workdir=workdirs/raql_offline \
       --config.pretrained=workdirs/policy_bc_all --config.data.labels=<dataset>/progress/sarm.npz
@@ -43,11 +65,12 @@ arm's logged losses and evaluations, and the online arm's collection rounds), <a
 (`policy.train`'s evaluation summary), metrics.json (written by the launcher).
 
 Variants (after ':'): offline (default; the paper's 10k steps) | online (offline's arms plus the
-online arm in 1,024 worlds) | smoke (no checkpoint needed: the tiny UNet policy of
-configs/policy_sim.py:smoke BC-trained here for 20 steps on the smoke cube-lift set generated
-into the workdir, rewards "given" = 1 on the step that ends a successful episode (no label
-file), 20 updates per arm, no evaluation); online,smoke runs the three arms at that size with
-the online arm in 4 worlds of 40-step episodes and delta rewards of the cube-height progress.
+online arm in 1,024 worlds) | pretrain (the pre-training job above; pretrain,smoke: its CPU size)
+| smoke (no checkpoint needed: the tiny UNet policy of configs/policy_sim.py:smoke BC-trained
+here for 20 steps on the smoke cube-lift set generated into the workdir, rewards "given" = 1 on
+the step that ends a successful episode (no label file), 20 updates per arm, no evaluation);
+online,smoke runs the three arms at that size with the online arm in 4 worlds of 40-step
+episodes and delta rewards of the cube-height progress.
 """
 
 import ml_collections
@@ -92,8 +115,67 @@ def online_config() -> ml_collections.ConfigDict:
     return o
 
 
+def pretrain_config(smoke: bool = False) -> ml_collections.ConfigDict:
+    """`:pretrain`: the expert set, BC pre-training of the diffusion transformer policy, SARM
+    training and whole-dataset labelling (`sarm_jax.jobs.raql_pretrain`).  `policy`, `reward`
+    and `next.overrides` are nested override sections of configs/policy_sim.py,
+    configs/sim_sarm.py and the follow-up configs/raql.py:offline (any of their fields can be
+    overridden on the command line, e.g. --config.policy.train.num_steps=20000 or
+    --config.policy.eval.worlds=0)."""
+    c = ml_collections.ConfigDict()
+    c.job = "sarm_jax.jobs.raql_pretrain:run"
+    c.seed = 0
+    c.smoke = smoke  # smoke variants of configs/label_progress.py (and of the stages below)
+    c.data = ml_collections.ConfigDict({
+        "sim_arg": "cube_lift",  # configs/make_sim_dataset.py variant holding the set
+        "set": "lift_rl_demos",  # [paper] 300 expert demonstrations, the first 100 annotated
+        "name": "",  # the set's directory name under <workdir>/data/ ("": the set's own)
+        "episodes": 0,  # 0: the set's own count (300)
+        "annotate": 0,  # 0: the set's own (100)
+        "render_processes": 0,  # 0: the generator's
+    })
+    c.policy_arg = "smoke" if smoke else ""  # variant of configs/policy_sim.py
+    c.policy = ml_collections.ConfigDict({
+        "mode": "bc",  # [paper] pure BC pre-training
+        "model": {"kind": "transformer"},  # [paper] a diffusion transformer policy
+        # [Chi] the transformer workspace's optimizer (policy_common.py: betas (0.9, 0.95), wd 1e-3,
+        # 1,000 warm-up steps); lr 1e-4 as policy_sim.
+        "train": {"betas": (0.9, 0.95), "weight_decay": 1e-3, "warmup_steps": 1000,
+                  "num_steps": 40_000},  # policy_sim's 40k steps (the paper gives none for pre-training)
+        "eval": {"worlds": 256},  # BC's success before fine-tuning (policy_sim's at_steps and end)
+    })
+    c.reward_model = "sarm"  # or "rewind" (ReWiND's progress as the reward; label_key "progress")
+    c.reward_arg = "smoke,state" if smoke else "state"  # variant of configs/sim_sarm.py
+    c.reward = ml_collections.ConfigDict({"evals": ("demo_mse", "rollouts")})
+    c.next = ml_collections.ConfigDict({
+        "config": "configs/raql.py",  # the follow-up: its :offline (and :online) variant
+        "workdir": "raql_offline",  # under this job's workdir
+        "online_workdir": "raql_online",
+        "overrides": ml_collections.ConfigDict(),  # nested fields of the follow-up's config
+    })
+    if smoke:
+        c.data.update(name="lift_rl_demos_smoke", episodes=8, annotate=6, render_processes=1,
+                      sim_arg="cube_lift,resolution=32")
+        c.policy.model.transformer = ml_collections.ConfigDict(
+            {"n_layer": 1, "n_emb": 16, "n_head": 2, "p_drop_attn": 0.0})
+        c.policy.train.update(warmup_steps=2, num_steps=6)  # policy_sim:smoke's
+        c.policy.eval.worlds = 0  # no MJX evaluation
+        c.reward.evals = ("demo_mse",)  # no SE/PSE/FE rollouts to generate
+        c.next.overrides = ml_collections.ConfigDict({
+            "train": {"batch_size": 8, "num_steps": 20, "log_every_steps": 5, "checkpoint_every_steps": 10,
+                      "progress": False},
+            "rl": {"num_inference_steps": 2, "ema_start": 5},
+            "eval": {"worlds": 0},
+        })
+    return c
+
+
 def get_config(arg=None):
-    a = parse_arg(arg, offline=False, online=False, smoke=False)
+    a = parse_arg(arg, offline=False, online=False, smoke=False, pretrain=False)
+    if a.pretrain and (a.offline or a.online):
+        raise ConfigError("choose one of 'pretrain', 'offline' or 'online'")
+    if a.pretrain:
+        return pretrain_config(a.smoke)
     if a.offline and a.smoke:
         raise ConfigError("choose one of 'offline' or 'smoke'")
     if a.offline and a.online:

@@ -101,6 +101,7 @@ def test_every_shipped_config_and_sweep_variant_passes():
     specs += [f"{REPO / 'experiments/sweeps.py'}:{name},base={REPO / 'configs/sim_sarm.py'},base_arg=smoke"
               for name in sorted({*SWEEPS, *WINDOW_SWEEPS} - {"raql_eta"})]
     specs.append(f"{REPO / 'experiments/sweeps.py'}:raql_eta,base_arg=smoke")
+    specs += [f"{REPO / 'configs/raql.py'}:{arg}" for arg in ("pretrain", "pretrain,smoke", "online", "online,smoke")]
     for spec in specs:
         c = configlib.load_config(spec)
         for name, cfg in launcher.sweep_variants(c) if c.get("sweep", None) else [("", c)]:
