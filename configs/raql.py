@@ -60,7 +60,8 @@ workdir whose encoder reads simulator state, e.g. configs/sim_sarm.py:state, the
 wrote `data.labels`) or "height" (the built-in cube-height progress of `sarm_jax.rl.online`, for
 smoke runs). Every arm trains on the same offline transitions.
 
-Outputs: <arm>/checkpoints/ (the final learner of each arm of `arms`), train_log.json (every
+Outputs: <arm>/checkpoints/ (the final learner of each arm of `arms`), curves.png (success and
+return per arm against the step; notebooks/04_raql.ipynb draws it from the workdir), train_log.json (every
 arm's logged losses and evaluations, and the online arm's collection rounds), <arm>/eval_<step>.json
 (`policy.train`'s evaluation summary), metrics.json (written by the launcher).
 

@@ -59,3 +59,34 @@ def plot_window(path, progress: np.ndarray, indices: np.ndarray, mask: np.ndarra
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     return _save(fig, path)
+
+
+def plot_arm_curves(path, evals: Mapping[str, Sequence[Mapping]], title: str = "") -> Path:
+    """Success rate (with its Wilson interval when given) and discounted return against the
+    training step, one line per arm (RA-QL's "raql", "online", "bc"), from evaluation summaries
+    (`evaluators.policy_rollouts.summarize` plus "step").  An arm without return figures gets
+    only the success panel's line."""
+    fig, (ax_s, ax_r) = plt.subplots(1, 2, figsize=(9, 3.2))
+    for name, rows in evals.items():
+        rows = sorted(rows, key=lambda r: r["step"])
+        if not rows:
+            continue
+        steps = [r["step"] for r in rows]
+        line, = ax_s.plot(steps, [r["success_rate"] for r in rows], marker="o", ms=3, label=name)
+        if all("success_rate_lo" in r for r in rows):
+            ax_s.fill_between(steps, [r["success_rate_lo"] for r in rows], [r["success_rate_hi"] for r in rows],
+                              color=line.get_color(), alpha=0.2, lw=0)
+        if all("return_mean" in r for r in rows):
+            ax_r.plot(steps, [r["return_mean"] for r in rows], marker="o", ms=3, color=line.get_color(), label=name)
+            if all("return_lo" in r for r in rows):
+                ax_r.fill_between(steps, [r["return_lo"] for r in rows], [r["return_hi"] for r in rows],
+                                  color=line.get_color(), alpha=0.2, lw=0)
+    ax_s.set_ylim(-0.02, 1.02)
+    ax_s.set_xlabel("fine-tuning step")
+    ax_s.set_ylabel("success rate (95% CI)")
+    ax_r.set_xlabel("fine-tuning step")
+    ax_r.set_ylabel("discounted return (95% CI)")
+    ax_s.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return _save(fig, path)

@@ -26,7 +26,8 @@ continued BC, both from one BC-pretrained diffusion policy.
      (`rl.inloop_reward.load_inloop_reward`) or the cube-height pair; "sim" rewards from the
      simulator.
 
-Outputs: <arm>/checkpoints/ (final learners), train_log.json (per arm: logged losses, evaluations;
+Outputs: <arm>/checkpoints/ (final learners), curves.png (success rate and discounted return per
+arm against the step, when evaluated), train_log.json (per arm: logged losses, evaluations;
 the online arm's collection rounds under "collection"), eval files from the evaluator, and the
 returned metrics (final losses and evaluations per arm).
 """
@@ -252,6 +253,10 @@ def finetune(config, workdir, actor: PolicyLearner, transitions: ChunkTransition
         ckpt.save(total, jax.device_get(learners[arm]))
         ckpt.close()
     atomic_write_json(workdir / "train_log.json", log)
+    if any(evals.values()):
+        from sarm_jax import plotting
+
+        plotting.plot_arm_curves(workdir / "curves.png", evals, f"RA-QL vs continued BC ({', '.join(arms)})")
     metrics = {}
     for arm in arms:
         last = history[arm][-1] if history[arm] else {}

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from rl_helpers import (ACTION_DIM, HORIZON, N_ACT, N_OBS, OBS_DIM, STATS, episodes_dataset, memory_dataset,
                         tiny_policy_config, tiny_rl_config)
+from scripts import run_notebook
 
 from configs import raql
 from sarm_jax.checkpoints import Checkpointer
@@ -130,7 +131,7 @@ def fake_collector(steps: int):
     return collect
 
 
-def test_online_arm_rounds_buffer_and_evaluations(tmp_path, actor):
+def test_online_arm_rounds_buffer_and_evaluations(tmp_path, actor, monkeypatch):
     c = raql.get_config("online")
     c.arms = ("raql", "online")
     c.rl = tiny_rl_config(eta=0.1)
@@ -166,6 +167,11 @@ def test_online_arm_rounds_buffer_and_evaluations(tmp_path, actor):
     for arm in ("raql", "online"):
         assert Checkpointer(tmp_path / arm / "checkpoints").latest_step() == 7
     assert not (tmp_path / "bc").exists()
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    monkeypatch.setenv("RAQL_WORKDIR", str(tmp_path))
+    ns = run_notebook("notebooks/04_raql.ipynb")  # draws the curves from the workdir
+    assert sorted(ns["final"]) == ["online", "raql"] and ns["final"]["raql"]["step"] == 7
+    assert ns["interval"](ns["final"]["raql"], "success_rate", "success_rate_lo", "success_rate_hi") == "0.250"
     with pytest.raises(ValueError, match="needs a collector"):
         train_raql.finetune(c, tmp_path, actor, None)
 
