@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# GPU benchmark driver: runs the reward-model benchmarks of this folder one after another on
-# one GPU machine, each under its own time limit, logging every part as it goes.
+# GPU benchmark driver: runs the benchmarks of this folder one after another on one GPU
+# machine, each under its own time limit, logging every part as it goes.
 #
 #   bash experiments/benchmarks/gpu_round.sh [PARTS]
 #
@@ -9,18 +9,23 @@
 # <part>.log per step.  Measured figures are in experiments/benchmarks/RESULTS.md.
 #
 # PARTS: a comma-separated list of the parts below, run in this order; "all" (the default,
-# about 10 minutes) is every part.
+# about 10 minutes) is every reward-model part (train, label, profile, probes).
 #   train     the paper-size training step at batch 64, 256 and 1,024 (300 steps at 64);
 #   label     whole-dataset labelling with and without the CLIP cache (24,000 frames, the
 #             fastest of 3 runs per dataset);
 #   profile   a device trace of the batch-64 step (kernel families, busy fraction, costliest
 #             model operations) and its optimized HLO;
-#   probes    CLIP alone and host-to-device copies.
+#   probes    CLIP alone and host-to-device copies;
+#   policy    (named only) the diffusion policy's BC/RA-BC step and chunk latency at batch 256,
+#             1,024 worlds x 1,000 steps of closed-loop evaluation, online RA-QL collection at
+#             1,024 and 8,192 worlds, and LeRobot's DiffusionPolicy of the same size when its
+#             wheels are in .whl_lerobot (about 10 minutes).
+# MuJoCo / MJX wheels in .whl_mj are installed with .whl's.
 set -uo pipefail
 what=${1:-all}
 if [ -d .whl ]; then  # optional: local packages for a machine without a package index
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" .whl/*.whl \
-    && export PYTHONPATH="$HOME/site:${PYTHONPATH:-}" || exit 1
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$HOME/site" \
+    .whl/*.whl $(ls .whl_mj/*.whl 2>/dev/null) && export PYTHONPATH="$HOME/site:${PYTHONPATH:-}" || exit 1
 fi
 export PYTHONPATH="$PWD:${PYTHONPATH:-}"
 export PYTHONUNBUFFERED=1
@@ -35,10 +40,13 @@ step() {  # step NAME SECONDS command...
   echo "== $name (limit ${limit}s): $*"
   timeout "$limit" "$@" 2>&1 | grep -v -i -E "warn|shards" | tee "$OUT/$name.log"
 }
-has() { [[ ",$what," == *",$1,"* || $what == all ]]; }
+has() { [[ ",$what," == *",$1,"* || ($what == all && $1 != policy) ]]; }
 
 T="python3 experiments/benchmarks/sarm_train_throughput.py"
 L="python3 experiments/benchmarks/sarm_label_throughput.py --source=dataset --clip=vit-b32 --frames=500"
+P="python3 experiments/benchmarks/policy_train_throughput.py"
+E="python3 experiments/benchmarks/policy_eval_throughput.py"
+Q="python3 experiments/benchmarks/raql_online_throughput.py"
 if has train; then
   step train 120 $T --batch=64 --steps=300
   step train_batches 120 $T --batch=256,1024 --steps=50
@@ -61,5 +69,15 @@ fi
 if has probes; then
   # CLIP alone and host-to-device copies (the budget stops it before labelling).
   step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
+fi
+if has policy; then
+  step policy_train 120 $P --batch=256 --steps=300 --obs_dim=36 --action_dim=7
+  step policy_eval 150 $E --policy=diffusion --json="$OUT/policy_eval.json"
+  step raql_online 240 $Q --worlds=1024,8192
+  if [ -d .whl_lerobot ]; then  # its own site folder: LeRobot's pins must not replace the project's
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/lerobot_site \
+      .whl_lerobot/*.whl && step lerobot_policy 150 env PYTHONPATH=/tmp/lerobot_site \
+      python3 experiments/benchmarks/lerobot_diffusion_baseline.py --batch=256 --env_dim=22
+  fi
 fi
 ls -la "$OUT"
