@@ -30,18 +30,26 @@ from sarm_jax.configlib import ConfigError, parse_arg
 TASKS = {"cube_lift": ("cube_lift", ""), "unload2": ("unload", "unload"), "unload3": ("unload", "unload")}
 
 
+def set_entry(sim, spec, path: str | None = None) -> ml_collections.ConfigDict:
+    """The dataset entry of set `spec` of the make_sim_dataset.py config `sim`: where it lives
+    (`path`, default data/<name> under the workdir) and the generator settings that write it, so
+    a run regenerates the same set when it is missing."""
+    generate = {k: sim[k] for k in ("seed", "resolution", "cameras", "image_format", "batch_size", "sim_threads",
+                                    "render_processes")}
+    generate.update({k: spec[k] for k in ("task", "episodes", "profiles", "protocols", "annotate", "failures", "env")})
+    return ml_collections.ConfigDict({
+        "name": spec.name, "path": path or f"data/{spec.name}", "generator": "sim", "generate": generate,
+        "subset": "", "labels": "", "label_key": "progress_sparse",
+        "filtered_subset": spec.get("filtered_subset", ""),
+    })
+
+
 def data_entry(task_variant: str, smoke: bool) -> ml_collections.ConfigDict:
     """The generator entry of `task_variant`'s all-data set (make_sim_dataset.py:rabc)."""
     task, arg = TASKS[task_variant]
     sim = make_sim_dataset.get_config(",".join(x for x in ("rabc", arg, "smoke" if smoke else "") if x))
     spec = next(s for s in sim.sets if s.name.startswith("lift" if task == "cube_lift" else task_variant))
-    generate = {k: sim[k] for k in ("seed", "resolution", "cameras", "image_format", "batch_size", "sim_threads",
-                                    "render_processes")}
-    generate.update({k: spec[k] for k in ("task", "episodes", "profiles", "protocols", "annotate", "failures", "env")})
-    return ml_collections.ConfigDict({
-        "name": spec.name, "path": f"data/{spec.name}", "generator": "sim", "generate": generate,
-        "subset": "", "labels": "", "label_key": "progress_sparse", "filtered_subset": spec.filtered_subset,
-    })
+    return set_entry(sim, spec)
 
 
 def get_config(arg=None):

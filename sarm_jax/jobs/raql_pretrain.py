@@ -45,9 +45,6 @@ from sarm_jax.fileio import atomic_write_json, atomic_write_text
 from sarm_jax.jobs.table3 import REPO, _apply, _stage, label_config
 
 STAGES = ("data", "policy", "reward", "labels")
-# configs/make_sim_dataset.py settings a set is generated with (policy_sim.data_entry's fields).
-_SETTINGS = ("seed", "resolution", "cameras", "image_format", "batch_size", "sim_threads", "render_processes")
-_SPEC = ("task", "episodes", "profiles", "protocols", "annotate", "failures", "env")
 
 
 def flat(section, prefix: str = "") -> dict:
@@ -86,16 +83,12 @@ def data_config(config, root: Path) -> ml_collections.ConfigDict:
 
 
 def expert_entry(sim, root: Path) -> ml_collections.ConfigDict:
-    """The expert set as a dataset entry of the policy and reward configs (the fields of
-    configs/policy_sim.py's `data_entry`): its absolute path under <root>/data/ and the generator
-    spec that wrote it, so a stage run alone regenerates the same set if it is missing."""
+    """The expert set as a dataset entry of the policy and reward configs
+    (configs/policy_sim.py's `set_entry`), at its absolute path under <root>/data/."""
+    from configs.policy_sim import set_entry
+
     spec = sim.sets[0]
-    generate = {k: sim[k] for k in _SETTINGS}
-    generate.update({k: spec[k] for k in _SPEC})
-    return ml_collections.ConfigDict({
-        "name": spec.name, "path": str(root / "data" / spec.name), "generator": "sim", "generate": generate,
-        "subset": "", "labels": "", "label_key": "progress_sparse", "filtered_subset": "",
-    })
+    return set_entry(sim, spec, str(root / "data" / spec.name))
 
 
 def policy_config(config, entry) -> ml_collections.ConfigDict:
