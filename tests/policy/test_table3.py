@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts import run_notebook
 
 from sarm_jax.configlib import load_config
 from sarm_jax.jobs import table3
@@ -81,17 +82,9 @@ def test_rerun_is_a_no_op(smoke):
 
 
 def test_notebook_rebuilds_the_table(smoke, monkeypatch, capsys):
-    import matplotlib
-
-    matplotlib.use("Agg")
     _, workdir, _ = smoke
     monkeypatch.setenv("TABLE3_WORKDIR", str(workdir))
-    monkeypatch.chdir(REPO)
-    path = REPO / "notebooks" / "03_table3.ipynb"
-    namespace = {"__name__": "__notebook__"}
-    for i, cell in enumerate(c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"):
-        exec(compile("".join(cell["source"]), f"{path.name}[cell {i}]", "exec"), namespace)  # noqa: S102
-    matplotlib.pyplot.close("all")
+    namespace = run_notebook("notebooks/03_table3.ipynb")
     out = capsys.readouterr().out
     assert "4 policy runs under" in out
     assert out.count("RABC_") >= 2 + 4  # table rows and the weight lines

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scripts import run_notebook
 
 from sarm_jax.data.perturb import brightness_deltas, perturb_brightness
 from sarm_jax.data.rlds import EpisodeDataset
@@ -49,20 +50,11 @@ def test_table1_smoke(tmp_path):
 
 def _run_table1_notebook(workdir):
     """notebooks/02_table1.ipynb rebuilds the table, with intervals and McNemar, from the sweep."""
-    import json
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    path = REPO / "notebooks" / "02_table1.ipynb"
-    namespace = {"__name__": "__notebook__"}
     old = os.environ.get("TABLE1_WORKDIR")
     os.environ["TABLE1_WORKDIR"] = str(workdir)
     try:
-        for i, cell in enumerate(c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"):
-            exec(compile("".join(cell["source"]), f"{path.name}[cell {i}]", "exec"), namespace)  # noqa: S102
+        namespace = run_notebook("notebooks/02_table1.ipynb")
     finally:
-        matplotlib.pyplot.close("all")
         if old is None:
             del os.environ["TABLE1_WORKDIR"]
         else:
