@@ -1,11 +1,14 @@
 r"""The paper's comparison and ablation sweeps, by name, over a base config.
 
 Command (`NAME` below; `base=` any config with the same fields, paths from the repo root;
-`base_arg=` its variant):
+`base_arg=` its variant, several joined by '+' (`base_arg=small+state`); `seeds=N` trains every
+variant with seeds 0..N-1 into <variant>_seed<k>/):
   python launch.py --config=experiments/sweeps.py:table1 --workdir=workdirs/table1
   python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=demo --workdir=...
   python launch.py --config=experiments/sweeps.py:frame_gap --workdir=workdirs/sweep_frame_gap
   python launch.py --config=experiments/sweeps.py:layers,base=configs/sim_sarm.py --workdir=...
+  python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=small+state,seeds=3 \
+      --workdir=workdirs/table1_state
 
 Each variant runs into <workdir>/<variant>/ (finished variants are skipped on a rerun; `--only=a,b`
 runs some) and <workdir>/summary.{csv,md} tabulates their final metrics.
@@ -15,8 +18,10 @@ Sweeps:
                      Table 1.  Every variant reads the same generated data (<workdir>/data/);
                      single-scheme models are cross-validated (dense-only on the sparse
                      hold-out, sparse-only on the dense one); SARM (VB) evaluates the SARM model
-                     on copies whose frame brightness is perturbed by up to +-0.3.  Default base:
-                     configs/synthetic_sarm.py.
+                     on copies whose frame brightness is perturbed by up to +-0.3 (left out when
+                     the base's encoder reads simulator state, not pixels).  Default base:
+                     configs/synthetic_sarm.py.  `sarm_jax.evaluators.reward_table` tabulates it
+                     over seeds (notebooks/02_table1.ipynb).
   frame_gap          gap between observation steps: half, the base's, double (the recipe's 30:
                      15 / 30 / 60 frames; a base gap of 1, the simulated cube-lift's: 1 / 2 / 4).
   layers             4 / 8 (paper default) / 12 transformer layers.
@@ -33,6 +38,7 @@ The ablations' default base is the paper's recipe, configs/tshirt_sarm.py.
 from pathlib import Path
 
 from sarm_jax.configlib import ConfigError, load_config, parse_arg
+from sarm_jax.reward.data import reads_images
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -71,17 +77,37 @@ WINDOW_SWEEPS = ("frame_gap", "observation_steps")
 SUMMARY_COLUMNS = {"table1": ("demo_mse", "rollout_rho", "SE", "PSE", "FE", "holdout_episodes", "steps")}
 
 
+def with_seeds(variants: list, seeds: int) -> list:
+    """Each variant once per training seed 0..seeds-1, named `<variant>_seed<k>`; a variant that
+    evaluates another's checkpoint (SARM (VB)) reads the same seed's."""
+    out = []
+    for name, overrides in variants:
+        for k in range(seeds):
+            o = dict(overrides, seed=k)
+            if "eval.checkpoint" in o:
+                o["eval.checkpoint"] = f"{o['eval.checkpoint']}_seed{k}"
+            out.append((f"{name}_seed{k}", o))
+    return out
+
+
 def get_config(arg=None):
     names = sorted({*SWEEPS, *WINDOW_SWEEPS})
-    a = parse_arg(arg, base="", base_arg="", **{name: False for name in names})
+    a = parse_arg(arg, base="", base_arg="", seeds=0, **{name: False for name in names})
     chosen = [name for name in names if a[name]]
     if len(chosen) != 1:
         raise ConfigError(f"name one sweep after ':' (e.g. experiments/sweeps.py:table1); sweeps: {names}")
     name = chosen[0]
     base = Path(a.base or DEFAULT_BASE.get(name, "configs/tshirt_sarm.py"))
     base = base if base.is_absolute() else REPO / base
-    config = load_config(f"{base}:{a.base_arg}" if a.base_arg else str(base))
+    base_arg = a.base_arg.replace("+", ",")
+    config = load_config(f"{base}:{base_arg}" if base_arg else str(base))
     variants = window_sweeps(config.window)[name] if name in WINDOW_SWEEPS else SWEEPS[name]
+    if name == "table1" and not reads_images(config.encoder.kind):
+        variants = [(v, o) for v, o in variants if "eval.brightness" not in o]  # brightness perturbs pixels only
+    if a.seeds < 0:
+        raise ConfigError(f"seeds={a.seeds}: need a count of training seeds >= 1 (or 0: the base config's seed only)")
+    if a.seeds:
+        variants = with_seeds(variants, a.seeds)
     config.sweep = [{"name": variant, "overrides": dict(overrides)} for variant, overrides in variants]
     if name == "table1":
         # Every variant reads the same generated datasets and rollouts, one level above its workdir.

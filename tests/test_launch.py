@@ -197,6 +197,20 @@ def test_table1_sweep_shares_the_generated_data():
     assert variants["Dense"].data.train_on == ("dense",) and variants["ReWiND"].model.kind == "rewind"
 
 
+def test_table1_over_seeds_names_each_run_and_pairs_vb_with_its_seed():
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke,seeds=2")
+    variants = dict(launcher.sweep_variants(c))
+    assert list(variants)[:4] == ["SARM_seed0", "SARM_seed1", "ReWiND_seed0", "ReWiND_seed1"] and len(variants) == 12
+    assert [variants[f"SARM_seed{k}"].seed for k in (0, 1)] == [0, 1]
+    assert variants["SARM_VB_seed1"].eval.checkpoint == "../SARM_seed1" and variants["SARM_VB_seed1"].seed == 1
+    # On simulator state (base_arg flags joined by '+') there are no pixels to perturb: no VB row.
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke+state")
+    assert c.encoder.kind == "env_state"
+    assert [v["name"] for v in c.sweep] == ["SARM", "ReWiND", "Dense", "Sparse", "wo_rewind"]
+    with pytest.raises(configlib.ConfigError, match="seeds=-1: need a count of training seeds"):
+        configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,seeds=-1")
+
+
 def test_label_demo_smoke_end_to_end(tmp_path):
     wd = tmp_path / "demo"
     r = launch("--config=configs/label_demo.py:smoke", f"--workdir={wd}")

@@ -165,3 +165,21 @@ def test_wilson_interval_unchanged():
     lo, hi = stats.wilson_interval(0, 10)
     assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
     assert math.isclose(sum(stats.wilson_interval(5, 10)), 1.0)
+
+
+@pytest.mark.parametrize("df,q", [(1, 12.706205), (2, 4.302653), (4, 2.776445), (10, 2.228139), (30, 2.042272)])
+def test_student_t_quantiles_match_the_tables(df, q):
+    assert stats.student_t_quantile(0.975, df) == pytest.approx(q, abs=2e-6)
+    assert stats.student_t_quantile(0.025, df) == pytest.approx(-q, abs=2e-6)
+    assert stats.student_t_cdf(q, df) == pytest.approx(0.975, abs=1e-7)  # q rounded to 6 places
+    assert stats.student_t_cdf(0.0, df) == 0.5
+
+
+def test_mean_interval_over_seeds():
+    m, lo, hi = stats.mean_interval([1.0, 2.0, 3.0])  # s = 1, n = 3: half width 4.302653 / sqrt(3)
+    assert m == 2.0 and hi - m == pytest.approx(4.302653 / math.sqrt(3), abs=1e-5) and m - lo == pytest.approx(hi - m)
+    assert stats.mean_interval([0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)
+    m, lo, hi = stats.mean_interval([0.3])
+    assert m == 0.3 and math.isnan(lo) and math.isnan(hi)
+    with pytest.raises(ValueError, match="one or more finite values"):
+        stats.mean_interval([1.0, float("nan")])

@@ -19,7 +19,7 @@
 #   policy    (named only) the diffusion policy's BC/RA-BC step and chunk latency at batch 256,
 #             1,024 worlds x 1,000 steps of closed-loop evaluation, online RA-QL collection at
 #             1,024 and 8,192 worlds, and LeRobot's DiffusionPolicy of the same size when its
-#             wheels are in .whl_lerobot (about 10 minutes).
+#             wheels are in .whl_lerobot (about 9 minutes).
 # MuJoCo / MJX wheels in .whl_mj are installed with .whl's.
 set -uo pipefail
 what=${1:-all}
@@ -71,12 +71,12 @@ if has probes; then
   step label_probes 100 $L --episodes=2 --budget-s=45 --clip-probe --h2d-probe
 fi
 if has policy; then
-  step policy_train 120 $P --batch=256 --steps=300 --obs_dim=36 --action_dim=7
-  step policy_eval 150 $E --policy=diffusion --json="$OUT/policy_eval.json"
-  step raql_online 240 $Q --worlds=1024,8192
+  step policy_train 90 $P --batch=256 --steps=300 --obs_dim=36 --action_dim=7
+  step policy_eval 120 $E --policy=diffusion --json="$OUT/policy_eval.json"
+  step raql_online 200 $Q --worlds=1024,8192
   if [ -d .whl_lerobot ]; then  # its own site folder: LeRobot's pins must not replace the project's
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/lerobot_site \
-      .whl_lerobot/*.whl && step lerobot_policy 150 env PYTHONPATH=/tmp/lerobot_site \
+      .whl_lerobot/*.whl && step lerobot_policy 120 env PYTHONPATH=/tmp/lerobot_site \
       python3 experiments/benchmarks/lerobot_diffusion_baseline.py --batch=256 --env_dim=22
   fi
 fi

@@ -1,0 +1,177 @@
+"""Table 1 over training seeds, from a sweep's workdir (experiments/sweeps.py:table1,seeds=N).
+
+Per variant: the Demo MSE and rollout rho as the mean over seeds with a Student-t 95% interval
+(with one seed, that run's own bootstrap interval), each seed's value with its bootstrap
+interval, the per-class counts pooled over seeds, the label-free t/(T-1) and constant baselines
+on the same hold-out, and the comparison with the reference variant (SARM) on the same
+rollouts: McNemar per seed and the seed-paired difference of rho with its t interval.
+
+    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...]
+
+writes OUT_STEM.csv and OUT_STEM.md (e.g. experiments/results/table1_cube_lift_state), with the
+commit, the device and the workdir's config in the Markdown header.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import re
+import subprocess
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from sarm_jax import stats
+from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison
+from sarm_jax.fileio import atomic_write_text
+
+SEEDED = re.compile(r"^(?P<variant>.+)_seed(?P<seed>\d+)$")
+ORDER = ("SARM", "ReWiND", "Dense", "Sparse", "wo_rewind", "SARM_VB")
+REFERENCE = "SARM"
+
+
+def collect(workdir) -> dict[str, dict[int, dict]]:
+    """variant -> seed -> {"holdout", "rollouts"} for every run under `workdir` with both
+    holdout_eval.json and rollout_eval.json (`<variant>_seed<k>/`, or `<variant>/` read as the
+    seed in its config.json).  Unfinished runs are left out."""
+    runs: dict[str, dict[int, dict]] = {}
+    for d in sorted(Path(workdir).iterdir()):
+        h, r = d / "holdout_eval.json", d / "rollout_eval.json"
+        if not (d.is_dir() and h.exists() and r.exists()):
+            continue
+        m = SEEDED.match(d.name)
+        if m:
+            variant, seed = m["variant"], int(m["seed"])
+        else:
+            cfg = d / "config.json"
+            variant, seed = d.name, int(json.loads(cfg.read_text()).get("seed", 0)) if cfg.exists() else 0
+        if seed in runs.get(variant, {}):
+            raise EvaluationError(f"{d}: variant {variant!r} seed {seed} appears twice under {workdir}")
+        runs.setdefault(variant, {})[seed] = {"holdout": json.loads(h.read_text()),
+                                              "rollouts": json.loads(r.read_text())}
+    return runs
+
+
+def _interval(values: Sequence[float], own: tuple[float, float], bounds: tuple[float, float]
+              ) -> tuple[float, float, float, str]:
+    """Mean and interval over seeds, clipped to the statistic's range (rho in [-1, 1], an MSE
+    >= 0); a single seed keeps its own bootstrap interval."""
+    if len(values) == 1:
+        return float(values[0]), float(own[0]), float(own[1]), "bootstrap"
+    m, lo, hi = stats.mean_interval(values)
+    return m, max(lo, bounds[0]), min(hi, bounds[1]), "t over seeds"
+
+
+def _fmt(x: float, lo: float, hi: float, digits: int) -> str:
+    return f"{x:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) -> list[dict]:
+    """One row per variant (the paper's order first), as described in the module docstring."""
+    names = [v for v in ORDER if v in runs] + sorted(set(runs) - set(ORDER))
+    out = []
+    for v in names:
+        seeds = sorted(runs[v])
+        hs = [runs[v][s]["holdout"] for s in seeds]
+        rs = [runs[v][s]["rollouts"] for s in seeds]
+        mse = _interval([h["demo_mse"] for h in hs], (hs[0]["demo_mse_lo"], hs[0]["demo_mse_hi"]),
+                        (0.0, float("inf")))
+        ep = [float(np.mean(h["per_episode_mse"])) for h in hs]
+        rho = _interval([r["rho"] for r in rs], (rs[0]["rho_lo"], rs[0]["rho_hi"]), (-1.0, 1.0))
+        row = {
+            "variant": v, "seeds": len(seeds), "seed_list": " ".join(map(str, seeds)),
+            "demo_mse": mse[0], "demo_mse_lo": mse[1], "demo_mse_hi": mse[2],
+            "demo_mse_per_episode": float(np.mean(ep)),
+            "linear_demo_mse": hs[0]["linear_demo_mse"], "const_demo_mse": hs[0]["const_demo_mse"],
+            "holdout_episodes": len(hs[0]["episodes"]),
+            "rho": rho[0], "rho_lo": rho[1], "rho_hi": rho[2], "interval": rho[3],
+            "rho_per_seed": "; ".join(_fmt(r["rho"], r["rho_lo"], r["rho_hi"], 2) for r in rs),
+            **{c: f"{sum(r[c + '_correct'] for r in rs)}/{sum(r[c + '_total'] for r in rs)}" for c in CLASSES},
+            "rollouts_per_class": "/".join(str(rs[0][c + "_total"]) for c in CLASSES),
+        }
+        ref = runs.get(reference, {})
+        common = [s for s in seeds if s in ref]
+        if v != reference and common and all(runs[v][s]["rollouts"]["episodes"] == ref[s]["rollouts"]["episodes"]
+                                              for s in common):
+            tests = [paired_comparison(ref[s]["rollouts"], runs[v][s]["rollouts"]) for s in common]
+            row[f"mcnemar_vs_{reference}"] = "; ".join(f"b={t['b']} c={t['c']} p={t['p']:.2g}" for t in tests)
+            diff = [ref[s]["rollouts"]["rho"] - runs[v][s]["rollouts"]["rho"] for s in common]
+            d = stats.mean_interval(diff)
+            row[f"rho_{reference}_minus"] = d[0]
+            row[f"rho_{reference}_minus_lo"], row[f"rho_{reference}_minus_hi"] = d[1], d[2]
+        out.append(row)
+    return out
+
+
+def git_commit(repo: Path | None = None) -> str:
+    repo = repo or Path(__file__).resolve().parents[2]
+    try:
+        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+    except OSError:
+        return "unknown"
+    return (r.stdout.strip() or "unknown") + (" (uncommitted changes)" if dirty else "")
+
+
+def write(rows: list[dict], stem, header: Sequence[str] = ()) -> None:
+    """stem.csv (every field) and stem.md (the table, under `header` lines)."""
+    if not rows:
+        raise EvaluationError(f"no finished variant to tabulate for {stem}")
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(stem.with_suffix(".csv"), buf.getvalue())
+    ref = f"rho_{REFERENCE}_minus"
+    md = [*header, "",
+          f"| variant | seeds | Demo MSE [95%] | per episode | t/(T-1) | const | rho [95%] | rho per seed | SE | PSE | FE "
+          f"| {REFERENCE} - variant rho [95%] | McNemar vs {REFERENCE} per seed |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        d = _fmt(r[ref], r[ref + "_lo"], r[ref + "_hi"], 3) if ref in r else ""
+        md.append(f"| {r['variant']} | {r['seeds']} | {_fmt(r['demo_mse'], r['demo_mse_lo'], r['demo_mse_hi'], 4)} | "
+                  f"{r['demo_mse_per_episode']:.4f} | {r['linear_demo_mse']:.4f} | {r['const_demo_mse']:.4f} | "
+                  f"{_fmt(r['rho'], r['rho_lo'], r['rho_hi'], 3)} | {r['rho_per_seed']} | {r['SE']} | {r['PSE']} | "
+                  f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + REFERENCE, '')} |")
+    md += ["", "Intervals: over seeds, Student t (a single seed: its stratified bootstrap over rollouts / "
+           "hold-out episodes). Class counts pooled over seeds; McNemar pairs each seed's rollouts with the "
+           f"same seed's {REFERENCE}. An interval written nan [nan, nan] has one seed only."]
+    atomic_write_text(stem.with_suffix(".md"), "\n".join(md) + "\n")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("workdir")
+    p.add_argument("out_stem")
+    p.add_argument("--title", default="Table 1")
+    p.add_argument("--device", default="", help="where the runs trained (default: this machine's JAX device)")
+    a = p.parse_args(argv)
+    runs = collect(a.workdir)
+    if not runs:
+        raise SystemExit(f"error: {a.workdir}: no run with holdout_eval.json and rollout_eval.json")
+    if not a.device:
+        import os
+
+        import jax
+        a.device = f"{jax.devices()[0].device_kind} x{jax.device_count()}, {os.cpu_count()} CPU cores"
+    base = next(iter(next(iter(runs.values())).values()))
+    rows = table(runs)
+    per_class = rows[0]["rollouts_per_class"]
+    header = [f"# {a.title}", "",
+              f"- workdir: `{a.workdir}`; commit {git_commit()}; device: {a.device}",
+              f"- rollouts per class (SE/PSE/FE) per seed: {per_class}; hold-out episodes: {rows[0]['holdout_episodes']}",
+              f"- hold-out mode: {base['holdout'].get('mode', '?')}"]
+    write(rows, a.out_stem, header)
+    print(Path(a.out_stem).with_suffix(".md").read_text())
+
+
+if __name__ == "__main__":
+    main()

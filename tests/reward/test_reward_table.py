@@ -1,0 +1,74 @@
+"""Table 1 over seeds (sarm_jax.evaluators.reward_table) from hand-written evaluation files:
+means, Student-t intervals, pooled counts, seed-paired differences and McNemar per seed."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from sarm_jax.evaluators import reward_table
+
+EPISODES = [f"r{i}" for i in range(6)]
+
+
+def _write(workdir, name, mse, rho, correct, seed=None, per_episode=(0.01, 0.03)):
+    d = workdir / name
+    d.mkdir(parents=True)
+    holdout = {"demo_mse": mse, "demo_mse_lo": mse - 0.001, "demo_mse_hi": mse + 0.001, "linear_demo_mse": 0.03,
+               "const_demo_mse": 0.09, "episodes": ["h0", "h1"], "per_episode_mse": list(per_episode),
+               "mode": "sparse"}
+    rollouts = {"rho": rho, "rho_lo": rho - 0.1, "rho_hi": rho + 0.1, "episodes": EPISODES, "correct": correct,
+                "SE_correct": sum(correct[:2]), "SE_total": 2, "PSE_correct": sum(correct[2:4]), "PSE_total": 2,
+                "FE_correct": sum(correct[4:]), "FE_total": 2}
+    (d / "holdout_eval.json").write_text(json.dumps(holdout))
+    (d / "rollout_eval.json").write_text(json.dumps(rollouts))
+    if seed is not None:
+        (d / "config.json").write_text(json.dumps({"seed": seed}))
+
+
+def test_table_over_seeds_pairs_each_seed_with_sarm(tmp_path):
+    ok = [True] * 6
+    _write(tmp_path, "SARM_seed0", 0.010, 0.9, ok)
+    _write(tmp_path, "SARM_seed1", 0.012, 0.8, ok)
+    _write(tmp_path, "SARM_seed2", 0.014, 1.0, ok)
+    _write(tmp_path, "ReWiND_seed0", 0.02, 0.5, [True, True, False, False, True, True])
+    _write(tmp_path, "ReWiND_seed1", 0.02, 0.4, [True, True, False, False, False, True])
+    _write(tmp_path, "ReWiND_seed2", 0.02, 0.6, [True, True, False, True, True, True])
+    (tmp_path / "Dense_seed0").mkdir()  # unfinished: no evaluation files, left out
+    rows = reward_table.table(reward_table.collect(tmp_path))
+    assert [r["variant"] for r in rows] == ["SARM", "ReWiND"]
+    sarm, rewind = rows
+    assert sarm["seeds"] == 3 and sarm["seed_list"] == "0 1 2" and sarm["interval"] == "t over seeds"
+    assert sarm["demo_mse"] == pytest.approx(0.012)
+    half = 4.302653 * 0.002 / np.sqrt(3)  # t_{0.975, 2} s / sqrt(n), s = 0.002
+    assert sarm["demo_mse_hi"] - 0.012 == pytest.approx(half, rel=1e-5)
+    assert sarm["rho"] == pytest.approx(0.9) and sarm["SE"] == "6/6" and sarm["rollouts_per_class"] == "2/2/2"
+    assert sarm["demo_mse_per_episode"] == pytest.approx(0.02) and "mcnemar_vs_SARM" not in sarm
+    assert rewind["PSE"] == "1/6" and rewind["FE"] == "5/6"
+    assert rewind["rho_SARM_minus"] == pytest.approx(0.4)  # differences 0.4, 0.4, 0.4: no spread
+    assert rewind["rho_SARM_minus_lo"] == pytest.approx(0.4) and rewind["rho_SARM_minus_hi"] == pytest.approx(0.4)
+    assert rewind["mcnemar_vs_SARM"].split("; ")[1] == "b=3 c=0 p=0.25"
+    reward_table.write(rows, tmp_path / "out" / "table1", ["# Table 1"])
+    md = (tmp_path / "out" / "table1.md").read_text().splitlines()
+    assert md[0] == "# Table 1" and md[2].startswith("| variant | seeds | Demo MSE [95%]")
+    assert "| ReWiND | 3 | 0.0200 [0.0200, 0.0200] |" in md[5] and "0.400 [0.400, 0.400]" in md[5]
+    assert "| SARM | 3 | 0.0120 [0.0070, 0.0170] |" in md[4] and "0.900 [0.652, 1.000]" in md[4]  # rho <= 1
+    with open(tmp_path / "out" / "table1.csv") as f:
+        assert [r["variant"] for r in csv.DictReader(f)] == ["SARM", "ReWiND"]
+
+
+def test_one_seed_keeps_its_bootstrap_interval_and_unseeded_dirs_read_their_config(tmp_path):
+    _write(tmp_path, "SARM", 0.01, 0.5, [True] * 6, seed=4)
+    rows = reward_table.table(reward_table.collect(tmp_path))
+    assert rows[0]["seed_list"] == "4" and rows[0]["interval"] == "bootstrap"
+    assert (rows[0]["rho_lo"], rows[0]["rho_hi"]) == pytest.approx((0.4, 0.6))
+
+
+def test_a_seed_twice_and_an_empty_table_are_named(tmp_path):
+    _write(tmp_path, "SARM", 0.01, 0.5, [True] * 6, seed=0)
+    _write(tmp_path, "SARM_seed0", 0.01, 0.5, [True] * 6)
+    with pytest.raises(reward_table.EvaluationError, match="variant 'SARM' seed 0 appears twice"):
+        reward_table.collect(tmp_path)
+    with pytest.raises(reward_table.EvaluationError, match="no finished variant to tabulate"):
+        reward_table.write([], tmp_path / "t")
