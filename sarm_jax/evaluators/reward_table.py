@@ -66,6 +66,18 @@ def _interval(values: Sequence[float], own: tuple[float, float], bounds: tuple[f
     return m, max(lo, bounds[0]), min(hi, bounds[1]), "t over seeds"
 
 
+def _confusion(reports: Sequence[Mapping]) -> str:
+    """Pooled over seeds, per true class the predicted SE/PSE/FE counts: `PSE->12/80/8` means
+    12 PSE rollouts were called SE (empty when the reports carry no labels)."""
+    if not all("labels" in r and "truth" in r for r in reports):
+        return ""
+    counts = {t: {p: 0 for p in CLASSES} for t in CLASSES}
+    for r in reports:
+        for p, t in zip(r["labels"], r["truth"]):
+            counts[t][p] += 1
+    return " ".join(f"{t}->{'/'.join(str(counts[t][p]) for p in CLASSES)}" for t in CLASSES)
+
+
 def _fmt(x: float, lo: float, hi: float, digits: int) -> str:
     return f"{x:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
@@ -92,6 +104,7 @@ def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) ->
             "rho_per_seed": "; ".join(_fmt(r["rho"], r["rho_lo"], r["rho_hi"], 2) for r in rs),
             **{c: f"{sum(r[c + '_correct'] for r in rs)}/{sum(r[c + '_total'] for r in rs)}" for c in CLASSES},
             "rollouts_per_class": "/".join(str(rs[0][c + "_total"]) for c in CLASSES),
+            "confusion": _confusion(rs),
         }
         ref = runs.get(reference, {})
         common = [s for s in seeds if s in ref]
@@ -133,14 +146,14 @@ def write(rows: list[dict], stem, header: Sequence[str] = ()) -> None:
     ref = f"rho_{REFERENCE}_minus"
     md = [*header, "",
           f"| variant | seeds | Demo MSE [95%] | per episode | t/(T-1) | const | rho [95%] | rho per seed | SE | PSE | FE "
-          f"| {REFERENCE} - variant rho [95%] | McNemar vs {REFERENCE} per seed |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          f"| {REFERENCE} - variant rho [95%] | McNemar vs {REFERENCE} per seed | true->called SE/PSE/FE |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         d = _fmt(r[ref], r[ref + "_lo"], r[ref + "_hi"], 3) if ref in r else ""
         md.append(f"| {r['variant']} | {r['seeds']} | {_fmt(r['demo_mse'], r['demo_mse_lo'], r['demo_mse_hi'], 4)} | "
                   f"{r['demo_mse_per_episode']:.4f} | {r['linear_demo_mse']:.4f} | {r['const_demo_mse']:.4f} | "
                   f"{_fmt(r['rho'], r['rho_lo'], r['rho_hi'], 3)} | {r['rho_per_seed']} | {r['SE']} | {r['PSE']} | "
-                  f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + REFERENCE, '')} |")
+                  f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + REFERENCE, '')} | {r['confusion']} |")
     md += ["", "Intervals: over seeds, Student t (a single seed: its stratified bootstrap over rollouts / "
            "hold-out episodes). Class counts pooled over seeds; McNemar pairs each seed's rollouts with the "
            f"same seed's {REFERENCE}. An interval written nan [nan, nan] has one seed only."]

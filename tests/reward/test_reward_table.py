@@ -12,7 +12,7 @@ from sarm_jax.evaluators import reward_table
 EPISODES = [f"r{i}" for i in range(6)]
 
 
-def _write(workdir, name, mse, rho, correct, seed=None, per_episode=(0.01, 0.03)):
+def _write(workdir, name, mse, rho, correct, seed=None, per_episode=(0.01, 0.03), labels=None):
     d = workdir / name
     d.mkdir(parents=True)
     holdout = {"demo_mse": mse, "demo_mse_lo": mse - 0.001, "demo_mse_hi": mse + 0.001, "linear_demo_mse": 0.03,
@@ -21,6 +21,8 @@ def _write(workdir, name, mse, rho, correct, seed=None, per_episode=(0.01, 0.03)
     rollouts = {"rho": rho, "rho_lo": rho - 0.1, "rho_hi": rho + 0.1, "episodes": EPISODES, "correct": correct,
                 "SE_correct": sum(correct[:2]), "SE_total": 2, "PSE_correct": sum(correct[2:4]), "PSE_total": 2,
                 "FE_correct": sum(correct[4:]), "FE_total": 2}
+    if labels is not None:
+        rollouts.update(labels=labels, truth=["SE", "SE", "PSE", "PSE", "FE", "FE"])
     (d / "holdout_eval.json").write_text(json.dumps(holdout))
     (d / "rollout_eval.json").write_text(json.dumps(rollouts))
     if seed is not None:
@@ -60,7 +62,10 @@ def test_table_over_seeds_pairs_each_seed_with_sarm(tmp_path):
 
 def test_one_seed_keeps_its_bootstrap_interval_and_unseeded_dirs_read_their_config(tmp_path):
     _write(tmp_path, "SARM", 0.01, 0.5, [True] * 6, seed=4)
+    _write(tmp_path, "ReWiND", 0.01, 0.5, [True, True, False, True, True, False], seed=4,
+           labels=["SE", "SE", "SE", "PSE", "FE", "PSE"])
     rows = reward_table.table(reward_table.collect(tmp_path))
+    assert rows[1]["confusion"] == "SE->2/0/0 PSE->1/1/0 FE->0/1/1" and rows[0]["confusion"] == ""
     assert rows[0]["seed_list"] == "4" and rows[0]["interval"] == "bootstrap"
     assert (rows[0]["rho_lo"], rows[0]["rho_hi"]) == pytest.approx((0.4, 0.6))
 
