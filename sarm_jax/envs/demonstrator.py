@@ -19,8 +19,9 @@ as a mistake segment (the episode then leaves reward-model training, like the ta
 since no tiling of subtasks can label a regression.
 
 Failure injection for evaluation rollouts, each ending in a state that shows its class:
-`hold_outside` (lift the cube, carry it part of the way and hold it there, outside the goal or
-target area, until the episode ends: PSE), `stop_after_one` (unload: place one cube, then
+`hold_outside` (cube-lift: lift the cube part of the way and hold it there, below the goal
+region, until the episode ends; unload: carry the first cube part of the way and hold it
+outside the target area: PSE), `stop_after_one` (unload: place one cube, then
 idle above it: PSE), `miss_giveup` (close beside the cube, then open and retreat upward: FE,
 never grasped) and `push_away` (shove the cube off, then retreat: FE).  While retreating the
 demonstrator reports the reach stage (the approach is undone); after a last release it
@@ -46,7 +47,12 @@ RETREAT_Z = 0.22  # height of the grasp point above the table after giving up (a
 UNLOAD_PHASES = 7
 
 FAILURES = ("none", "hold_outside", "miss_giveup", "push_away", "stop_after_one")
-HOLD_FRACTION = (0.15, 0.45)  # hold_outside: how far along the carry the cube is held
+HOLD_FRACTION = (0.15, 0.45)  # unload hold_outside: how far along the carry the cube is held
+# cube-lift hold_outside: grasp-point height (m) at which the lift stops.  Low in the lift, so
+# the held state looks like an early lift (sparse progress ~0.6) to any frame-wise model: held
+# mid-carry it looked like progress ~0.8, which the paper's SE rule (final > 0.8) cannot tell
+# from success.  The cube centre stays above the `LIFT_CLEARANCE` of the ground truth.
+HOLD_HEIGHT = (0.075, 0.11)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,7 +263,7 @@ class Demonstrator:
         push_goal = push_low + jnp.array([0.0, -0.25, 0.0])
         goals = {
             REACH: reach_goal, ALIGN: jnp.where(ds.mistake_active, hit_goal, align_goal), GRASP: ds.p_ref,
-            LIFT: lift_goal, CARRY: carry_goal,
+            LIFT: lift_goal if self.unload else jnp.where(fail_hold, ds.hold_at, lift_goal), CARRY: carry_goal,
         }
         if self.unload:
             goals.update({LOWER: lower_goal, RELEASE: jnp.where(ds.phase_steps > 12, release_goal, ds.p_ref)})
@@ -340,7 +346,8 @@ class Demonstrator:
             new_phase, new_steps = go((phase == CARRY) & obs["in_goal"] & ~fail_hold, HOLD, new_phase, new_steps)
             released = jnp.bool_(False)
         # hold_outside: at the hold point the operator stops, the cube still in the closed jaw.
-        new_phase, new_steps = go((phase == CARRY) & fail_hold & reached, IDLE, new_phase, new_steps)
+        hold_phase = CARRY if self.unload else LIFT
+        new_phase, new_steps = go((phase == hold_phase) & fail_hold & reached, IDLE, new_phase, new_steps)
         # Lost the cube while carrying it: regrasp (the failed attempt is a mistake segment, below).
         lost_steps = jnp.where(carrying & ~held, ds.lost_steps + 1, 0)
         dropped = carrying & (lost_steps >= 4)
@@ -371,7 +378,12 @@ class Demonstrator:
         hold_pt = ee + frac * (true_carry_goal - ee)
         y_edge = (scene.TARGET_CENTER[1] - scene.AREA_HALF[1]) if self.unload else (scene.GOAL_CENTER[1] - scene.GOAL_HALF[1])
         hold_pt = hold_pt.at[1].set(jnp.minimum(hold_pt[1], y_edge - 0.04)).at[2].set(true_carry_goal[2])
-        hold_at = jnp.where(to_carry & fail_hold, hold_pt, ds.hold_at)
+        if self.unload:
+            hold_at = jnp.where(to_carry & fail_hold, hold_pt, ds.hold_at)
+        else:
+            h = jax.random.uniform(jax.random.fold_in(k_via, 2), (), minval=HOLD_HEIGHT[0], maxval=HOLD_HEIGHT[1])
+            to_lift = entering & (new_phase == LIFT)
+            hold_at = jnp.where(to_lift & fail_hold, ds.p_ref.at[2].set(h), ds.hold_at)
         # A slip is a failed attempt: a mistake segment from its detection until the cube is held again.
         regrasping = (ds.regrasping | dropped) & ~(entering & (new_phase == LIFT))
         drop_in = jnp.where(entering & (new_phase == REACH), -1, drop_in)
