@@ -11,7 +11,9 @@ variant with seeds 0..N-1 into <variant>_seed<k>/):
       --workdir=workdirs/table1_state
 
 Each variant runs into <workdir>/<variant>/ (finished variants are skipped on a rerun; `--only=a,b`
-runs some) and <workdir>/summary.{csv,md} tabulates their final metrics.
+runs some) and <workdir>/summary.{csv,md} tabulates their final metrics.  Where the base generates
+its data (the simulated tasks), every variant reads the same <workdir>/data/ (a link to another
+sweep's data/ over the same base reuses it).
 
 Sweeps:
   table1             SARM, ReWiND, Dense-only, Sparse-only, w/o rewind, SARM (VB): the paper's
@@ -77,6 +79,14 @@ WINDOW_SWEEPS = ("frame_gap", "observation_steps")
 SUMMARY_COLUMNS = {"table1": ("demo_mse", "rollout_rho", "SE", "PSE", "FE", "holdout_episodes", "steps")}
 
 
+def generates_its_data(config) -> bool:
+    """Whether the base generates every dataset and its evaluation rollouts (the simulated tasks):
+    then no variant of a sweep changes the data, and all of them share one copy."""
+    rollouts = config.eval.get("rollouts") if "eval" in config else None
+    return (bool(rollouts) and bool(rollouts.get("generate"))
+            and all(bool(d.get("generate")) for d in config.data.datasets.values()))
+
+
 def with_seeds(variants: list, seeds: int) -> list:
     """Each variant once per training seed 0..seeds-1, named `<variant>_seed<k>`; a variant that
     evaluates another's checkpoint (SARM (VB)) reads the same seed's."""
@@ -109,7 +119,7 @@ def get_config(arg=None):
     if a.seeds:
         variants = with_seeds(variants, a.seeds)
     config.sweep = [{"name": variant, "overrides": dict(overrides)} for variant, overrides in variants]
-    if name == "table1":
+    if name == "table1" or generates_its_data(config):
         # Every variant reads the same generated datasets and rollouts, one level above its workdir.
         for dataset in config.data.datasets.keys():
             config.data.datasets[dataset].path = f"../data/{dataset}"

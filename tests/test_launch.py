@@ -197,6 +197,18 @@ def test_table1_sweep_shares_the_generated_data():
     assert variants["Dense"].data.train_on == ("dense",) and variants["ReWiND"].model.kind == "rewind"
 
 
+def test_ablations_over_a_generating_base_share_its_data_and_the_recipe_keeps_its_paths():
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:layers,base=configs/sim_sarm.py,base_arg=smoke,seeds=2")
+    variants = dict(launcher.sweep_variants(c))
+    assert list(variants) == [f"layers{n}_seed{k}" for n in (4, 8, 12) for k in (0, 1)]
+    assert {v.data.datasets.dense.path for v in variants.values()} == {"../data/dense"}
+    assert {v.eval.rollouts.path for v in variants.values()} == {"../data/rollouts"}
+    recipe = configlib.load_config(str(REPO / "configs/tshirt_sarm.py"))
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:layers")
+    for _, v in launcher.sweep_variants(c):
+        assert {k: d.path for k, d in v.data.datasets.items()} == {k: d.path for k, d in recipe.data.datasets.items()}
+
+
 def test_table1_over_seeds_names_each_run_and_pairs_vb_with_its_seed():
     c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke,seeds=2")
     variants = dict(launcher.sweep_variants(c))

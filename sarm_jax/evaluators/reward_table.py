@@ -82,9 +82,14 @@ def _fmt(x: float, lo: float, hi: float, digits: int) -> str:
     return f"{x:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+def _natural(name: str) -> list:
+    """Sort key with numbers in numeric order (an ablation's layers4 before layers12)."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
 def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) -> list[dict]:
     """One row per variant (the paper's order first), as described in the module docstring."""
-    names = [v for v in ORDER if v in runs] + sorted(set(runs) - set(ORDER))
+    names = [v for v in ORDER if v in runs] + sorted(set(runs) - set(ORDER), key=_natural)
     out = []
     for v in names:
         seeds = sorted(runs[v])
@@ -131,8 +136,9 @@ def git_commit(repo: Path | None = None) -> str:
     return (r.stdout.strip() or "unknown") + (" (uncommitted changes)" if dirty else "")
 
 
-def write(rows: list[dict], stem, header: Sequence[str] = ()) -> None:
-    """stem.csv (every field) and stem.md (the table, under `header` lines)."""
+def write(rows: list[dict], stem, header: Sequence[str] = (), reference: str = REFERENCE) -> None:
+    """stem.csv (every field) and stem.md (the table, under `header` lines; the comparison
+    columns against `reference`, the variant `table` compared with)."""
     if not rows:
         raise EvaluationError(f"no finished variant to tabulate for {stem}")
     stem = Path(stem)
@@ -143,20 +149,20 @@ def write(rows: list[dict], stem, header: Sequence[str] = ()) -> None:
     w.writeheader()
     w.writerows(rows)
     atomic_write_text(stem.with_suffix(".csv"), buf.getvalue())
-    ref = f"rho_{REFERENCE}_minus"
+    ref = f"rho_{reference}_minus"
     md = [*header, "",
           f"| variant | seeds | Demo MSE [95%] | per episode | t/(T-1) | const | rho [95%] | rho per seed | SE | PSE | FE "
-          f"| {REFERENCE} - variant rho [95%] | McNemar vs {REFERENCE} per seed | true->called SE/PSE/FE |",
+          f"| {reference} - variant rho [95%] | McNemar vs {reference} per seed | true->called SE/PSE/FE |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         d = _fmt(r[ref], r[ref + "_lo"], r[ref + "_hi"], 3) if ref in r else ""
         md.append(f"| {r['variant']} | {r['seeds']} | {_fmt(r['demo_mse'], r['demo_mse_lo'], r['demo_mse_hi'], 4)} | "
                   f"{r['demo_mse_per_episode']:.4f} | {r['linear_demo_mse']:.4f} | {r['const_demo_mse']:.4f} | "
                   f"{_fmt(r['rho'], r['rho_lo'], r['rho_hi'], 3)} | {r['rho_per_seed']} | {r['SE']} | {r['PSE']} | "
-                  f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + REFERENCE, '')} | {r['confusion']} |")
+                  f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + reference, '')} | {r['confusion']} |")
     md += ["", "Intervals: over seeds, Student t (a single seed: its stratified bootstrap over rollouts / "
            "hold-out episodes). Class counts pooled over seeds; McNemar pairs each seed's rollouts with the "
-           f"same seed's {REFERENCE}. An interval written nan [nan, nan] has one seed only."]
+           f"same seed's {reference}. An interval written nan [nan, nan] has one seed only."]
     atomic_write_text(stem.with_suffix(".md"), "\n".join(md) + "\n")
 
 
@@ -166,6 +172,8 @@ def main(argv=None) -> None:
     p.add_argument("out_stem")
     p.add_argument("--title", default="Table 1")
     p.add_argument("--device", default="", help="where the runs trained (default: this machine's JAX device)")
+    p.add_argument("--reference", default=REFERENCE,
+                   help="the variant the others are compared with on the same rollouts (an ablation's base value)")
     a = p.parse_args(argv)
     runs = collect(a.workdir)
     if not runs:
@@ -176,13 +184,16 @@ def main(argv=None) -> None:
         import jax
         a.device = f"{jax.devices()[0].device_kind} x{jax.device_count()}, {os.cpu_count()} CPU cores"
     base = next(iter(next(iter(runs.values())).values()))
-    rows = table(runs)
+    if a.reference not in runs:
+        raise SystemExit(f"error: {a.workdir}: no finished run of the reference variant {a.reference!r}; "
+                         f"variants: {', '.join(sorted(runs))}")
+    rows = table(runs, a.reference)
     per_class = rows[0]["rollouts_per_class"]
     header = [f"# {a.title}", "",
               f"- workdir: `{a.workdir}`; commit {git_commit()}; device: {a.device}",
               f"- rollouts per class (SE/PSE/FE) per seed: {per_class}; hold-out episodes: {rows[0]['holdout_episodes']}",
               f"- hold-out mode: {base['holdout'].get('mode', '?')}"]
-    write(rows, a.out_stem, header)
+    write(rows, a.out_stem, header, a.reference)
     print(Path(a.out_stem).with_suffix(".md").read_text())
 
 

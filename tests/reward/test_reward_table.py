@@ -77,3 +77,18 @@ def test_a_seed_twice_and_an_empty_table_are_named(tmp_path):
         reward_table.collect(tmp_path)
     with pytest.raises(reward_table.EvaluationError, match="no finished variant to tabulate"):
         reward_table.write([], tmp_path / "t")
+
+
+def test_an_ablation_table_compares_with_its_reference_in_numeric_order(tmp_path, capsys):
+    for name, rho in (("layers12", 0.5), ("layers4", 0.6), ("layers8", 0.8)):
+        _write(tmp_path / "w", f"{name}_seed0", 0.01, rho, [True] * 6)
+    out = tmp_path / "out" / "layers"
+    reward_table.main([str(tmp_path / "w"), str(out), "--reference=layers8", "--device=cpu"])
+    md = out.with_suffix(".md").read_text()
+    assert "| layers8 - variant rho [95%] | McNemar vs layers8 per seed |" in md
+    with open(out.with_suffix(".csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["variant"] for r in rows] == ["layers4", "layers8", "layers12"]
+    assert float(rows[2]["rho_layers8_minus"]) == pytest.approx(0.3) and rows[1].get("rho_layers8_minus") == ""
+    with pytest.raises(SystemExit, match="no finished run of the reference variant 'SARM'; variants: layers12, "):
+        reward_table.main([str(tmp_path / "w"), str(out)])
