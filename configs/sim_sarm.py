@@ -28,6 +28,11 @@ Variants (after ':'):
            loop scores MJX worlds with, no rendering (sarm_jax/rl/inloop_reward.py).  Combines
            with the others (e.g. `:smoke,state`; `:state,rewind` is ReWiND on the same inputs);
            the data are the same sets, images unused.
+  mixed_rollouts  the SE/PSE/FE rollouts by the training mix of operators (expert / average /
+           poor: pauses, misgrasps and retries, drops and regrasps, table hits) instead of the
+           expert alone, with the same failure injection: recoveries and slow episodes inside
+           every class, like a policy's rollouts (classes still from the final state; the
+           oracle gate passes on it, tests/envs/test_oracle_gate.py)
 """
 
 import ml_collections
@@ -73,7 +78,7 @@ def _eval_failures(task, per_class):
 
 def get_config(arg=None):
     arg = parse_arg(arg, unload=False, demo=False, small=False, smoke=False, rewind=False, state=False,
-                    resolution=64)
+                    mixed_rollouts=False, resolution=64)
     task = "unload" if arg.unload else "cube_lift"
     n_sparse, n_dense, per_class = 500, 200, EVAL_PER_CLASS
     if arg.demo:
@@ -97,7 +102,7 @@ def get_config(arg=None):
     c.eval.batch_size, c.eval.num_plots = 256, 6
     c.eval.rollouts = ml_collections.ConfigDict({
         "path": "", "generator": "sim",
-        "generate": _sim(task, 3 * per_class, {"expert": 1}, ("sparse", "dense"),
+        "generate": _sim(task, 3 * per_class, MIXED if arg.mixed_rollouts else {"expert": 1}, ("sparse", "dense"),
                          failures=_eval_failures(task, per_class), resolution=resolution, env=env, seed=2),
     })
     if arg.demo or arg.small:

@@ -9,6 +9,12 @@ variant with seeds 0..N-1 into <variant>_seed<k>/):
   python launch.py --config=experiments/sweeps.py:layers,base=configs/sim_sarm.py --workdir=...
   python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=small+state,seeds=3 \
       --workdir=workdirs/table1_state
+  python launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,\
+base_arg=small+state+mixed_rollouts,seeds=3,checkpoints=workdirs/table1_state --workdir=workdirs/table1_state_mixed
+
+`checkpoints=DIR` evaluates the models of the finished sweep in DIR (its variants' checkpoints)
+instead of training new ones, e.g. on another rollout set (link DIR's data/sparse and data/dense
+into the new workdir's data/ to keep the same hold-out).
 
 Each variant runs into <workdir>/<variant>/ (finished variants are skipped on a rerun; `--only=a,b`
 runs some) and <workdir>/summary.{csv,md} tabulates their final metrics.  Where the base generates
@@ -100,9 +106,25 @@ def with_seeds(variants: list, seeds: int) -> list:
     return out
 
 
+def evaluating(variants: list, checkpoints: str) -> list:
+    """Each variant evaluates the model its namesake trained in the finished sweep at
+    `checkpoints` (a variant that already reads another's checkpoint, SARM (VB), reads that
+    one's there) instead of training: the same models on other rollouts."""
+    root = Path(checkpoints).expanduser().resolve()
+    if not root.is_dir():
+        raise ConfigError(f"checkpoints={checkpoints}: not a directory (expected a finished sweep's workdir)")
+    out = []
+    for name, overrides in variants:
+        source = Path(overrides.get("eval.checkpoint", name)).name
+        if not (root / source).is_dir():
+            raise ConfigError(f"checkpoints={checkpoints}: no run {source!r} there for variant {name!r}")
+        out.append((name, {**overrides, "eval.checkpoint": str(root / source)}))
+    return out
+
+
 def get_config(arg=None):
     names = sorted({*SWEEPS, *WINDOW_SWEEPS})
-    a = parse_arg(arg, base="", base_arg="", seeds=0, **{name: False for name in names})
+    a = parse_arg(arg, base="", base_arg="", seeds=0, checkpoints="", **{name: False for name in names})
     chosen = [name for name in names if a[name]]
     if len(chosen) != 1:
         raise ConfigError(f"name one sweep after ':' (e.g. experiments/sweeps.py:table1); sweeps: {names}")
@@ -118,6 +140,8 @@ def get_config(arg=None):
         raise ConfigError(f"seeds={a.seeds}: need a count of training seeds >= 1 (or 0: the base config's seed only)")
     if a.seeds:
         variants = with_seeds(variants, a.seeds)
+    if a.checkpoints:
+        variants = evaluating(variants, a.checkpoints)
     config.sweep = [{"name": variant, "overrides": dict(overrides)} for variant, overrides in variants]
     if name == "table1" or generates_its_data(config):
         # Every variant reads the same generated datasets and rollouts, one level above its workdir.

@@ -223,6 +223,28 @@ def test_table1_over_seeds_names_each_run_and_pairs_vb_with_its_seed():
         configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,seeds=-1")
 
 
+def test_table1_can_evaluate_a_finished_sweeps_models_on_other_rollouts(tmp_path):
+    done = tmp_path / "table1_state"
+    for v in ("SARM", "ReWiND", "Dense", "Sparse", "wo_rewind"):
+        (done / f"{v}_seed0").mkdir(parents=True)
+    arg = f"table1,base=configs/sim_sarm.py,base_arg=smoke+state+mixed_rollouts,seeds=1,checkpoints={done}"
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{arg}")
+    variants = dict(launcher.sweep_variants(c))
+    assert {n: v.eval.checkpoint for n, v in variants.items()} == {n: str(done / n) for n in variants}
+    assert variants["Dense_seed0"].eval.holdout_from == ("sparse",)  # the variant's own evaluation
+    assert dict(variants["SARM_seed0"].eval.rollouts.generate.profiles) == {"expert": 0.4, "average": 0.4, "poor": 0.2}
+    # pixels: SARM (VB) reads the finished sweep's SARM of the same seed
+    (done / "SARM_VB_seed0").mkdir()
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke,"
+                              f"seeds=1,checkpoints={done}")
+    assert dict(launcher.sweep_variants(c))["SARM_VB_seed0"].eval.checkpoint == str(done / "SARM_seed0")
+    (done / "wo_rewind_seed0").rmdir()
+    with pytest.raises(configlib.ConfigError, match="no run 'wo_rewind_seed0' there for variant 'wo_rewind_seed0'"):
+        configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{arg}")
+    with pytest.raises(configlib.ConfigError, match="checkpoints=/nonexistent: not a directory"):
+        configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,checkpoints=/nonexistent")
+
+
 def test_label_demo_smoke_end_to_end(tmp_path):
     wd = tmp_path / "demo"
     r = launch("--config=configs/label_demo.py:smoke", f"--workdir={wd}")

@@ -4,8 +4,10 @@ A small evaluation set per task (host backend, the configs' own failure mix) mus
 by a perfect reward model: the simulator's ground-truth progress (`rollouts.oracle_progress`:
 each protocol's label targets from the demonstrator's stages, with the priors of the set's
 own successful episodes through the label code) classified by the paper's rule gives rho >=
-0.9, under the dense and the sparse protocol.  Classes come from the final state, and the default window of each task is full on at
-least 90% of the evaluation frames.  Unload runs with 2 cubes here (the demo's variant) to
+0.9, under the dense and the sparse protocol, on expert rollouts and (cube-lift) on rollouts by
+the training mix of operators (pauses, misgrasps, drops, table hits).  Classes come from the
+final state, and the default window of each task is full on at least 90% of the evaluation
+frames.  Unload runs with 2 cubes here (the demo's variant) to
 fit the CPU budget; its episodes are shorter than the default 3-cube ones, so its window
 check is the stricter one.
 """
@@ -36,18 +38,22 @@ def full_window_fraction(lengths, spec: WindowSpec) -> float:
     return float(np.maximum(lengths - spec.horizon, 0).sum() / lengths.sum())
 
 
-@pytest.fixture(scope="module", params=["cube_lift", "unload"])
+@pytest.fixture(scope="module", params=["cube_lift", "unload", "cube_lift_mixed"])
 def eval_set(request):
-    task = request.param
+    task = request.param.removesuffix("_mixed")
     env = make_env(task, **({"n_cubes": 2} if task == "unload" else {}))
     fails = make_sim_dataset._eval_failures(task, PER_CLASS)
     failures = ["none"] * PER_CLASS + [f for f, n in fails.items() for _ in range(n)]
     profiles = ["expert"] * len(failures)
-    if task == "cube_lift":  # one compilation for the gate and the slipping operator
+    if request.param.endswith("_mixed"):  # sim_sarm's mixed_rollouts: the training mix of operators
+        cycle = [p for p, f in sim_sarm.MIXED.items() for _ in range(round(5 * f))]  # 2:2:1
+        profiles = [cycle[i % len(cycle)] for i in range(len(failures))]
+    elif task == "cube_lift":  # one compilation for the gate and the slipping operator
         failures += ["none"] * N_SLIPPY
         profiles += [SLIPPY] * N_SLIPPY
     # the slipping operator never finishes: the horizon bounds its episodes (and the batch)
-    r = rollouts.rollout_host(env, jax.random.key(21), profiles, failures, horizon=360 if task == "cube_lift" else 600)
+    horizon = 600 if task == "unload" else 900 if request.param.endswith("_mixed") else 360
+    r = rollouts.rollout_host(env, jax.random.key(21), profiles, failures, horizon=horizon)
     return task, env, r, failures[: 3 * PER_CLASS]
 
 
@@ -127,8 +133,8 @@ def test_oracle_progress_values():
 
 def test_slipped_attempts_are_mistake_segments(eval_set):
     task, env, r, failures = eval_set
-    if task != "cube_lift":
-        pytest.skip("the slipping operator runs in the cube-lift batch")
+    if len(r.length) < len(failures) + N_SLIPPY:
+        pytest.skip("the slipping operator runs in the cube-lift expert batch")
     for i in range(len(failures), len(failures) + N_SLIPPY):
         t = int(r.length[i])
         st, segs = r.stage[i, :t], rollouts.mistake_segments(r.mistake[i, :t])
