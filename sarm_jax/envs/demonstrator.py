@@ -20,8 +20,8 @@ since no tiling of subtasks can label a regression.
 
 Failure injection for evaluation rollouts, each ending in a state that shows its class:
 `hold_outside` (cube-lift: lift the cube part of the way and hold it there, below the goal
-region, until the episode ends; unload: carry the first cube part of the way and hold it
-outside the target area: PSE), `stop_after_one` (unload: place one cube, then
+region, until the episode ends; unload: place one cube, then carry the next part of the way
+and hold it outside the target area: PSE), `stop_after_one` (unload: place one cube, then
 idle above it: PSE), `miss_giveup` (close beside the cube, then open and retreat upward: FE,
 never grasped) and `push_away` (shove the cube off, then retreat: FE).  While retreating the
 demonstrator reports the reach stage (the approach is undone); after a last release it
@@ -47,7 +47,7 @@ RETREAT_Z = 0.22  # height of the grasp point above the table after giving up (a
 UNLOAD_PHASES = 7
 
 FAILURES = ("none", "hold_outside", "miss_giveup", "push_away", "stop_after_one")
-HOLD_FRACTION = (0.15, 0.45)  # unload hold_outside: how far along the carry the cube is held
+HOLD_FRACTION = (0.15, 0.45)  # unload hold_outside: how far along the carry the next cube is held
 # cube-lift hold_outside: grasp-point height (m) at which the lift stops.  Low in the lift, so
 # the held state looks like an early lift (sparse progress ~0.6) to any frame-wise model: held
 # mid-carry it looked like progress ~0.8, which the paper's SE rule (final > 0.8) cannot tell
@@ -244,6 +244,8 @@ class Demonstrator:
         open_w = jnp.float32(scene.MAX_OPENING - 0.003)
         failure = kn.failure
         fail_hold = failure == FAILURES.index("hold_outside")
+        if self.unload:  # after one cube is placed: a first cube held up is too little progress to see
+            fail_hold = fail_hold & (ds.done_cubes >= 1)
         fail_miss = failure == FAILURES.index("miss_giveup")
         fail_push = failure == FAILURES.index("push_away")
         fail_stop = failure == FAILURES.index("stop_after_one")

@@ -80,7 +80,9 @@ def test_classes_follow_from_the_final_state(eval_set):
         cube_z = last[env.index.cube_qpos + 2]
         opening = r.joint_state[i, int(r.length[i]) - 1, 6]
         if f == "hold_outside":  # a cube still held up, outside the goal/target area, at the end
-            assert cube_z.max() > scene.CUBE_HALF + 0.03 and not r.success[i] and r.n_placed[i] == 0
+            # (unload: after one cube is placed)
+            assert cube_z.max() > scene.CUBE_HALF + 0.03 and not r.success[i]
+            assert r.n_placed[i] == (1 if task == "unload" else 0)
             assert opening < 2 * scene.CUBE_HALF + 0.004
         if f == "stop_after_one":
             assert r.n_placed[i] == 1 and np.all(cube_z < scene.CUBE_HALF + 0.01)
