@@ -190,7 +190,7 @@ def main(argv=None) -> None:
     rows = table(runs, a.reference)
     per_class = rows[0]["rollouts_per_class"]
     header = [f"# {a.title}", "",
-              f"- workdir: `{a.workdir}`; commit {git_commit()}; device: {a.device}",
+              f"- workdir: `{a.workdir}`; tabulated at commit {git_commit()}; device: {a.device}",
               f"- rollouts per class (SE/PSE/FE) per seed: {per_class}; hold-out episodes: {rows[0]['holdout_episodes']}",
               f"- hold-out mode: {base['holdout'].get('mode', '?')}"]
     write(rows, a.out_stem, header, a.reference)
