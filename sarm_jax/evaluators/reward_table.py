@@ -3,13 +3,15 @@
 Per variant: the Demo MSE and rollout rho as the mean over seeds with a Student-t 95% interval
 (with one seed, that run's own bootstrap interval), each seed's value with its bootstrap
 interval, the per-class counts pooled over seeds, the label-free t/(T-1) and constant baselines
-on the same hold-out, and the comparison with the reference variant (SARM) on the same
-rollouts: McNemar per seed and the seed-paired difference of rho with its t interval.
+on the same hold-out, and the comparison with the reference variant (SARM, or an ablation's
+base value with --reference) on the same rollouts: McNemar per seed and the seed-paired
+difference of rho with its t interval.
 
-    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...]
+    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1]
 
 writes OUT_STEM.csv and OUT_STEM.md (e.g. experiments/results/table1_cube_lift_state), with the
-commit, the device and the workdir's config in the Markdown header.
+workdir, the commit it was tabulated at, the device, the rollouts per class and the hold-out
+mode in the Markdown header.
 """
 
 from __future__ import annotations
