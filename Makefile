@@ -24,7 +24,7 @@ demo: $(STAMP)
 	@cat $(WORKDIR)/summary.md
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=30 tests
 
 setup: $(STAMP)
 

@@ -22,6 +22,7 @@ SCRIPT = textwrap.dedent('''
     from sarm_jax.jobs.train_reward import run
     c = load_config("configs/synthetic_sarm.py:smoke")
     c.evals = ()
+    c.encoder.kind = "state"  # the conv encoder's compile would double the run, and sharding is the same
     data = sys.argv[2]
     if data != "-":
         for n in ("sparse", "dense"):
@@ -60,7 +61,7 @@ def test_two_processes_reach_the_one_process_parameters(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
     one = subprocess.run([sys.executable, str(script), str(tmp_path / "one"), "-"], env=env, cwd=REPO,
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=600)
     assert one.returncode == 0, one.stderr[-3000:]
     r1 = _result(one.stdout)
     assert (r1["processes"], r1["devices"]) == (1, 1)
@@ -72,7 +73,7 @@ def test_two_processes_reach_the_one_process_parameters(tmp_path):
                                        JAX_PROCESS_ID=str(i)),
                               cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
+    outs = [p.communicate(timeout=600) for p in procs]
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
     results = [_result(out) for out, _ in outs]

@@ -1,26 +1,32 @@
-"""Every notebook's code cells run, in order, against the current library (no Jupyter needed)."""
+"""Every notebook's code cells run, in order, against the current library (no Jupyter needed).
 
-import json
+The notebooks that draw a job's results from its workdir run inside the tests that build such a
+workdir (named below); here they would only meet a missing folder."""
+
 from pathlib import Path
 
-import matplotlib
 import pytest
+from scripts import run_notebook
 
-matplotlib.use("Agg")
-
-NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+RUN_ON_A_WORKDIR_BY = {
+    "02_table1.ipynb": "tests/reward/test_table1.py",
+    "03_table3.ipynb": "tests/policy/test_table3.py",
+    "04_raql.ipynb": "tests/rl/test_raql_job.py",
+}
 
 
 def test_there_are_notebooks():
     assert NOTEBOOKS
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
-def test_notebook_runs(path, monkeypatch):
-    monkeypatch.chdir(path.parents[1])
-    cells = json.loads(path.read_text())["cells"]
-    namespace = {"__name__": "__notebook__"}
-    for i, cell in enumerate(c for c in cells if c["cell_type"] == "code"):
-        source = "".join(cell["source"])
-        exec(compile(source, f"{path.name}[cell {i}]", "exec"), namespace)  # noqa: S102
-    matplotlib.pyplot.close("all")
+@pytest.mark.parametrize("name", sorted(RUN_ON_A_WORKDIR_BY))
+def test_workdir_notebooks_run_in_their_job_tests(name):
+    assert (REPO / "notebooks" / name).exists()
+    assert f'run_notebook("notebooks/{name}")' in (REPO / RUN_ON_A_WORKDIR_BY[name]).read_text()
+
+
+@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if p.name not in RUN_ON_A_WORKDIR_BY], ids=lambda p: p.name)
+def test_notebook_runs(path):
+    run_notebook(str(path.relative_to(REPO)))

@@ -40,6 +40,8 @@ def collect(workdir) -> dict[str, dict[int, dict]]:
     """variant -> seed -> {"holdout", "rollouts"} for every run under `workdir` with both
     holdout_eval.json and rollout_eval.json (`<variant>_seed<k>/`, or `<variant>/` read as the
     seed in its config.json).  Unfinished runs are left out."""
+    if not Path(workdir).is_dir():
+        raise EvaluationError(f"{workdir}: no such sweep workdir (run the table1 sweep with --workdir={workdir})")
     runs: dict[str, dict[int, dict]] = {}
     for d in sorted(Path(workdir).iterdir()):
         h, r = d / "holdout_eval.json", d / "rollout_eval.json"

@@ -92,3 +92,5 @@ def test_an_ablation_table_compares_with_its_reference_in_numeric_order(tmp_path
     assert float(rows[2]["rho_layers8_minus"]) == pytest.approx(0.3) and rows[1].get("rho_layers8_minus") == ""
     with pytest.raises(SystemExit, match="no finished run of the reference variant 'SARM'; variants: layers12, "):
         reward_table.main([str(tmp_path / "w"), str(out)])
+    with pytest.raises(reward_table.EvaluationError, match=r"missing: no such sweep workdir \(run the table1 sweep"):
+        reward_table.collect(tmp_path / "missing")
