@@ -289,22 +289,28 @@ def oracle_progress(stages: np.ndarray, names: Sequence[str], proportions, finis
     P_n, where the work stopped; with none left the curve is 0.  A perfect reward model's
     curve, so the classes it yields are what an oracle can reach.
     """
+    stages = np.asarray(stages)
+    return annotated_oracle(stage_annotations(stages, names, stage_map, finished=finished), names, proportions,
+                            len(stages))
+
+
+def annotated_oracle(subtasks: Sequence[Subtask], names: Sequence[str], proportions, num_frames: int) -> np.ndarray:
+    """`oracle_progress` from the accomplished subtasks themselves (as a rollout dataset stores
+    them, `stage_annotations(..., finished=success)`): Eq. 2 over the prefix with its priors
+    renormalised, scaled back by P_n, so that subtask k reads P_{k-1} + alpha_bar_k tau and every
+    frame after the prefix exactly P_n; 0 throughout when none was accomplished."""
     from sarm_jax.data.annotations import frame_targets
 
-    stages = np.asarray(stages)
     p = np.asarray(proportions, np.float64)
     if p.shape != (len(names),):
         raise ValueError(f"oracle_progress: expected {len(names)} proportions, got shape {p.shape}")
-    subs = stage_annotations(stages, names, stage_map, finished=finished)
-    n = len(subs)
+    n = len(subtasks)
     if n == 0:
-        return np.zeros(len(stages), np.float32)
+        return np.zeros(num_frames, np.float32)
     reached = float(p[:n].sum())
     if reached <= 0:
         raise ValueError("oracle_progress: the accomplished subtasks have zero prior mass")
-    # Eq. 2 over the accomplished prefix with its priors renormalised, scaled back by P_n:
-    # inside subtask k it is P_{k-1} + alpha_bar_k tau, and after the prefix exactly P_n.
-    y = frame_targets(subs, p[:n] / reached, len(stages), tuple(names[:n])).progress
+    y = frame_targets(subtasks, p[:n] / reached, num_frames, tuple(names[:n])).progress
     return (reached * y.astype(np.float64)).astype(np.float32)
 
 
