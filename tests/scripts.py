@@ -18,20 +18,6 @@ def load_script(relative: str):
 def run_notebook(relative: str) -> dict:
     """Executes the code cells of the notebook at `relative`, in order, in one namespace (no
     Jupyter), from the repository root; returns the namespace."""
-    import json
-    import os
+    from experiments.execute_notebook import execute
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    path = REPO / relative
-    namespace = {"__name__": "__notebook__"}
-    cwd = os.getcwd()
-    os.chdir(REPO)
-    try:
-        for i, cell in enumerate(c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"):
-            exec(compile("".join(cell["source"]), f"{path.name}[cell {i}]", "exec"), namespace)  # noqa: S102
-    finally:
-        os.chdir(cwd)
-        matplotlib.pyplot.close("all")
-    return namespace
+    return execute(relative)

@@ -94,3 +94,28 @@ def test_an_ablation_table_compares_with_its_reference_in_numeric_order(tmp_path
         reward_table.main([str(tmp_path / "w"), str(out)])
     with pytest.raises(reward_table.EvaluationError, match=r"missing: no such sweep workdir \(run the table1 sweep"):
         reward_table.collect(tmp_path / "missing")
+
+
+def test_ablation_notebook_tabulates_each_sweep_against_its_base(tmp_path, monkeypatch):
+    from scripts import run_notebook
+
+    ok, two_wrong = [True] * 6, [True, True, False, True, False, True]
+    for k in (0, 1):
+        _write(tmp_path / "gap", f"gap1_seed{k}", 0.010, 1.0, ok)
+        _write(tmp_path / "gap", f"gap2_seed{k}", 0.012, 1 / 3, two_wrong)
+        _write(tmp_path / "lay", f"layers2_seed{k}", 0.010, 1.0, ok)
+    _write(tmp_path / "lay", "layers12_seed0", 0.02, 1.0, ok)
+    _write(tmp_path / "lay", "layers4_seed0", 0.02, 1 / 3, two_wrong)
+    monkeypatch.setenv("ABLATIONS", f"frame_gap={tmp_path}/gap:gap1,layers={tmp_path}/lay:layers2,missing={tmp_path}/x:a")
+    monkeypatch.setenv("ABLATION_RESULTS", str(tmp_path / "out"))
+    ns = run_notebook("notebooks/05_ablations.ipynb")
+    assert sorted(ns["tables"]) == ["frame_gap", "layers"]
+    base, rows = ns["tables"]["frame_gap"]
+    assert base == "gap1" and [r["variant"] for r in rows] == ["gap1", "gap2"]
+    assert rows[1]["rho_gap1_minus"] == pytest.approx(2 / 3) and rows[1]["PSE"] == "2/4"
+    assert rows[1]["mcnemar_vs_gap1"] == "b=2 c=0 p=0.5; b=2 c=0 p=0.5"  # base right, gap2 wrong
+    assert [r["variant"] for r in ns["tables"]["layers"][1]] == ["layers2", "layers4", "layers12"]
+    assert (tmp_path / "out/layers.md").read_text().startswith(f"# layers ablation ({tmp_path}/lay)")
+    monkeypatch.setenv("ABLATIONS", f"frame_gap={tmp_path}/gap:gap8")
+    with pytest.raises(ValueError, match=r"frame_gap: base variant 'gap8' has no finished run under .*\(have \['gap1', 'gap2'\]\)"):
+        run_notebook("notebooks/05_ablations.ipynb")
