@@ -1,5 +1,8 @@
 import os
+import shutil
 import sys
+import tempfile
+import uuid
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -8,3 +11,19 @@ for p in (str(REPO), str(Path(__file__).parent)):
     if p not in sys.path:
         sys.path.insert(0, p)
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# One XLA compilation cache per test run, shared by the xdist workers and the subprocesses they
+# start (through the environment): many tests compile the same env step, train step or sampler,
+# and on 2 CPU cores compiling is most of their time.  The cache starts empty every run.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or os.environ.setdefault("SARM_TEST_RUN", uuid.uuid4().hex)
+JIT_CACHE = Path(tempfile.gettempdir()) / f"sarm_jax_test_jit_cache_{_RUN}"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(JIT_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+if "jax" in sys.modules:  # imported before this file (a plugin): the environment came too late for it
+    sys.modules["jax"].config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    sys.modules["jax"].config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_sessionfinish(session):
+    if not hasattr(session.config, "workerinput"):  # the controller (or a run without xdist)
+        shutil.rmtree(JIT_CACHE, ignore_errors=True)
