@@ -67,9 +67,9 @@ def execute(path, store: bool = False) -> dict:
         os.chdir(cwd)
         plt.close("all")
     if store:
-        tmp = path.with_suffix(".ipynb.tmp")
-        tmp.write_text(json.dumps(nb, indent=1, ensure_ascii=False) + "\n")
-        tmp.replace(path)
+        from sarm_jax.fileio import atomic_write_text
+
+        atomic_write_text(path, json.dumps(nb, indent=1, ensure_ascii=False) + "\n")
     return namespace
 
 

@@ -65,7 +65,7 @@ def _checkpoint(run_dir: Path) -> Path:
     ckpt = json.loads(cfg.read_text()).get("eval", {}).get("checkpoint", "") if cfg.exists() else ""
     if not ckpt:
         raise EvaluationError(f"{run_dir}: no checkpoints/ and no eval.checkpoint in config.json to take the priors from")
-    return Path(ckpt) / "checkpoints"
+    return run_dir / ckpt / "checkpoints"  # relative to the run, as the evaluation job reads it
 
 
 def priors(run_dir: Path, mode: str) -> tuple[list[str], list[float]]:
@@ -83,6 +83,7 @@ def priors(run_dir: Path, mode: str) -> tuple[list[str], list[float]]:
 def breakdown(groups: Mapping[str, dict], runs: Mapping[str, Mapping[int, dict]], variants: Sequence[str]) -> dict:
     """The table's rows and the oracle's rho on the set (see the module docstring)."""
     ids = list(groups)
+    oracle_mean = {i: float(groups[i]["oracle"].mean()) for i in ids}
     oracle_labels = dict(zip(ids, classify_rollouts([groups[i]["oracle"] for i in ids])))
     oracle_rho = rollout_score([oracle_labels[i] for i in ids], [groups[i]["group"][0] for i in ids])
     rows: dict[tuple, dict] = {}
@@ -93,7 +94,7 @@ def breakdown(groups: Mapping[str, dict], runs: Mapping[str, Mapping[int, dict]]
                                            "oracle_wrong": 0})
         row["n"] += 1
         row["lengths"].append(g["length"])
-        row["oracle_means"].append(float(g["oracle"].mean()))
+        row["oracle_means"].append(oracle_mean[i])
         row["oracle_wrong"] += oracle_labels[i] != g["group"][0]
     for v in variants:
         if v not in runs:
@@ -111,7 +112,7 @@ def breakdown(groups: Mapping[str, dict], runs: Mapping[str, Mapping[int, dict]]
                 if truth != g["group"][0]:
                     raise EvaluationError(f"{v} seed {seed}: rollout {ep!r} is {truth} there but {g['group'][0]} in the set")
                 row = rows[g["group"]]
-                off = mean - float(g["oracle"].mean())
+                off = mean - oracle_mean[eid]
                 row.setdefault(f"{v}_scored", 0)
                 row[f"{v}_scored"] += 1
                 if label == truth:

@@ -92,3 +92,11 @@ def test_bad_sets_and_runs_are_named(tmp_path):
         rollout_errors.breakdown(g, {"SARM": {0: bad}}, ["SARM"])
     with pytest.raises(EvaluationError, match=r"no checkpoints/ and no eval.checkpoint in config.json"):
         rollout_errors.priors(tmp_path, "sparse")
+
+
+def test_priors_follow_a_relative_eval_checkpoint_from_the_run(tmp_path):
+    import json
+    run = tmp_path / "SARM_VB"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"eval": {"checkpoint": "../SARM"}}))
+    assert rollout_errors._checkpoint(run) == run / "../SARM" / "checkpoints"
