@@ -9,8 +9,6 @@ every variant are tabulated in `workdir/summary.csv` and `workdir/summary.md`.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import re
@@ -22,7 +20,7 @@ from typing import Any, Sequence
 import ml_collections
 
 from sarm_jax import config_checks, configlib
-from sarm_jax.fileio import atomic_write_json, atomic_write_text
+from sarm_jax.fileio import atomic_write_csv, atomic_write_json, atomic_write_text
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.json"
@@ -171,12 +169,7 @@ def write_summary(rows: list[dict[str, Any]], workdir: Path, first: Sequence[str
     columns = ["variant", "status"] + [c for c in first if any(c in r for r in rows)]
     for row in rows:
         columns += [k for k in row if k not in columns]
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({c: _cell(row.get(c)) for c in columns})
-    atomic_write_text(workdir / "summary.csv", buf.getvalue())
+    atomic_write_csv(workdir / "summary.csv", ({c: _cell(row.get(c)) for c in columns} for row in rows), columns)
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
         lines.append("| " + " | ".join(_cell(row.get(c)).replace("|", "\\|") for c in columns) + " |")

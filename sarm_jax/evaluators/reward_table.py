@@ -17,8 +17,6 @@ mode in the Markdown header.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import re
 import subprocess
@@ -29,7 +27,7 @@ import numpy as np
 
 from sarm_jax import stats
 from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison
-from sarm_jax.fileio import atomic_write_text
+from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 
 SEEDED = re.compile(r"^(?P<variant>.+)_seed(?P<seed>\d+)$")
 ORDER = ("SARM", "ReWiND", "Dense", "Sparse", "wo_rewind", "SARM_VB")
@@ -147,12 +145,7 @@ def write(rows: list[dict], stem, header: Sequence[str] = (), reference: str = R
         raise EvaluationError(f"no finished variant to tabulate for {stem}")
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    fields = list(dict.fromkeys(k for r in rows for k in r))
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write_text(stem.with_suffix(".csv"), buf.getvalue())
+    atomic_write_csv(stem.with_suffix(".csv"), rows)
     ref = f"rho_{reference}_minus"
     md = [*header, "",
           f"| variant | seeds | Demo MSE [95%] | per episode | t/(T-1) | const | rho [95%] | rho per seed | SE | PSE | FE "

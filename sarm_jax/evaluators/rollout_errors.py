@@ -22,8 +22,6 @@ and writes OUT_STEM.csv and OUT_STEM.md.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -32,7 +30,7 @@ import numpy as np
 
 from sarm_jax.evaluators.reward_table import collect, git_commit
 from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, classify_rollouts, rollout_score
-from sarm_jax.fileio import atomic_write_text
+from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 
 GROUP_TAGS = ("outcome", "operator_profile", "failure")
 
@@ -147,10 +145,6 @@ def _signed(x: float) -> str:
 def write(result: Mapping, variants: Sequence[str], stem, header: Sequence[str] = ()) -> None:
     rows = result["rows"]
     stem = Path(stem)
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    w.writeheader()
-    w.writerows(rows)
     cols = ["class", "operator", "failure", "n", "length", "oracle mean", "oracle wrong"]
     for v in variants:
         cols += [f"{v} wrong", f"{v} offset right / wrong"]
@@ -164,7 +158,7 @@ def write(result: Mapping, variants: Sequence[str], stem, header: Sequence[str] 
             cells.append(f"{_signed(r[f'{v}_offset_right'])} / {_signed(r[f'{v}_offset_wrong'])}")
         lines.append("| " + " | ".join(cells) + " |")
     stem.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(stem.with_suffix(".csv"), buf.getvalue())
+    atomic_write_csv(stem.with_suffix(".csv"), rows, list(rows[0]))
     atomic_write_text(stem.with_suffix(".md"), "\n".join(lines) + "\n")
 
 

@@ -18,15 +18,13 @@ format (first 12 worlds of each seed), and the RA-BC weight statistics at the en
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 from pathlib import Path
 
 import ml_collections
 
 from sarm_jax.configlib import load_config
-from sarm_jax.fileio import atomic_write_text
+from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 from sarm_jax.stats import wilson_interval
 
 REPO = Path(__file__).resolve().parents[2]
@@ -151,11 +149,7 @@ def table(rows: list[dict]) -> list[dict]:
 def write_table(lines: list[dict], workdir: Path) -> None:
     if not lines:
         return
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(lines[0]), lineterminator="\n")
-    w.writeheader()
-    w.writerows(lines)
-    atomic_write_text(workdir / "table3.csv", buf.getvalue())
+    atomic_write_csv(workdir / "table3.csv", lines, list(lines[0]))
     md = ["| task | method | step | success (pooled, 95% CI) | seeds: mean [min, max] | 12-trial | mean weight |",
           "|---|---|---|---|---|---|---|"]
     for r in lines:

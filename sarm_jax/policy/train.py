@@ -19,9 +19,7 @@ training set's successful episodes) and logged with the weight statistics of eve
 
 from __future__ import annotations
 
-import csv
 import functools
-import io
 import json
 import math
 import shutil
@@ -34,7 +32,7 @@ import numpy as np
 from sarm_jax import parallel
 from sarm_jax.checkpoints import Checkpointer, stored_metadata
 from sarm_jax.configlib import ConfigError
-from sarm_jax.fileio import atomic_write_json, atomic_write_text
+from sarm_jax.fileio import atomic_write_csv, atomic_write_json
 from sarm_jax.policy import rabc
 from sarm_jax.policy.data import PolicyDataset
 from sarm_jax.policy.learner import PolicyLearner
@@ -155,12 +153,7 @@ def _evaluate(config, evaluator, learner, step: int, workdir: Path) -> dict:
 
 
 def _write_logs(workdir: Path, history: list[dict], evals: list[dict]) -> None:
-    buf = io.StringIO()
-    keys = sorted({k for h in history for k in h})
-    w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
-    w.writeheader()
-    w.writerows(history)
-    atomic_write_text(workdir / "train_log.csv", buf.getvalue())
+    atomic_write_csv(workdir / "train_log.csv", history, sorted({k for h in history for k in h}))
     if evals:
         import matplotlib.pyplot as plt
 

@@ -16,8 +16,6 @@ non-finite.  On CPU the run is deterministic for a seed, also across a kill and 
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import shutil
@@ -31,7 +29,7 @@ from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.evaluators import evaluate
-from sarm_jax.fileio import atomic_write_json, atomic_write_text
+from sarm_jax.fileio import atomic_write_csv, atomic_write_json
 from sarm_jax.reward import compat
 from sarm_jax.reward.data import WindowInputs, load_reward_data
 from sarm_jax.reward.model import RewardModel
@@ -58,12 +56,7 @@ def _curve_plot(workdir: Path, history: list[dict]) -> None:
     ax.legend(fontsize=8)
     ax.set_title("reward-model training loss", fontsize=9)
     plotting._save(fig, workdir / "loss_curves.png")
-    buf = io.StringIO()
-    keys = sorted({k for h in history for k in h})
-    w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
-    w.writeheader()
-    w.writerows(history)
-    atomic_write_text(workdir / "train_log.csv", buf.getvalue())
+    atomic_write_csv(workdir / "train_log.csv", history, sorted({k for h in history for k in h}))
 
 
 def _evaluate_trained_elsewhere(config, data, workdir: Path) -> dict[str, float]:
