@@ -88,7 +88,8 @@ def test_checkpoints_are_per_tensor_whichever_path_trained(data_dir, tmp_path, m
 
 def test_checkpoint_of_another_format_is_refused(data_dir, tmp_path):
     from sarm_jax.reward.model import CHECKPOINT_FORMAT, RewardModel
-    train_and_evaluate(tiny_config(data_dir, max_steps=2, checkpoint_every_steps=2), str(tmp_path))
+    # The other tests' 6-step schedule (one compiled update for all), halted at the checkpoint.
+    train_and_evaluate(tiny_config(data_dir, max_steps=6, checkpoint_every_steps=2, halt_after_steps=2), str(tmp_path))
     meta_path = tmp_path / "checkpoints/model_metadata.json"
     meta = json.loads(meta_path.read_text())
     assert meta["format"] == CHECKPOINT_FORMAT == 3
@@ -148,7 +149,8 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     from sarm_jax.reward.model import RewardModel
     from sarm_jax.reward.predict import predict_episode
 
-    c = tiny_config(data_dir, max_steps=4, checkpoint_every_steps=4)
+    # The other tests' 6-step schedule (one compiled update for all), halted at the checkpoint.
+    c = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=4, halt_after_steps=4)
     train_and_evaluate(c, str(tmp_path / "wd"))
     model, learner = RewardModel.from_checkpoint(tmp_path / "wd")
     assert model.protocols == ("sparse", "dense") and int(learner.step) == 4
