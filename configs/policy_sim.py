@@ -18,7 +18,7 @@ listed in `sarm_jax.policy.train`.  The paper's Table 3 analogue over all of thi
 configs/table3.py.
 
 Variants (after ':', comma-separated): cube_lift (default) | unload2 | unload3; filtered; rabc;
-smoke (a handful of episodes, a tiny UNet, a few steps, 4 worlds of 60 steps).
+smoke (a handful of episodes, a tiny UNet, a few steps, 4 worlds of 30 steps).
 """
 
 import ml_collections
@@ -83,5 +83,5 @@ def get_config(arg=None):
         c.train.log_every_steps = 1
         c.train.checkpoint_every_steps = 3
         c.train.progress = False
-        c.eval.update(worlds=4, max_steps=60, at_steps=(3,), render=True)
+        c.eval.update(worlds=4, max_steps=30, at_steps=(3,), render=True)
     return c
