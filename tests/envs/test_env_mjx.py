@@ -1,7 +1,7 @@
 """The MJX cube-lift env: API, determinism, batched == per-world, auto-reset, no NaNs (the
 scripted expert on MJX physics is tested with the policy driver, tests/evaluators/).
 
-MJX compiles slowly on CPU, so the module jits five functions once and reuses them.
+MJX compiles slowly on CPU, so the module jits two functions once and reuses them.
 """
 
 import jax
@@ -25,8 +25,7 @@ def env():
 @pytest.fixture(scope="module")
 def fns(env):
     batch = AutoReset(env, B)
-    return {"reset": jax.jit(env.reset),
-            "breset": jax.jit(batch.reset), "bstep": jax.jit(batch.step)}
+    return {"breset": jax.jit(batch.reset), "bstep": jax.jit(batch.step)}
 
 
 def _actions(env, key, n):
@@ -35,7 +34,10 @@ def _actions(env, key, n):
 
 
 def test_reset_and_observation(env, fns):
-    s = fns["reset"](jax.random.key(0))
+    # Worlds of the batched reset, each `env.reset` of its own key: an unbatched reset would
+    # compile MJX once more.
+    worlds = fns["breset"](jax.random.key(0))
+    s, other = (jax.tree.map(lambda x: x[i], worlds) for i in (0, 1))
     assert isinstance(s, State)
     assert s.obs["joint_state"].shape == (JOINT_STATE_SIZE,)
     assert s.obs["gripper_opening"].shape == (1,)
@@ -47,7 +49,6 @@ def test_reset_and_observation(env, fns):
     np.testing.assert_allclose(s.obs["grasp_pos"], s.data.site_xpos[env.index.grasp_site], atol=1e-5)
     assert not bool(s.done) and float(s.reward) == 0.0
     assert set(s.metrics) == {"reward/lifted", "cube_height", "in_goal", "grasped", "goal_distance"}
-    other = fns["reset"](jax.random.key(1))
     assert not np.allclose(other.obs["cube_pos"], s.obs["cube_pos"])
 
 
