@@ -212,13 +212,17 @@ def test_fused_backbones_give_the_same_step_as_separate_models(gt_prob, dropout)
     fused = SARMLearner.create(*args, head_dim=16, gt_stage_prob=gt_prob, fused=True)
     assert fused.fused and not plain.fused and plain.param_tree() is plain.params
     rng = jax.random.PRNGKey(3)
-    (l1, i1), g1 = jax.value_and_grad(plain.loss, has_aux=True)(plain.params, batch, rng)
-    (l2, i2), g2 = jax.value_and_grad(fused.loss, has_aux=True)(fused.params, batch, rng)
+    # Jitted: run op by op, the backward pass alone compiles some 500 small programs, more
+    # compile time than the two whole gradients.
+    grad_plain = jax.jit(jax.value_and_grad(plain.loss, has_aux=True))
+    grad_fused = jax.jit(jax.value_and_grad(fused.loss, has_aux=True))
+    (l1, i1), g1 = grad_plain(plain.params, batch, rng)
+    (l2, i2), g2 = grad_fused(fused.params, batch, rng)
     assert float(l1) > 0 and float(l1) == pytest.approx(float(l2), rel=1e-5)
     assert float(i1["stage_accuracy"]) == float(i2["stage_accuracy"])
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g1, fused.param_tree(g2))
     if dropout:  # dropout is live: another key gives another loss
-        assert float(fused.loss(fused.params, batch, jax.random.PRNGKey(9))[0]) != pytest.approx(float(l2), rel=1e-6)
+        assert float(grad_fused(fused.params, batch, jax.random.PRNGKey(9))[0][0]) != pytest.approx(float(l2), rel=1e-6)
     # The fused step is only used for training; prediction is the sequential inference path.
     np.testing.assert_array_equal(np.asarray(plain.predict(batch)["progress"]),
                                   np.asarray(fused.predict(batch)["progress"]))
