@@ -56,28 +56,31 @@ def _generate_sim(entry, name: str, path: Path, seed: int) -> None:
     spec = ml_collections.ConfigDict({k: g[k] for k in (
         "task", "episodes", "profiles", "protocols", "annotate", "failures", "env")})
     spec.name = path.name  # the set's directory is <root>/<name>
-    generate_set(settings, spec, path.parent)
+    return generate_set(settings, spec, path.parent)
 
 
 GENERATORS = {"synthetic": _generate_synthetic, "synthetic_rollouts": _generate_synthetic_rollouts,
               "sim": _generate_sim}
 
 
-def prepare_dataset(entry, name: str, workdir: Path, seed: int) -> None:
+def prepare_dataset(entry, name: str, workdir: Path, seed: int) -> dict | None:
     """Generates `entry`'s dataset when it has a `generator` and its path holds no finished
-    dataset; sets `entry.path` to the absolute path (relative paths are under `workdir`)."""
+    dataset; sets `entry.path` to the absolute path (relative paths are under `workdir`).
+    Returns the generator's statistics (the sim generator's timings and counts), if any."""
     generator = entry.get("generator", "")
     if not generator:
-        return
+        return None
     if generator not in GENERATORS:
         raise ConfigError(f"dataset {name!r}: unknown generator {generator!r}; expected one of {sorted(GENERATORS)}")
     # A generated dataset's relative path is relative to the workdir (a sweep shares "../data/x").
     path = Path(entry.path).expanduser() if entry.path else Path("data") / name
     path = path if path.is_absolute() else (workdir / path).resolve()
+    stats = None
     if not rlds.is_complete(path):
         print(f"generating dataset {name!r} ({generator}) into {path}")
-        GENERATORS[generator](entry, name, path, seed)
+        stats = GENERATORS[generator](entry, name, path, seed)
     entry.path = str(path)
+    return stats
 
 
 def prepare_datasets(config, workdir: Path) -> ml_collections.ConfigDict:
