@@ -24,6 +24,9 @@ def reward_config() -> ml_collections.ConfigDict:
     """The paper's SARM recipe with the CLIP encoder; `data.datasets` is for the task to fill."""
     c = ml_collections.ConfigDict()
     c.job = "sarm_jax.jobs.train_reward:run"
+    # Runs of this config that differ only in the seed (a sweep's seeds=N) train as one
+    # vmapped computation through this job, each into its own workdir.
+    c.packed_job = "sarm_jax.jobs.train_reward:run_seeds"
     c.seed = 0
 
     c.data = ml_collections.ConfigDict()
@@ -32,6 +35,9 @@ def reward_config() -> ml_collections.ConfigDict:
     c.data.cameras = ("top",)  # [paper] wrist cameras excluded from the final design
     c.data.use_joint_state = True  # [paper]
     c.data.cache_dir = ""  # frozen-embedding caches and frame stores; default: beside each dataset
+    # [ours] The stores (pixels or embeddings, state) are held on the accelerator, and batches
+    # gathered there, when they fit this fraction of its free memory; 0: always gather on the host.
+    c.data.device_memory_fraction = 0.5
     c.protocols = ml_collections.ConfigDict()  # protocol -> subtask names; empty: from the datasets
 
     c.window = window()

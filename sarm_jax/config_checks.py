@@ -67,6 +67,7 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("train.eval_every_steps", integer(1)),
     ("train.checkpoint_every_steps", integer(1)),
     ("eval.batch_size", integer(1)),
+    ("data.device_memory_fraction", fraction()),
     ("eval.num_plots", integer(0)),
     ("eval.brightness", fraction()),
     ("model.num_layers", integer(1)),

@@ -4,7 +4,9 @@ A config may declare `sweep`: a list of `{"name": str, "overrides": {"dotted.key
 and `summary_columns`: the metrics that lead the summary table.
 Each variant runs into `workdir/<name>/` with the overrides applied; a variant whose
 `metrics.json` exists is not run again, so an interrupted sweep resumes.  The final metrics of
-every variant are tabulated in `workdir/summary.csv` and `workdir/summary.md`.
+every variant are tabulated in `workdir/summary.csv` and `workdir/summary.md`.  Variants whose
+configs name a `packed_job` and differ only in their seed (a sweep's `seeds=N`) run together,
+as one call of that job (`run_jobs_together`), each still into its own directory.
 """
 
 from __future__ import annotations
@@ -64,13 +66,10 @@ def write_config(config: ml_collections.ConfigDict, workdir: Path) -> None:
     atomic_write_text(workdir / CONFIG_FILE, config.to_json_best_effort(indent=2, sort_keys=True) + "\n")
 
 
-def run_job(config: ml_collections.ConfigDict, workdir: str | Path, config_name: str = "this config") -> dict:
-    """Runs `config.job` into `workdir`; returns its final metrics (also in metrics.json).
-
-    The config's values are range-checked, its data paths and job resolved, before the
-    workdir is created, so a bad config leaves nothing behind.
-    """
-    workdir = Path(workdir)
+def _prepare(config: ml_collections.ConfigDict, workdir: Path, config_name: str):
+    """Checks a job's config and workdir, then creates the workdir with its config.json; returns
+    the job function.  The config's values are range-checked, its data paths and job resolved,
+    before the workdir is created, so a bad config leaves nothing behind."""
     config_checks.check_config(config)
     configlib.check_data_paths(config, config_name)
     job = configlib.resolve_job(config.job)
@@ -81,10 +80,51 @@ def run_job(config: ml_collections.ConfigDict, workdir: str | Path, config_name:
         check(config, workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     write_config(config, workdir)
-    metrics = job(config, str(workdir)) or {}
-    metrics = {k: (v.item() if hasattr(v, "item") else v) for k, v in dict(metrics).items()}
+    return job
+
+
+def _plain_metrics(metrics) -> dict:
+    return {k: (v.item() if hasattr(v, "item") else v) for k, v in dict(metrics or {}).items()}
+
+
+def run_job(config: ml_collections.ConfigDict, workdir: str | Path, config_name: str = "this config") -> dict:
+    """Runs `config.job` into `workdir`; returns its final metrics (also in metrics.json)."""
+    workdir = Path(workdir)
+    job = _prepare(config, workdir, config_name)
+    metrics = _plain_metrics(job(config, str(workdir)))
     atomic_write_json(workdir / METRICS_FILE, metrics)
     return metrics
+
+
+def run_jobs_together(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path],
+                      config_names: Sequence[str]) -> list[dict]:
+    """Runs configs that differ only in their seed through their `packed_job` (one process, one
+    computation), each into its workdir as `run_job` would; returns the metrics of each."""
+    for c, w, n in zip(configs, workdirs, config_names):
+        _prepare(c, Path(w), n)
+    job = configlib.resolve_job(configs[0].packed_job)
+    results = [_plain_metrics(m) for m in job(list(configs), [str(w) for w in workdirs])]
+    for w, metrics in zip(workdirs, results):
+        atomic_write_json(Path(w) / METRICS_FILE, metrics)
+    return results
+
+
+def packs(variants: Sequence[tuple[str, ml_collections.ConfigDict]]) -> list[list[int]]:
+    """Indices of `variants` grouped into the runs made together: configs with a `packed_job`
+    that differ only in their seed form one group (in the order of their first member); every
+    other variant runs alone."""
+    groups: dict[str, list[int]] = {}
+    out: list[list[int]] = []
+    for i, (_, cfg) in enumerate(variants):
+        if not cfg.get("packed_job", ""):
+            out.append([i])
+            continue
+        key = json.dumps({**cfg.to_dict(), "seed": None}, sort_keys=True, default=str)
+        if key not in groups:
+            groups[key] = []
+            out.append(groups[key])
+        groups[key].append(i)
+    return out
 
 
 def sweep_variants(config: ml_collections.ConfigDict) -> list[tuple[str, ml_collections.ConfigDict]]:
@@ -135,25 +175,34 @@ def run_sweep(
         raise configlib.ConfigError("; ".join(errors))
     workdir.mkdir(parents=True, exist_ok=True)
     write_config(config, workdir)
-    rows = []
-    for name, cfg in variants:
-        if only and name not in only:
-            continue
-        vdir = workdir / name
-        done = vdir / METRICS_FILE
+    selected = [(n, c) for n, c in variants if not only or n in only]
+    rows: dict[str, dict] = {}
+    todo = []
+    for name, cfg in selected:
+        done = workdir / name / METRICS_FILE
         if done.exists():
             print(f"sweep variant {name}: already done, reading {done}")
-            rows.append({"variant": name, "status": "ok", **json.loads(done.read_text())})
-            continue
-        print(f"sweep variant {name} -> {vdir}", flush=True)
+            rows[name] = {"variant": name, "status": "ok", **json.loads(done.read_text())}
+        else:
+            todo.append((name, cfg))
+    for group in packs(todo):
+        names = [todo[i][0] for i in group]
+        cfgs = [todo[i][1] for i in group]
+        print(f"sweep variant{'s' if len(names) > 1 else ''} {', '.join(names)} -> "
+              f"{', '.join(str(workdir / n) for n in names)}", flush=True)
         try:
-            metrics = run_job(cfg, vdir, f"{config_name} (variant {name})")
-            rows.append({"variant": name, "status": "ok", **metrics})
+            if len(group) == 1:
+                results = [run_job(cfgs[0], workdir / names[0], f"{config_name} (variant {names[0]})")]
+            else:
+                results = run_jobs_together(cfgs, [workdir / n for n in names],
+                                            [f"{config_name} (variant {n})" for n in names])
+            rows.update({n: {"variant": n, "status": "ok", **m} for n, m in zip(names, results)})
         except configlib.MissingDataError:
             raise
         except Exception as e:  # one failed variant must not lose the others' results
-            logging.error("sweep variant %s failed:\n%s", name, traceback.format_exc())
-            rows.append({"variant": name, "status": f"failed: {type(e).__name__}: {e}"})
+            logging.error("sweep variant(s) %s failed:\n%s", ", ".join(names), traceback.format_exc())
+            rows.update({n: {"variant": n, "status": f"failed: {type(e).__name__}: {e}"} for n in names})
+    rows = [rows[n] for n, _ in selected]
     write_summary(rows, workdir, tuple(config.get("summary_columns", ()) or ()))
     return rows
 

@@ -37,19 +37,21 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
-def data_sharded(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P(DATA))
+def data_sharded(mesh: Mesh, axis: int = 0) -> NamedSharding:
+    """Arrays split over the mesh along their `axis` (the batch axis)."""
+    return NamedSharding(mesh, P(*([None] * axis), DATA))
 
 
-def shard_batch(batch: dict, mesh: Mesh) -> dict:
-    """Places a host-local batch (leading axis divisible by the local device count) on the mesh."""
+def shard_batch(batch: dict, mesh: Mesh, axis: int = 0) -> dict:
+    """Places a host-local batch on the mesh, split along `axis` (whose size must be divisible
+    by the local device count): 0 for a batch [B, ...], 1 for models stacked [M, B, ...]."""
     n = mesh.devices.size
-    sharding = data_sharded(mesh)
+    sharding = data_sharded(mesh, axis)
     out = {}
     for k, v in batch.items():
         v = np.asarray(v)
-        if v.shape[0] % n:
-            raise ValueError(f"batch field {k!r} has leading size {v.shape[0]}, not divisible by {n} devices")
+        if v.shape[axis] % n:
+            raise ValueError(f"batch field {k!r} has batch size {v.shape[axis]}, not divisible by {n} devices")
         if jax.process_count() == 1:
             out[k] = jax.device_put(v, sharding)
         else:

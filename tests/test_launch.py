@@ -209,6 +209,19 @@ def test_ablations_over_a_generating_base_share_its_data_and_the_recipe_keeps_it
         assert {k: d.path for k, d in v.data.datasets.items()} == {k: d.path for k, d in recipe.data.datasets.items()}
 
 
+def test_seeds_of_a_variant_run_together_and_everything_else_alone():
+    """`packs`: the seeds of each trained variant form one group; SARM (VB), which evaluates a
+    checkpoint per seed, runs each seed alone; configs without a packed job never group."""
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke,seeds=3")
+    variants = launcher.sweep_variants(c)
+    groups = [[variants[i][0] for i in g] for g in launcher.packs(variants)]
+    assert groups[:2] == [["SARM_seed0", "SARM_seed1", "SARM_seed2"], ["ReWiND_seed0", "ReWiND_seed1", "ReWiND_seed2"]]
+    assert len(groups) == 5 + 3 and groups[-3:] == [[f"SARM_VB_seed{k}"] for k in range(3)]
+    for _, cfg in variants:
+        cfg.packed_job = ""
+    assert launcher.packs(variants) == [[i] for i in range(len(variants))]
+
+
 def test_table1_over_seeds_names_each_run_and_pairs_vb_with_its_seed():
     c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke,seeds=2")
     variants = dict(launcher.sweep_variants(c))

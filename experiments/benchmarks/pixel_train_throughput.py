@@ -1,20 +1,24 @@
 r"""Pixel reward-model training throughput on generated cube-lift data, part by part.
 
-Command (one GPU, MuJoCo EGL rendering working; or the CPU at `--smoke` size):
+Command (one GPU, MuJoCo EGL rendering working; or the CPU at a tiny size):
 
-  PYTHONPATH=. python experiments/benchmarks/pixel_train_throughput.py --workdir=/tmp/pix --steps=300
+  PYTHONPATH=. python experiments/benchmarks/pixel_train_throughput.py --workdir=/tmp/pix --steps=200 --seeds=5
 
 Generates (once) a small cube-lift sparse + dense set with `configs/sim_sarm.py`'s settings
 (`--sparse`, `--dense` episodes; the step's cost does not depend on the episode count), builds
 the model `configs/sim_sarm.py` trains (`--config_arg` picks its variant) and times, per step:
 
-  sample   the host window sampler (`WindowSampler.sample`);
-  gather   the host gather of frames, state and targets (`WindowInputs`);
-  put      the host-to-device copy of the gathered batch;
-  step     the jitted update alone, on one batch already on the device;
-  loop     the training loop of `reward.train` as it runs (sample, gather, put, step);
+  sample             the host window sampler (`WindowSampler.sample`);
+  gather             the host gather of frames, state and targets (`WindowInputs` on the host);
+  put                the host-to-device copy of the gathered batch;
+  loop_host_gather   the loop with all three (how training ran before the stores moved to
+                     the device);
+  step_device_xM     the jitted step of M models trained together (`reward.train.training_step`),
+                     gathering from the stores on the device, on one batch of indices;
+  loop_device_xM     the training loop as it runs: sample, send the indices, step;
 
-each as ms/step and steps/s.  Figures, with machine and commit, are in RESULTS.md.
+as ms/step and steps/s, then the device loops against the host-gather loop, and M models'
+wall time against one's.  Figures, with machine and commit, are in RESULTS.md.
 """
 
 import argparse
@@ -23,14 +27,17 @@ import time
 from pathlib import Path
 
 import jax
+import ml_collections
 import numpy as np
 
-from sarm_jax import parallel
+from experiments.benchmarks.args import int_list
+from sarm_jax import parallel, profiling
 from sarm_jax.configlib import load_config
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.jobs.train_reward import prepare_dataset
-from sarm_jax.reward.data import WindowInputs, load_reward_data
+from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.model import RewardModel
+from sarm_jax.reward.train import stack, training_step
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -55,6 +62,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--batch", type=int, default=0, help="batch size (0: the config's)")
     ap.add_argument("--render_processes", type=int, default=2)
+    ap.add_argument("--seeds", type=int_list, default=(5,), help="models trained together, e.g. 1,5")
+    ap.add_argument("--profile", default="", help="directory for a jax.profiler trace of the 1-model device step")
     args = ap.parse_args(argv)
     name = f"{REPO / 'configs/sim_sarm.py'}" + (f":{args.config_arg}" if args.config_arg else "")
     config = load_config(name)
@@ -68,48 +77,86 @@ def main(argv=None) -> dict:
         print(f"dataset {ds}: {n} episodes ready in {time.perf_counter() - t0:.1f} s"
               + "".join(f", {k.split('/')[-1]} {v:.1f}" for k, v in stats.items()), flush=True)
     t0 = time.perf_counter()
+    config.data.device_memory_fraction = 0.0  # the host path first; held below
     data = load_reward_data(config)
     print(f"labels and frame stores in {time.perf_counter() - t0:.1f} s", flush=True)
     batch_size = args.batch or int(config.train.batch_size)
     spec = WindowSpec.from_config(config.window)
-    sampler = WindowSampler(data.train, spec, seed=0, protocols=data.protocol_names)
-    model = RewardModel(config, data.protocols, data.proportions, sampler.texts, spec)
-    inputs_fn = WindowInputs(data, data.train, sampler.texts, config.encoder.kind)
     mesh = parallel.make_mesh()
-    example = inputs_fn(sampler.sample(0, batch_size))
-    learner = parallel.replicate(model.create_learner(example, 10_000), mesh)
-    update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
+    seeds = max([1, *args.seeds])
+    configs = []
+    for k in range(seeds):
+        c = ml_collections.ConfigDict(config.to_dict())
+        c.seed = k
+        configs.append(c)
+    samplers = [WindowSampler(data.train, spec, seed=k, protocols=data.protocol_names) for k in range(seeds)]
+    texts = samplers[0].texts
+    models = [RewardModel(c, data.protocols, data.proportions, texts, spec) for c in configs]
+    host_inputs = WindowInputs(data, data.train, texts, config.encoder.kind)
+    assert not host_inputs.on_device
+    example = host_inputs(samplers[0].sample(0, batch_size))
+    learners = [m.create_learner(example, 10_000) for m in models]
     n = args.steps
-    host = [sampler.sample(i, batch_size) for i in range(8)]
-    gathered = [inputs_fn(h) for h in host]
+    host = [samplers[0].sample(i, batch_size) for i in range(8)]
+    gathered = [host_inputs(h) for h in host]
     nbytes = sum(np.asarray(v).nbytes for v in gathered[0].values())
     res = {
-        "sample": _timed(lambda i: sampler.sample(i, batch_size), n),
-        "gather": _timed(lambda i: inputs_fn(host[i % 8]), n),
+        "sample": _timed(lambda i: samplers[0].sample(i, batch_size), n),
+        "gather": _timed(lambda i: host_inputs(host[i % 8]), n),
         "put": _timed(lambda i: parallel.shard_batch(gathered[i % 8], mesh), n),
     }
-    device_batch = parallel.shard_batch(gathered[0], mesh)
-    state = {"l": learner}
+    # Today's loop before the stores moved to the device: host gather, copy, un-stacked step.
+    update = jax.jit(lambda l, b: l.update(b), donate_argnums=0)
+    state = {"l": parallel.replicate(models[0].create_learner(example, 10_000), mesh)}  # donated below
 
-    def one_step(i):
-        state["l"], info = update(state["l"], device_batch)
-        return info
-
-    t0 = time.perf_counter()
-    jax.block_until_ready(one_step(0))
-    print(f"compiled the update in {time.perf_counter() - t0:.1f} s", flush=True)
-    res["step"] = _timed(one_step, n)
-
-    def loop_step(i):
-        batch = inputs_fn(sampler.sample(i, batch_size))
+    def host_loop(i):
+        batch = host_inputs(samplers[0].sample(i, batch_size))
         state["l"], info = update(state["l"], parallel.shard_batch(batch, mesh))
         return info
 
-    res["loop"] = _timed(loop_step, n)
+    t0 = time.perf_counter()
+    jax.block_until_ready(host_loop(0))
+    print(f"compiled the host-gather update in {time.perf_counter() - t0:.1f} s", flush=True)
+    res["loop_host_gather"] = _timed(host_loop, n)
+    del state["l"]
+    t0 = time.perf_counter()
+    config.data.device_memory_fraction = 0.5
+    assert hold_on_device(config, data, sharding=parallel.replicated(mesh))
+    print(f"stores on the device in {time.perf_counter() - t0:.1f} s", flush=True)
+    inputs = WindowInputs(data, data.train, texts, config.encoder.kind)
+    for m in sorted({1, *args.seeds}):
+        step, tables, next_batch = training_step(inputs, samplers[:m], batch_size, 0)
+        state["l"] = parallel.replicate(stack(learners[:m]), mesh)
+        fixed = parallel.shard_batch(next_batch(0), mesh, 1)
+
+        def device_loop(i, step=step, tables=tables, next_batch=next_batch):
+            state["l"], info = step(state["l"], tables, parallel.shard_batch(next_batch(i), mesh, 1))
+            return info
+
+        def device_step(i, step=step, tables=tables, fixed=fixed):
+            state["l"], info = step(state["l"], tables, fixed)
+            return info
+
+        t0 = time.perf_counter()
+        jax.block_until_ready(device_loop(0))
+        print(f"compiled the device-gather update of {m} model(s) in {time.perf_counter() - t0:.1f} s", flush=True)
+        res[f"step_device_x{m}"] = _timed(device_step, n)
+        res[f"loop_device_x{m}"] = _timed(device_loop, n)
+        if args.profile and m == 1:
+            with jax.profiler.trace(args.profile, create_perfetto_trace=True):
+                jax.block_until_ready([device_step(i) for i in range(5)])
+            hlo = step.lower(state["l"], tables, fixed).compile().as_text()
+            for summary in profiling.summarize_trace(args.profile, hlo_text=hlo):
+                print(summary.report(steps=5, ops=30), flush=True)
+        del state["l"]
     print(f"{jax.devices()[0].device_kind}: batch {batch_size}, {nbytes / 1e6:.1f} MB per gathered batch, "
-          f"{sampler.num_frames} train frames")
+          f"{samplers[0].num_frames} train frames, {data.device.nbytes / 1e9:.2f} GB on the device")
     for k, v in res.items():
-        print(f"  {k:7s} {v * 1e3:8.3f} ms/step  {1 / v:9.1f} steps/s", flush=True)
+        print(f"  {k:20s} {v * 1e3:8.3f} ms/step  {1 / v:9.1f} steps/s", flush=True)
+    base = res["loop_host_gather"]
+    for m in sorted({1, *args.seeds}):
+        print(f"  {m} model(s) on the device: {base / res[f'loop_device_x{m}']:.2f}x the host-gather loop's steps/s, "
+              f"{res[f'loop_device_x{m}'] / res['loop_device_x1']:.2f}x the wall time of one model", flush=True)
     return res
 
 

@@ -150,6 +150,10 @@ class FrameStore:
             raise
         return cls(directory, verify=False)  # hashed as it was finished
 
+    @property
+    def num_rows(self) -> int:
+        return int(self.lengths.sum())
+
     def flat_index(self, episode_ids: Sequence[str], frames: np.ndarray) -> np.ndarray:
         """Rows for frames [B, W] of episodes [B] (ids); frames must lie inside each episode."""
         try:

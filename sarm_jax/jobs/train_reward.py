@@ -97,3 +97,11 @@ def run(config, workdir: str) -> dict[str, float]:
     from sarm_jax.reward.train import train_and_evaluate
 
     return train_and_evaluate(prepare_datasets(config, Path(workdir)), workdir)
+
+
+def run_seeds(configs, workdirs) -> list[dict[str, float]]:
+    """`run` for configs that differ only in their seed, trained together (one vmapped step)."""
+    from sarm_jax.reward.train import train_and_evaluate_seeds
+
+    prepared = [prepare_datasets(c, Path(w)) for c, w in zip(configs, workdirs)]
+    return train_and_evaluate_seeds(prepared, workdirs)

@@ -8,9 +8,10 @@ two before anything is written and names every differing field in one `ConfigErr
 
 The fields compared (`COMPARED`) are those that define the model and what it is trained on:
 the model, data, window and encoder sections, the protocols and the seed.  Where the data and
-caches live may change (`RESUMABLE`), and so may everything outside those sections: how long
-and how often the run trains, logs, evaluates and checkpoints, the optimizer's settings (the
-non-finite-loss stop asks for a lower learning rate on resume), what is evaluated.
+caches live and whether they are held on the accelerator may change (`RESUMABLE`), and so may
+everything outside those sections: how long and how often the run trains, logs, evaluates and
+checkpoints, the optimizer's settings (the non-finite-loss stop asks for a lower learning rate
+on resume), what is evaluated.
 
 Labelling and evaluating from a checkpoint feed a model inputs from a dataset it was not
 trained on: `check_dataset` compares the dataset's joint-state size, cameras, protocols and
@@ -33,7 +34,7 @@ from sarm_jax.configlib import ConfigError
 # Top-level config keys compared on resume, and dotted keys below them (fnmatch patterns; a
 # key also covers everything below it) that may still change.
 COMPARED = ("seed", "protocols", "model", "data", "window", "encoder")
-RESUMABLE = ("data.cache_dir", "data.datasets.*.path", "data.datasets.*.generator", "data.datasets.*.generate")
+RESUMABLE = ("data.cache_dir", "data.device_memory_fraction", "data.datasets.*.path", "data.datasets.*.generator", "data.datasets.*.generate")
 
 
 def _plain(value: Any) -> Any:

@@ -21,6 +21,7 @@ from sarm_jax.data.frame_store import FrameStore
 from sarm_jax.data.labels import EpisodeLabels, build_labels
 from sarm_jax.data.rlds import EpisodeDataset, format_summary
 from sarm_jax.policy.observations import ENV_STATE as ENV_STATE_EXTRA
+from sarm_jax.reward.device_data import DeviceTables, gather_rows
 from sarm_jax.reward.sarm import ENV_STATE
 
 # Protocols in a fixed order: the model's head index of a protocol is its position here.
@@ -33,6 +34,10 @@ class EmbeddingStore:
     def __init__(self, cache):
         self.cache = cache
         self.root = cache.directory
+
+    @property
+    def num_rows(self) -> int:
+        return len(self.cache.joint_state)
 
     def flat_index(self, episode_ids, frames):
         frames = np.asarray(frames, np.int64)
@@ -69,6 +74,10 @@ class EnvStateStore:
         self.frames = frames
         self.root = frames.root
         self.env_state = env_state
+
+    @property
+    def num_rows(self) -> int:
+        return self.frames.num_rows
 
     @classmethod
     def open(cls, ds, frames: FrameStore, name: str) -> "EnvStateStore":
@@ -153,6 +162,7 @@ class RewardData:
     label_protocols: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)  # ground truth
     label_proportions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     encoder: object = None
+    device: DeviceTables | None = None  # the stores held on the accelerator (`hold_on_device`)
 
     @property
     def protocol_names(self) -> tuple[str, ...]:
@@ -268,11 +278,39 @@ def add_eval_dataset(config, data: RewardData, name: str, path) -> list[dict]:
         metas.append(m)
     data.stores[name] = open_store(config, ds, name, data.encoder,
                                    sorted({m["task"] for m in metas}))
+    if data.device is not None:  # a store of this name held before may hold other episodes
+        data.device.drop(name)
+        hold_on_device(config, data, [name])
     return metas
 
 
+def hold_on_device(config, data: RewardData, names=None, sharding=None) -> bool:
+    """Copies the stores `names` (default: all of `data.stores`) to the accelerator when they fit
+    `data.device_memory_fraction` of its free memory (0: never); returns whether they are held.
+
+    A run of several processes keeps gathering on each host (see `reward.device_data`)."""
+    import jax
+
+    fraction = float(config.data.device_memory_fraction)
+    if fraction <= 0 or jax.process_count() > 1:
+        return False
+    names = list(data.stores) if names is None else list(names)
+    if data.device is None:
+        data.device = DeviceTables(data.cameras if reads_images(config.encoder.kind) else (), fraction, sharding)
+    held = data.device.add({n: data.stores[n] for n in names})
+    if held:
+        print(f"holding the frames of {', '.join(names)} on {jax.devices()[0].device_kind} "
+              f"({data.device.nbytes / 1e9:.2f} GB in all)")
+    return held
+
+
 class WindowInputs:
-    """Turns sampler output (episode indices into `episodes`, slot frame indices) into model inputs."""
+    """Turns sampler output (episode indices into `episodes`, slot frame indices) into model inputs.
+
+    When every store of `episodes` is held on the accelerator (`data.device`), batches are
+    gathered there (`gather`, a pure function of the tables and the batch's indices, also run
+    inside a jitted step) and come back as device arrays; otherwise they are gathered from the
+    stores on the host as numpy arrays.  The two give the same values."""
 
     def __init__(self, data: RewardData, episodes: Sequence[EpisodeLabels], texts: Sequence[str],
                  encoder: str, batch_texts: Sequence[str] | None = None):
@@ -297,16 +335,48 @@ class WindowInputs:
         self._text_table = None
         if encoder == "clip":
             self._text_table = next(iter(data.stores.values())).text_table(self.texts)
-        names = list(data.stores)
+        datasets = [ep.episode_id.partition("/")[0] for ep in self.episodes]
+        names = [n for n in data.stores if n in set(datasets)]
         self._store_idx = np.zeros(len(episodes), np.int64)
         self._offset = np.zeros(len(episodes), np.int64)
         for i, ep in enumerate(episodes):
             store, local = data.store_of(ep.episode_id)
-            self._store_idx[i] = names.index(ep.episode_id.partition("/")[0])
+            self._store_idx[i] = names.index(datasets[i])
             self._offset[i] = store.flat_index([local], np.zeros((1, 1), np.int64))[0, 0]
+        self._names = names
         self._stores = [data.stores[n] for n in names]
+        self.on_device = data.device is not None and data.device.holds(names)
+        if self.on_device:
+            import jax
 
-    def __call__(self, batch: Mapping[str, np.ndarray], protocol: np.ndarray | None = None) -> dict[str, np.ndarray]:
+            self._gather = jax.jit(self.gather)
+
+    @property
+    def tables(self):
+        """The device tables `gather` reads (only with `on_device`)."""
+        return {n: self.data.device.arrays[n] for n in self._names}
+
+    def gather(self, tables, batch: Mapping) -> dict:
+        """Model inputs of `batch` (any leading shape [..., W]) from device `tables`: jit-able."""
+        import jax.numpy as jnp
+
+        ep = jnp.asarray(batch["episode"])
+        rows = jnp.asarray(self._offset, jnp.int32)[ep][..., None] + batch["indices"]
+        out = gather_rows(tables, self._names, jnp.asarray(self._store_idx, jnp.int32)[ep][..., None], rows)
+        out["state"] = out["state"].astype(jnp.float32)
+        out.update(mask=batch["mask"], text_id=jnp.asarray(self._text_map)[batch["text_id"]], protocol=batch["protocol"])
+        if self._text_table is not None:
+            out["text"] = jnp.asarray(self._text_table)[out["text_id"]]
+        for key in ("stage", "tau", "progress"):
+            if key in batch:
+                out[key] = batch[key]
+        return out
+
+    def __call__(self, batch: Mapping[str, np.ndarray], protocol: np.ndarray | None = None) -> dict:
+        if protocol is not None:
+            batch = {**batch, "protocol": protocol}
+        if self.on_device:
+            return self._gather(self.tables, dict(batch))
         ep = batch["episode"]
         rows = self._offset[ep][:, None] + batch["indices"]
         b, w = rows.shape
@@ -324,7 +394,7 @@ class WindowInputs:
             "state": per_frame.pop("state"),
             "mask": batch["mask"],
             "text_id": self._text_map[batch["text_id"]],
-            "protocol": batch["protocol"] if protocol is None else protocol,
+            "protocol": batch["protocol"],
         }
         out.update(per_frame)
         if self._text_table is not None:

@@ -263,9 +263,9 @@ def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path,
     clock = [0.0]
     place = parallel.shard_batch
 
-    def placed(batch, mesh):
+    def placed(batch, mesh, *axis):
         clock[0] += 1.0
-        return place(batch, mesh)
+        return place(batch, mesh, *axis)
     monkeypatch.setattr(parallel, "shard_batch", placed)
     monkeypatch.setattr(train_module, "time", types.SimpleNamespace(time=lambda: clock[0]))
     c = tiny_config(data_dir, max_steps=5, checkpoint_every_steps=4, log_every_steps=2, eval_every_steps=2)
