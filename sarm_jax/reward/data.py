@@ -136,7 +136,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
                                           progress=bool(config.get("train", {}).get("progress", True))))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
     conv = kind == "conv"
-    store = FrameStore.build(ds, base / f"frame_store_{name}", cameras=cameras if conv else (),
+    store = FrameStore.build(ds, base / f"frame_store_{name}", keyed=True, cameras=cameras if conv else (),
                              image_size=config.encoder.get("image_size", None) if conv else None)
     return EnvStateStore.open(ds, store, name) if kind == ENV_STATE else store
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sarm_jax.data import digests, rlds
+from sarm_jax.data import digests, rlds, store_lock
 from sarm_jax.data import embeddings as E
 from sarm_jax.data.frame_store import FrameStore, FrameStoreError
 from test_embeddings import _Dataset, _episode, _eps, _Failing, encoder  # noqa: F401  (module fixture)
@@ -188,8 +188,8 @@ def test_damaged_frame_store_is_named_and_rebuilt(damage, tmp_path, capsys):
     ds = _rlds(tmp_path)
     clean = _store_values(FrameStore.build(ds, tmp_path / "clean", cameras=("top",)))
     store = _open_store_for_labelling(ds)
-    root = store.root
-    assert root == ds.path / "frame_store_label_ds"
+    root, link = store.root, ds.path / "frame_store_label_ds_top_native"
+    assert link.resolve() == root and root.parent == store_lock.versions_dir(link)
     name = {"zeroed": "joint_state.npy", "truncated": "pixels_top.npy", "garbage": "pixels_top.npy",
             "older": "index.json"}[damage]
     if damage == "zeroed":
@@ -211,7 +211,8 @@ def test_damaged_frame_store_is_named_and_rebuilt(damage, tmp_path, capsys):
     if damage == "older":
         assert "written without file digests" in line
     _assert_same(_store_values(rebuilt), clean)
-    _assert_same(_store_values(FrameStore(root)), clean)
+    _assert_same(_store_values(FrameStore(link)), clean)
+    assert rebuilt.root != root and root.is_dir()  # a new version; the old one kept for `store`
 
 
 def test_frame_store_of_a_regenerated_dataset_is_rebuilt(tmp_path, capsys):
