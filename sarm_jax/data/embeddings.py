@@ -17,8 +17,10 @@ annotations, ...) matches the dataset; with `check_pixels=True` its pixel + join
 (stored by the last build that ran with `check_pixels=True`) must match too.  A build reuses every valid episode of the previous cache (row copies) and
 encodes only the missing or stale ones.  It runs in a hidden staging directory with an
 append-only progress log, committed every few batches, so an interrupted build resumes where it
-stopped; the finished build replaces the old cache with two renames, so readers never see a
-half-written cache.
+stopped.  One process at a time builds a cache; one that wants it meanwhile waits, then uses
+what was built.  A finished build is published as a new version of `<root>/<key>` (a link),
+so readers never see a half-written cache, and a process reading the old version keeps it
+until it closes it (`store_lock`).
 
 Nothing is served unchecked: opening a cache compares every file's size and SHA-256 with those
 recorded when it was written (one pass over the files, `digests`), and a build that finds its
@@ -48,7 +50,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from sarm_jax.data import digests
+from sarm_jax.data import digests, store_lock
 from sarm_jax.data.allocator import retained_heap
 from sarm_jax.data.decode_pool import ProcessDecoder, decode_plan
 from sarm_jax.data.sampling import DEFAULT_WRONG_INSTRUCTIONS
@@ -122,6 +124,7 @@ class EmbeddingCache:
         self.normalize: bool = bool(index["normalize"])
         self.build_stats: dict[str, float] = dict(index.get("build_stats", {}))  # of the build that wrote it
         self.unchanged = False  # set by a `build_cache` call that found it up to date and wrote nothing
+        self._lease: store_lock.Lease | None = None
         self._episodes = index["episodes"]
         self._by_id = {e["episode_id"]: i for i, e in enumerate(self._episodes)}
         self.offsets = np.array([e["offset"] for e in self._episodes], np.int64)
@@ -133,12 +136,19 @@ class EmbeddingCache:
         self._text_rows = {t: i for i, t in enumerate(self.texts)}
         self._text_emb = np.load(directory / self.texts_file) if self.texts else np.zeros((0, self.dim), np.float16)
 
+    def release(self) -> None:
+        """Lets a rebuild remove this cache's version once no other reader holds it (the arrays
+        mapped here stay readable; files not yet opened may go)."""
+        if self._lease is not None:
+            self._lease.release()
+
     @classmethod
     def open(cls, directory: str | os.PathLike, verify: bool = True) -> "EmbeddingCache":
         """The finished cache at `directory`, after checking every file's size and (unless
         `verify=False`, for files this process has just written and hashed) content digest
         against the index; a mismatch raises one line naming the file."""
-        directory = Path(directory)
+        lease = store_lock.lease(directory)
+        directory = lease.path if lease is not None else Path(directory)
         f = directory / INDEX_FILE
         if not f.is_file():
             raise EmbeddingCacheError(f"{directory}: no finished embedding cache here ({INDEX_FILE} is missing)")
@@ -160,7 +170,9 @@ class EmbeddingCache:
         problem = digests.first_mismatch(directory, {n: files[n] for n in names}, contents=verify)
         if problem:
             raise EmbeddingCacheError(problem)
-        return cls(directory, index)
+        cache = cls(directory, index)
+        cache._lease = lease  # no rebuild removes the version while this cache is open
+        return cache
 
     @classmethod
     def open_for(cls, dataset, encoder: FrameEncoder, root: str | os.PathLike | None = None,
@@ -283,15 +295,37 @@ def build_cache(
     """
     if min(batch_size, commit_every) < 1:
         raise EmbeddingCacheError(f"batch_size and commit_every must be >= 1, got {batch_size}, {commit_every}")
-    t_start = time.perf_counter()
-    plan = _plan_build(dataset, encoder, root, texts, wrong_instructions, normalize, check_pixels)
+    args = (dataset, encoder, root, texts, wrong_instructions, normalize, check_pixels)
+    plan = _plan_build(*args, report=False)
+    if _holds_everything(plan) and all(t in plan.old._text_rows for t in plan.texts):
+        plan.old.unchanged = True
+        return plan.old
+    if plan.old is not None:
+        plan.old.release()
+    with store_lock.exclusive(plan.final, "the embedding cache"):
+        t_start = time.perf_counter()
+        _recover(plan.final, plan.staging)
+        plan = _plan_build(*args, report=True)  # another process may have built it meanwhile
+        return _build_locked(dataset, encoder, plan, t_start, batch_size, normalize, check_pixels, commit_every,
+                             text_batch_size, progress, on_episode)
+
+
+def _holds_everything(plan: "_Plan") -> bool:
+    """Nothing to encode: the old cache holds every episode with the same key at the same rows."""
     old = plan.old
-    # Nothing to encode: the old cache holds every episode with the same key at the same rows.
-    if (old is not None and not check_pixels and old.episode_ids == plan.ids
-            and [e["key"] for e in old.index["episodes"]] == plan.keys):
+    return (old is not None and not plan.check_pixels and old.episode_ids == plan.ids
+            and [e["key"] for e in old.index["episodes"]] == plan.keys)
+
+
+def _build_locked(dataset, encoder: FrameEncoder, plan: "_Plan", t_start: float, batch_size: int, normalize: bool,
+                  check_pixels: bool, commit_every: int, text_batch_size: int, progress: bool,
+                  on_episode) -> EmbeddingCache:
+    """`build_cache` under the cache's build lock."""
+    old = plan.old
+    if _holds_everything(plan):
         missing = [t for t in plan.texts if t not in old._text_rows]
         if missing:
-            return _add_texts(old, missing, encoder, normalize, text_batch_size)
+            return _add_texts(old, plan.final, missing, encoder, normalize, text_batch_size)
         old.unchanged = True
         return old
 
@@ -326,7 +360,6 @@ class _Plan:
     dataset: Path
     final: Path
     staging: Path
-    trash: Path
     key: str
     dim: int
     normalize: bool
@@ -345,14 +378,13 @@ class _Plan:
 
 
 def _plan_build(dataset, encoder: FrameEncoder, root, texts, wrong_instructions, normalize: bool,
-                check_pixels: bool) -> _Plan:
+                check_pixels: bool, report: bool) -> _Plan:
     """Reads the dataset's metadata and the previous cache (if its cameras and dimension still
-    fit), after finishing a swap that a crash interrupted."""
-    root = Path(root) if root is not None else default_cache_root(dataset.path)
+    fit; `report`: say in one line why a damaged one is not reused)."""
+    root = Path(root).absolute() if root is not None else default_cache_root(dataset.path)
     key = cache_key(encoder, normalize)
-    final, staging, trash = root / key, root / f".{key}.incomplete", root / f".{key}.old"
+    final, staging = root / key, root / f".{key}.incomplete"
     root.mkdir(parents=True, exist_ok=True)
-    _recover(final, staging, trash)
     metas = [dataset.metadata(i) for i in range(len(dataset))]
     if not metas:
         raise EmbeddingCacheError(f"{dataset.path}: the dataset has no episodes")
@@ -367,26 +399,28 @@ def _plan_build(dataset, encoder: FrameEncoder, root, texts, wrong_instructions,
         try:
             old = EmbeddingCache.open(final)
         except EmbeddingCacheError as e:  # damaged or of an older format: nothing of it is reused
-            digests.report(f"{e}; rebuilding the embedding cache")
+            if report:
+                digests.report(f"{e}; rebuilding the embedding cache")
     if old is not None and (old.cameras != tuple(cameras) or old.dim != dim):
         old = None  # a different camera set changes every file; rebuild from scratch
     lengths = np.array([int(m["num_frames"]) for m in metas], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     layout = {"key": key, "episodes": [[i, k, int(n)] for i, k, n in zip(ids, keys, lengths)],
               "cameras": cameras, "dim": dim, "check_pixels": bool(check_pixels)}
-    return _Plan(dataset=Path(dataset.path), final=final, staging=staging, trash=trash, key=key, dim=dim, normalize=bool(normalize),
+    return _Plan(dataset=Path(dataset.path), final=final, staging=staging, key=key, dim=dim, normalize=bool(normalize),
                  check_pixels=bool(check_pixels), metas=metas, ids=ids, keys=keys, cameras=cameras,
                  texts=_ordered_texts(metas, wrong_instructions, texts), old=old, lengths=lengths,
                  offsets=offsets, total=int(lengths.sum()), layout=layout,
                  layout_hash=hashlib.sha256(json.dumps(layout, sort_keys=True).encode()).hexdigest())
 
 
-def _recover(final: Path, staging: Path, trash: Path) -> None:
-    """Finish a swap that a crash interrupted (staging complete, final moved away)."""
-    if not final.exists() and (staging / INDEX_FILE).is_file():
-        os.rename(staging, final)
-    if trash.exists():
-        shutil.rmtree(trash)
+def _recover(final: Path, staging: Path) -> None:
+    """Under the build lock: publishes a build that a crash interrupted once it was complete
+    (its index written), and removes the old cache that caches of earlier versions of this
+    module set aside before deleting it."""
+    if (staging / INDEX_FILE).is_file():
+        store_lock.publish(staging, final)
+    shutil.rmtree(final.parent / f".{final.name}.old", ignore_errors=True)
 
 
 def _ordered_texts(metas: Sequence[Mapping], wrong: Sequence[str], extra: Sequence[str]) -> list[str]:
@@ -767,11 +801,9 @@ class _Staging:
         atomic_write_json(p.staging / INDEX_FILE, index)
         (p.staging / PROGRESS_FILE).unlink()
         (p.staging / LAYOUT_FILE).unlink()
-        if p.final.exists():
-            os.rename(p.final, p.trash)
-        os.rename(p.staging, p.final)
-        if p.trash.exists():
-            shutil.rmtree(p.trash)
+        if p.old is not None:
+            p.old.release()  # its rows are copied: only other readers keep it now
+        store_lock.publish(p.staging, p.final)
         return EmbeddingCache.open(p.final, verify=False)  # hashed just above
 
 
@@ -874,22 +906,29 @@ def _encode_texts(encoder: FrameEncoder, texts: Sequence[str], normalize: bool, 
     return np.concatenate(out) if out else np.zeros((0, int(encoder.embedding_dim)), np.float16)
 
 
-def _add_texts(cache: EmbeddingCache, texts: Sequence[str], encoder: FrameEncoder, normalize: bool,
+def _add_texts(cache: EmbeddingCache, final: Path, texts: Sequence[str], encoder: FrameEncoder, normalize: bool,
                batch: int) -> EmbeddingCache:
-    """Append text embeddings to a finished cache.  They go to a new file, texts_<count>.npy,
-    named by index.json, which is replaced after it: a crash between the two leaves the old
-    index and the old texts file, which still match."""
+    """Under the build lock: publishes `cache` with text embeddings appended as a new version
+    of `final`.  Its other files are hard links to the cache's (no copy; no file of a published
+    version is written again); the texts go to texts_<count>.npy, named by the new index."""
     emb = np.concatenate([cache._text_emb, _encode_texts(encoder, texts, normalize, batch)]).astype(np.float16)
     name = f"texts_{len(emb)}.npy"
     data = _npy_bytes(emb)
-    atomic_write_bytes(cache.directory / name, data)
-    files = {k: v for k, v in cache.index["files"].items() if k != cache.texts_file}
-    files[name] = digests.bytes_record(data)
-    index = dict(cache.index, texts=[*cache.texts, *texts], texts_file=name, files=files)
-    atomic_write_json(cache.directory / INDEX_FILE, index)
-    if cache.texts_file != name:
-        (cache.directory / cache.texts_file).unlink(missing_ok=True)
-    return EmbeddingCache.open(cache.directory, verify=False)  # the other files were checked by the caller's open
+    staging = store_lock.new_staging(final)
+    try:
+        files = {k: v for k, v in cache.index["files"].items() if k != cache.texts_file}
+        for k in files:
+            os.link(cache.directory / k, staging / k)
+        atomic_write_bytes(staging / name, data)
+        files[name] = digests.bytes_record(data)
+        index = dict(cache.index, texts=[*cache.texts, *texts], texts_file=name, files=files)
+        atomic_write_json(staging / INDEX_FILE, index)
+        cache.release()
+        store_lock.publish(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return EmbeddingCache.open(final, verify=False)  # the other files were checked by the caller's open
 
 
 def _npy_bytes(arr: np.ndarray) -> bytes:

@@ -9,6 +9,7 @@ on a real RLDS dataset written by `sarm_jax.data.rlds`.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ import pytest
 import transformers
 
 from sarm_jax.data import embeddings as E
+from sarm_jax.data import store_lock
 from sarm_jax.data.episode import Episode
 from sarm_jax.models import clip as C
 
@@ -94,7 +96,7 @@ def _check_values(cache, ds, encoder):
 def test_build_values_texts_and_noop_rebuild(tmp_path, encoder):
     ds = _Dataset(tmp_path / "ds", _eps())
     cache = E.build_cache(ds, encoder, batch_size=4, progress=False)  # batches span episodes
-    assert cache.directory == tmp_path / "ds.embeddings" / encoder.fingerprint()
+    assert cache.directory == (tmp_path / "ds.embeddings" / encoder.fingerprint()).resolve()
     assert cache.cameras == ("top", "left_wrist") and cache.dim == 8
     assert cache.frames["top"].dtype == np.float16 and cache.frames["top"].shape == (15, 8)
     assert isinstance(cache.frames["top"], np.memmap)
@@ -105,7 +107,9 @@ def test_build_values_texts_and_noop_rebuild(tmp_path, encoder):
     got = cache.text_embeddings(["open the drawer", "turn on the faucet"]).astype(np.float32)
     np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-3)
     assert cache.build_stats["encoded_frames"] == 15 and cache.build_stats["frames_per_s"] > 0
-    assert not list((tmp_path / "ds.embeddings").glob(".*"))  # no staging left behind
+    assert not list((tmp_path / "ds.embeddings").glob(".*.incomplete"))  # no staging left behind
+    assert os.listdir(store_lock.versions_dir(tmp_path / "ds.embeddings" / encoder.fingerprint())) == [
+        cache.directory.name]
 
     ds.decoded.clear()
     again = E.build_cache(ds, encoder, batch_size=4, progress=False)
@@ -193,7 +197,7 @@ def test_real_rlds_dataset(tmp_path, encoder):
     path = rlds.write_dataset(eps, tmp_path / "sim", name="sim")
     ds = rlds.EpisodeDataset.open(path, quiet=True)
     cache = E.build_cache(ds, encoder, batch_size=4, progress=False)
-    assert cache.directory.parent == Path(str(path) + ".embeddings")
+    assert cache.directory == (Path(str(path) + ".embeddings") / cache.index["key"]).resolve()
     for ep in eps:
         want = np.asarray(encoder.encode_images(ep.images["left_wrist"]), np.float32)
         got = np.asarray(cache.episode_frames(ep.episode_id, "left_wrist"), np.float32)

@@ -38,7 +38,7 @@ def test_one_command_imports_caches_and_serves_windows(tmp_path):
     assert batch["frame_embeddings"].shape == (8, 9, 2, 16) and batch["frame_embeddings"].dtype == np.float16
     assert batch["joint_state"].shape == (8, 9, 4) and batch["text_embedding"].shape == (8, 16)
     # The served embeddings are the cache's rows of exactly the frames the window shows.
-    cache = EmbeddingCache.open(next(default_cache_root(out).iterdir()))
+    cache = EmbeddingCache.open(next(p for p in default_cache_root(out).iterdir() if not p.name.startswith(".")))
     from sarm_jax.data.rlds import EpisodeDataset
 
     ds = EpisodeDataset.open(out, quiet=True)
@@ -98,7 +98,7 @@ def test_rerun_after_a_kill_continues_the_cache_and_a_finished_rerun_is_a_noop(t
     assert (out / rlds.INDEX_FILE).stat().st_mtime_ns == index_mtime  # not imported again
     assert 0 < resumed["cache_resumed_frames"] < 46 and resumed["cache_encoded_frames"] == 46 - resumed["cache_resumed_frames"]
     ds = rlds.EpisodeDataset.open(out, quiet=True)
-    (key,) = [p.name for p in default_cache_root(out).iterdir()]
+    (key,) = [p.name for p in default_cache_root(out).iterdir() if not p.name.startswith(".")]
     cache = E.EmbeddingCache.open(default_cache_root(out) / key)
     clean = real_build(ds, real_load(clip_dir, require_tokenizer=True), root=tmp_path / "clean", batch_size=4,
                        progress=False)

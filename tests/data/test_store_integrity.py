@@ -78,7 +78,7 @@ def clean_cache(encoder, tmp_path_factory):  # noqa: F811
 def test_damaged_cache_is_named_refused_and_rebuilt(damage, clean_cache, encoder, tmp_path, capsys):  # noqa: F811
     want = _arrays(clean_cache)
     ds = _Dataset(tmp_path / "ds", _eps())
-    directory = E.default_cache_root(ds.path) / clean_cache.directory.name
+    directory = E.default_cache_root(ds.path) / clean_cache.index["key"]
     shutil.copytree(clean_cache.directory, directory)
     name, hurt = DAMAGE[damage]
     hurt(directory / name)
@@ -97,7 +97,7 @@ def test_damaged_cache_is_named_refused_and_rebuilt(damage, clean_cache, encoder
 
 def test_cache_of_the_older_format_is_rebuilt(clean_cache, encoder, tmp_path, capsys):  # noqa: F811
     ds = _Dataset(tmp_path / "ds", _eps())
-    directory = E.default_cache_root(ds.path) / clean_cache.directory.name
+    directory = E.default_cache_root(ds.path) / clean_cache.index["key"]
     shutil.copytree(clean_cache.directory, directory)
     index = json.loads((directory / E.INDEX_FILE).read_text())
     index["format_version"] = 1
@@ -113,7 +113,7 @@ def test_cache_of_the_older_format_is_rebuilt(clean_cache, encoder, tmp_path, ca
 
 def test_texts_added_later_keep_the_cache_checkable(clean_cache, encoder, tmp_path, monkeypatch):  # noqa: F811
     ds = _Dataset(tmp_path / "ds", _eps())
-    directory = E.default_cache_root(ds.path) / clean_cache.directory.name
+    directory = E.default_cache_root(ds.path) / clean_cache.index["key"]
     shutil.copytree(clean_cache.directory, directory)
     # A crash after the new texts file but before the index: the old index and file still match.
     real = E.atomic_write_json
