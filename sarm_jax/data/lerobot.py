@@ -39,7 +39,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from sarm_jax.data import digests, rlds, video
+from sarm_jax.data import digests, rlds, store_lock, video
 from sarm_jax.data.annotations import Subtask
 from sarm_jax.data.episode import CAMERAS, PROTOCOLS, REQUIRED_CAMERA, Episode, EpisodeError
 
@@ -560,12 +560,24 @@ def import_lerobot(
                     episodes=None if episodes is None else sorted({int(e) for e in episodes}))
     settings = json.loads(json.dumps(settings, sort_keys=True, default=repr))
     output = pathlib.Path(output).absolute()
+    # Checked and written under one lock: a second import of the same output waits for the
+    # first, then finds it done.
+    with store_lock.exclusive(output, "the dataset"):
+        return _import(meta, output, settings, name=name, protocols=_protocols_for(meta), resize=resize,
+                       tolerance_s=tolerance_s, episodes=episodes, image_format=image_format,
+                       holdout_fraction=holdout_fraction, split_seed=split_seed, resume=resume,
+                       overwrite=overwrite, progress=progress, annotation_frames=annotation_frames)
+
+
+def _import(meta: LeRobotMeta, output: pathlib.Path, settings: dict, *, name, protocols, resize, tolerance_s,
+            episodes, image_format, holdout_fraction, split_seed, resume, overwrite, progress,
+            annotation_frames) -> pathlib.Path:
+    """`import_lerobot` under the output's build lock."""
     previous = None if overwrite else _previous_import(output, settings)
     if previous == "done":
         print(f"{output}: already holds this import of {settings['source']} (same source files and"
               " settings); nothing to do")
         return output
-    protocols = _protocols_for(meta)
     extra = {
         "source": {"format": f"lerobot {meta.info.get('codebase_version')}", "path": os.fspath(meta.root),
                    "camera_map": meta.camera_map, "annotation_frames": annotation_frames},

@@ -37,6 +37,7 @@ failed or unfinished write never leaves anything at `directory` that opens as a 
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -51,7 +52,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from sarm_jax.data.annotations import AnnotationError, Subtask, check_protocol, temporal_proportions, validate_trajectories
-from sarm_jax.data import digests, example_wire
+from sarm_jax.data import digests, example_wire, store_lock
 from sarm_jax.data.episode import PROTOCOLS, Episode, EpisodeError
 
 FORMAT = "sarm_jax.rlds"
@@ -556,6 +557,11 @@ class DatasetWriter:
     they are inferred from the annotations at close (`infer_protocols`).  `summary_extra`
     (JSON-serialisable) is stored in the summary under "extra", e.g. the source dataset's own
     temporal proportions.
+
+    A writer holds the dataset's build lock (`store_lock`) from construction to close, so a
+    second writer of the same directory waits for it; a generator that checks `is_complete`
+    first takes the same lock around both.  Replacing a dataset that a process has open
+    (`EpisodeDataset.open`) is refused in one line.
     """
 
     def __init__(
@@ -607,7 +613,18 @@ class DatasetWriter:
         self._features = None
         self._entries: list[dict] = []  # manifest entries in write order
         self._ids: set[str] = set()
+        # Held until close/abort: one writer per dataset (its staging directory is shared).
+        self._lock = contextlib.ExitStack()
+        self._lock.enter_context(store_lock.exclusive(self.directory, "the dataset"))
+        try:
+            self._start()
+        except BaseException:
+            self._lock.close()
+            raise
 
+    def _start(self) -> None:
+        """Continues the staged write (resuming) or starts a new one."""
+        resume, overwrite = self._resume, self._overwrite
         if self.directory.exists() and not overwrite:
             what = "a complete dataset" if is_complete(self.directory) else "something"
             raise DatasetError(f"{self.directory} already holds {what}; pass overwrite=True to replace it")
@@ -784,21 +801,25 @@ class DatasetWriter:
         files.update(digests.record_files(build, sorted(set(os.listdir(build)) - set(files))))
         _atomic_write_text(build / FILES_MANIFEST, json.dumps({"algorithm": digests.ALGORITHM, "files": files}, indent=1))
         # Only now does anything appear at `directory`, in one rename.
-        old = None
-        if self.directory.exists():
-            if not self._overwrite:
-                raise DatasetError(f"{self.directory} appeared while writing; pass overwrite=True to replace it")
-            old = self._staging / "old"
-            os.replace(self.directory, old)
-        os.replace(build, self.directory)
+        if self.directory.exists() and not self._overwrite:
+            raise DatasetError(f"{self.directory} appeared while writing; pass overwrite=True to replace it")
+        try:
+            with store_lock.replacing(self.directory, "the dataset"):
+                if self.directory.exists():
+                    os.replace(self.directory, self._staging / "old")
+                os.replace(build, self.directory)
+        except store_lock.StoreInUseError as e:
+            raise DatasetError(str(e)) from None
         shutil.rmtree(self._staging)
         self._closed = True
+        self._lock.close()
 
     def abort(self) -> None:
         """Stops without finalising; keeps the staged episodes only when resuming is enabled."""
         self._closed = True
         if not self._resume:
             shutil.rmtree(self._staging, ignore_errors=True)
+        self._lock.close()
 
     def __enter__(self) -> "DatasetWriter":
         return self
@@ -944,6 +965,7 @@ class EpisodeDataset:
         from tensorflow_datasets.core import decode
 
         path = pathlib.Path(path).absolute()
+        lease = store_lock.lease(path)  # a writer does not replace the dataset while it is open
         if not path.is_dir():
             hint = ""
             if _staging_dir(path).exists():
@@ -978,6 +1000,7 @@ class EpisodeDataset:
                 info = builder.info.splits[split]
                 shards[split] = [(os.fspath(f), int(n)) for f, n in zip(info.filepaths, info.shard_lengths)]
         ds = cls(path, index, summary, sources, shards)
+        ds._lease = lease
         ds.content_digest = hashlib.sha256((path / FILES_MANIFEST).read_bytes()).hexdigest()[:16]
         if not quiet:
             print(format_summary(summary))

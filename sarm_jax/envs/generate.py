@@ -115,6 +115,15 @@ def _episode(env, spec, i: int, ep: dict, images: dict, profile: str, failure: s
 
 
 def generate_set(config, spec, root: pathlib.Path, progress=None) -> dict[str, float]:
+    """Writes the set `spec` to root/<name> unless it is there; one process at a time (others
+    wait for it, then skip the finished set)."""
+    from sarm_jax.data import store_lock
+
+    with store_lock.exclusive(root / spec.name, "the dataset"):
+        return _generate_set(config, spec, root, progress)
+
+
+def _generate_set(config, spec, root: pathlib.Path, progress) -> dict[str, float]:
     from sarm_jax.data.rlds import DatasetWriter, is_complete
 
     directory = root / spec.name

@@ -17,7 +17,7 @@ from pathlib import Path
 import ml_collections
 
 from sarm_jax.configlib import ConfigError
-from sarm_jax.data import rlds
+from sarm_jax.data import rlds, store_lock
 from sarm_jax.data.synthetic import synthetic_episodes, synthetic_records
 from sarm_jax.reward.compat import check_workdir  # noqa: F401  (the launcher's resume check)
 
@@ -76,9 +76,11 @@ def prepare_dataset(entry, name: str, workdir: Path, seed: int) -> dict | None:
     path = Path(entry.path).expanduser() if entry.path else Path("data") / name
     path = path if path.is_absolute() else (workdir / path).resolve()
     stats = None
-    if not rlds.is_complete(path):
-        print(f"generating dataset {name!r} ({generator}) into {path}")
-        stats = GENERATORS[generator](entry, name, path, seed)
+    # Runs of a sweep share a generated dataset: one generates it, the others wait and use it.
+    with store_lock.exclusive(path, "the dataset"):
+        if not rlds.is_complete(path):
+            print(f"generating dataset {name!r} ({generator}) into {path}")
+            stats = GENERATORS[generator](entry, name, path, seed)
     entry.path = str(path)
     return stats
 

@@ -227,8 +227,17 @@ def test_overwrite_replaces_a_finished_dataset(tmp_path):
     with pytest.raises(DatasetError, match="already holds a complete dataset; pass overwrite=True"):
         DatasetWriter(path, name="toy")
     write_dataset([make_episode(i) for i in range(5)], path, name="toy", overwrite=True)
-    assert len(EpisodeDataset.open(path, quiet=True)) == 5
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    reader = EpisodeDataset.open(path, quiet=True)
+    assert len(reader) == 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"]  # the lock file stays
+    # Not replaced while a reader has it open: refused in one line, the dataset kept as it was.
+    with pytest.raises(DatasetError, match=rf"^{path}: the dataset is open for reading .*write it elsewhere$"):
+        write_dataset([make_episode(i) for i in range(2)], path, name="toy", overwrite=True)
+    assert len(EpisodeDataset.open(path, quiet=True)) == 5 and reader.episode(4).episode_id == make_episode(4).episode_id
+    del reader
+    write_dataset([make_episode(i) for i in range(2)], path, name="toy", overwrite=True)
+    assert len(EpisodeDataset.open(path, quiet=True)) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"]
 
 
 def test_bad_input_errors_name_episode_and_field(tmp_path):
