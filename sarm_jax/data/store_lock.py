@@ -22,6 +22,7 @@ it reads (`lease`) for as long as it reads it; a version is removed only once no
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 import shutil
@@ -38,6 +39,7 @@ LOCK_SUFFIX = ".lock"
 VERSIONS_SUFFIX = ".versions"
 STAGING_PREFIX = "incomplete-"
 _TRASH_PREFIX = ".trash-"
+_UNWRITABLE = (errno.ENOENT, errno.EACCES, errno.EPERM, errno.EROFS)
 
 # Lock files this process holds exclusively.  A builder calls others that lock the same store
 # (a dataset generator around its DatasetWriter): a second flock of this process on the same
@@ -62,8 +64,17 @@ def _locked(target: str | os.PathLike, what: str, mode: int) -> Iterator[None]:
     if key in _held:
         yield
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    if mode == fcntl.LOCK_EX:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        if mode == fcntl.LOCK_EX or e.errno not in _UNWRITABLE:
+            raise
+        # A reader where no lock file can be made (a read-only copy, a missing directory):
+        # no process can build there either.
+        yield
+        return
     try:
         try:
             fcntl.flock(fd, mode | fcntl.LOCK_NB)

@@ -39,7 +39,7 @@ import jax
 import numpy as np
 
 from sarm_jax.configlib import ConfigError
-from sarm_jax.data import digests
+from sarm_jax.data import digests, store_lock
 from sarm_jax.data.frame_store import dataset_fingerprint
 from sarm_jax.data.rlds import DatasetError, EpisodeDataset
 from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
@@ -63,10 +63,11 @@ def write_progress(path, arrays, dataset, info) -> Path:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     data = buf.getvalue()
-    atomic_write_bytes(path, data)
-    atomic_write_json(path.with_suffix(".json"), {
-        **info, "files": {path.name: digests.bytes_record(data)}, "dataset": str(dataset.path),
-        "dataset_fingerprint": dataset_fingerprint(dataset)})
+    with store_lock.exclusive(path, "the progress labels"):  # the pair is replaced as one
+        atomic_write_bytes(path, data)
+        atomic_write_json(path.with_suffix(".json"), {
+            **info, "files": {path.name: digests.bytes_record(data)}, "dataset": str(dataset.path),
+            "dataset_fingerprint": dataset_fingerprint(dataset)})
     return path
 
 
@@ -77,18 +78,21 @@ def read_progress(path, dataset=None) -> dict[str, np.ndarray]:
     path = Path(path)
     meta_path = path.with_suffix(".json")
     fix = "; label the dataset again (configs/label_progress.py)"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise LabelFileError(f"{meta_path}: unreadable ({e}), so the labels in {path.name} cannot be checked{fix}") from None
-    record = meta.get("files", {}).get(path.name)
-    if record is None:
-        raise LabelFileError(f"{meta_path}: no size and digest recorded for {path.name} (written by an older"
-                             f" sarm_jax or for another file){fix}")
-    try:
-        data = path.read_bytes()  # checked and parsed from the same bytes
-    except OSError as e:
-        raise LabelFileError(f"{path}: unreadable ({e}){fix}") from None
+    # Both files of one write: a labelling run replacing them waits, or is waited for.
+    with store_lock.shared(path, "the progress labels"):
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise LabelFileError(f"{meta_path}: unreadable ({e}), so the labels in {path.name} cannot be"
+                                 f" checked{fix}") from None
+        record = meta.get("files", {}).get(path.name)
+        if record is None:
+            raise LabelFileError(f"{meta_path}: no size and digest recorded for {path.name} (written by an older"
+                                 f" sarm_jax or for another file){fix}")
+        try:
+            data = path.read_bytes()  # checked and parsed from the same bytes
+        except OSError as e:
+            raise LabelFileError(f"{path}: unreadable ({e}){fix}") from None
     if digests.bytes_record(data) != {k: record.get(k) for k in ("bytes", digests.ALGORITHM)}:
         what = f"{len(data)} bytes, but {record.get('bytes')} were written" if len(data) != record.get("bytes") else \
             f"contents differ from those written (the {digests.ALGORITHM} digest does not match)"

@@ -202,3 +202,40 @@ def test_replacing_a_leased_directory_is_refused_in_one_line(tmp_path):
     with store_lock.replacing(d, "the dataset"):
         pass
     assert store_lock.lease(tmp_path / "missing") is None
+
+
+def test_listing_shows_each_store_its_size_and_the_versions_kept(tmp_path, capsys):
+    from sarm_jax.data import stores
+
+    ds_dir = tmp_path / "ds"
+    ds = SlowDataset(ds_dir, tmp_path / "log")
+    small = _build(ds, ds_dir / "frame_store_x", size=8, keyed=True)
+    _build(ds, ds_dir / "frame_store_x", size=12, keyed=True)
+    held = _build(ds, ds_dir / "frame_store_y")
+    _build(SlowDataset(ds_dir, tmp_path / "log", seed=1), ds_dir / "frame_store_y")  # `held` stays as an old version
+    (ds_dir / "progress").mkdir()
+    (ds_dir / "progress" / "sarm.npz").write_bytes(b"0" * 100)
+    (tmp_path / "ds.embeddings" / "clip-abc").mkdir(parents=True)
+    (tmp_path / "ds.embeddings" / "clip-abc" / "frames_top.npy").write_bytes(b"0" * 300)
+    entries = {Path(e["path"]).name: e for e in stores.list_stores(ds_dir)}
+    assert list(entries) == ["frame_store_x_top_12px", "frame_store_x_top_8px", "frame_store_y", "clip-abc", "sarm.npz"]
+    pixels = lambda side: 18 * side * side * 3 + 128  # noqa: E731  (rows, plus the .npy header)
+    state = 18 * 3 * 4 + 128
+    index = (small.root / "index.json").stat().st_size
+    assert entries["frame_store_x_top_8px"]["bytes"] == pixels(8) + state + index
+    assert entries["frame_store_y"]["old_versions"] == 1 and entries["frame_store_y"]["old_bytes"] == _size_of(held.root)
+    assert [entries[k]["kind"] for k in ("clip-abc", "sarm.npz")] == ["embedding cache", "progress labels"]
+    assert entries["clip-abc"]["bytes"] == 300 and entries["sarm.npz"]["bytes"] == 100
+    assert not any(e["building"] for e in entries.values())
+    assert stores.main([os.fspath(ds_dir)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 6 and out[-1].startswith("total")
+    assert any(line.startswith("frame store") and line.endswith("frame_store_y, 1 old version(s) kept for readers"
+                                                                  f" ({_size_of(held.root) / 1024:.1f} KiB)")
+               for line in out)
+    assert stores.main([os.fspath(tmp_path / "nothing")]) == 1
+    assert capsys.readouterr().err.strip() == f"{tmp_path / 'nothing'}: no dataset directory here"
+
+
+def _size_of(directory: Path) -> int:
+    return sum(f.stat().st_size for f in directory.iterdir())
