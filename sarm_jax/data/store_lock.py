@@ -122,15 +122,30 @@ def is_building(target: str | os.PathLike) -> bool:
 
 class Lease:
     """A shared flock on the directory `path` (one version of a store): while it is held, no
-    `publish` removes that version, and no `replacing` block replaces it.  Released by
-    `release()` or when the lease is garbage collected."""
+    `publish` removes that version, and no `replacing` block of another process replaces it.
+    Released by `release()` or when the lease is garbage collected.  The leases of one process
+    on one directory share one descriptor, so that `replacing` can tell this process's readers
+    (whose objects it replaces) from other processes' (which it refuses to)."""
 
-    def __init__(self, path: Path, fd: int):
+    def __init__(self, path: Path, key: tuple[int, int]):
         self.path = path
-        self._release = weakref.finalize(self, os.close, fd)
+        _leases[key][1] += 1
+        self._release = weakref.finalize(self, _unlease, key)
 
     def release(self) -> None:
         self._release()
+
+
+# (device, inode) of a leased directory -> [descriptor holding its shared flock, live leases]
+_leases: dict[tuple[int, int], list[int]] = {}
+
+
+def _unlease(key: tuple[int, int]) -> None:
+    entry = _leases[key]
+    entry[1] -= 1
+    if entry[1] == 0:
+        del _leases[key]
+        os.close(entry[0])
 
 
 def lease(target: str | os.PathLike) -> Lease | None:
@@ -140,10 +155,14 @@ def lease(target: str | os.PathLike) -> Lease | None:
     while True:
         try:
             real = target.resolve(strict=True)
+            st = os.stat(real)
         except (FileNotFoundError, NotADirectoryError):
             return None
         if not real.is_dir():
             return None
+        key = (st.st_dev, st.st_ino)
+        if key in _leases:
+            return Lease(real, key)
         try:
             fd = os.open(real, os.O_RDONLY | os.O_DIRECTORY)
         except FileNotFoundError:
@@ -154,7 +173,8 @@ def lease(target: str | os.PathLike) -> Lease | None:
         except FileNotFoundError:
             same = False
         if same:
-            return Lease(real, fd)
+            _leases[key] = [fd, 0]
+            return Lease(real, key)
         os.close(fd)  # removed or replaced while this waited for the lock
 
 
@@ -230,24 +250,30 @@ def current_version(target: str | os.PathLike) -> Path | None:
 @contextlib.contextmanager
 def replacing(directory: str | os.PathLike, what: str) -> Iterator[None]:
     """Under `exclusive(directory)`, around removing or replacing the unversioned store at
-    `directory` (a dataset): raises `StoreInUseError` while a reader holds a lease on it, and
-    keeps new leases off until the block ends."""
+    `directory` (a dataset): raises `StoreInUseError` while another process holds a lease on
+    it, and keeps new leases off until the block ends.  This process's own readers do not
+    stop it (they are its objects to drop)."""
     directory = Path(directory).absolute()
     try:
-        fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+        st = os.stat(directory)
     except FileNotFoundError:
         yield
         return
+    own = _leases.get((st.st_dev, st.st_ino))
+    fd = own[0] if own else os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # converts this process's shared lock
         except BlockingIOError:
-            raise StoreInUseError(f"{directory}: {what} is open for reading (by a training or labelling run, or"
-                                  " this process); it is not replaced under its readers: stop them, or write"
+            raise StoreInUseError(f"{directory}: {what} is open for reading by another process (a training or"
+                                  " labelling run?); it is not replaced under its readers: stop them, or write"
                                   " it elsewhere") from None
         yield
     finally:
-        os.close(fd)
+        if own:
+            fcntl.flock(fd, fcntl.LOCK_SH)  # a failed conversion may have dropped it
+        else:
+            os.close(fd)
 
 
 class StoreInUseError(RuntimeError):

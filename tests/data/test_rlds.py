@@ -13,6 +13,7 @@ from sarm_jax.data import rlds
 from sarm_jax.data.annotations import temporal_proportions
 from sarm_jax.data.episode import Episode
 from sarm_jax.data.rlds import DatasetError, DatasetWriter, EpisodeDataset, write_dataset
+from test_store_lock import reader_process
 
 SPARSE = ["reach", "grasp", "lift"]
 
@@ -230,12 +231,14 @@ def test_overwrite_replaces_a_finished_dataset(tmp_path):
     reader = EpisodeDataset.open(path, quiet=True)
     assert len(reader) == 5
     assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"]  # the lock file stays
-    # Not replaced while a reader has it open: refused in one line, the dataset kept as it was.
-    with pytest.raises(DatasetError, match=rf"^{path}: the dataset is open for reading .*write it elsewhere$"):
+    # Not replaced while another process has it open: refused in one line, the dataset kept.
+    proc, go = reader_process(path)
+    with pytest.raises(DatasetError, match=rf"^{path}: the dataset is open for reading by another process"):
         write_dataset([make_episode(i) for i in range(2)], path, name="toy", overwrite=True)
-    assert len(EpisodeDataset.open(path, quiet=True)) == 5 and reader.episode(4).episode_id == make_episode(4).episode_id
-    del reader
-    write_dataset([make_episode(i) for i in range(2)], path, name="toy", overwrite=True)
+    assert reader.episode(4).episode_id == make_episode(4).episode_id
+    go.set()
+    proc.join(30)
+    write_dataset([make_episode(i) for i in range(2)], path, name="toy", overwrite=True)  # this process's reader: its own
     assert len(EpisodeDataset.open(path, quiet=True)) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"]
 

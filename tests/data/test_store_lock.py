@@ -190,15 +190,36 @@ def test_the_build_lock_is_re_entrant_in_its_process_and_exclusive_across_proces
     assert store_lock.lock_file(target) == tmp_path / ".store.lock"
 
 
-def test_replacing_a_leased_directory_is_refused_in_one_line(tmp_path):
+def lease_in_child(path, ready, go):
+    """A reader in another process: leases `path`, sets `ready`, and holds it until `go`."""
+    held = store_lock.lease(path)
+    ready.set()
+    go.wait(60)
+    held.release()
+
+
+def reader_process(path):
+    """(process, go): a child holding a lease on `path` until `go` is set."""
+    ready, go = CTX.Event(), CTX.Event()
+    proc = CTX.Process(target=lease_in_child, args=(path, ready, go))
+    proc.start()
+    assert ready.wait(60)
+    return proc, go
+
+
+def test_replacing_is_refused_while_another_process_reads_in_one_line(tmp_path):
     d = tmp_path / "dataset"
     d.mkdir()
-    held = store_lock.lease(d)
-    assert held.path == d
-    with pytest.raises(store_lock.StoreInUseError, match=rf"^{d}: the dataset is open for reading"):
+    own = store_lock.lease(d)  # this process's reader does not stop it
+    assert own.path == d and store_lock.lease(d).path == d
+    with store_lock.replacing(d, "the dataset"):
+        pass
+    proc, go = reader_process(d)
+    with pytest.raises(store_lock.StoreInUseError, match=rf"^{d}: the dataset is open for reading by another process"):
         with store_lock.replacing(d, "the dataset"):
             pass
-    held.release()
+    go.set()
+    proc.join(30)
     with store_lock.replacing(d, "the dataset"):
         pass
     assert store_lock.lease(tmp_path / "missing") is None
