@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sarm_jax.data import digests, rlds
+from sarm_jax.data import digests, rlds, store_lock
 from sarm_jax.data import embeddings as E
 from sarm_jax.data.frame_store import FrameStore, FrameStoreError
 from test_embeddings import _Dataset, _episode, _eps, _Failing, encoder  # noqa: F401  (module fixture)
@@ -78,7 +78,7 @@ def clean_cache(encoder, tmp_path_factory):  # noqa: F811
 def test_damaged_cache_is_named_refused_and_rebuilt(damage, clean_cache, encoder, tmp_path, capsys):  # noqa: F811
     want = _arrays(clean_cache)
     ds = _Dataset(tmp_path / "ds", _eps())
-    directory = E.default_cache_root(ds.path) / clean_cache.directory.name
+    directory = E.default_cache_root(ds.path) / clean_cache.index["key"]
     shutil.copytree(clean_cache.directory, directory)
     name, hurt = DAMAGE[damage]
     hurt(directory / name)
@@ -97,7 +97,7 @@ def test_damaged_cache_is_named_refused_and_rebuilt(damage, clean_cache, encoder
 
 def test_cache_of_the_older_format_is_rebuilt(clean_cache, encoder, tmp_path, capsys):  # noqa: F811
     ds = _Dataset(tmp_path / "ds", _eps())
-    directory = E.default_cache_root(ds.path) / clean_cache.directory.name
+    directory = E.default_cache_root(ds.path) / clean_cache.index["key"]
     shutil.copytree(clean_cache.directory, directory)
     index = json.loads((directory / E.INDEX_FILE).read_text())
     index["format_version"] = 1
@@ -113,7 +113,7 @@ def test_cache_of_the_older_format_is_rebuilt(clean_cache, encoder, tmp_path, ca
 
 def test_texts_added_later_keep_the_cache_checkable(clean_cache, encoder, tmp_path, monkeypatch):  # noqa: F811
     ds = _Dataset(tmp_path / "ds", _eps())
-    directory = E.default_cache_root(ds.path) / clean_cache.directory.name
+    directory = E.default_cache_root(ds.path) / clean_cache.index["key"]
     shutil.copytree(clean_cache.directory, directory)
     # A crash after the new texts file but before the index: the old index and file still match.
     real = E.atomic_write_json
@@ -188,8 +188,8 @@ def test_damaged_frame_store_is_named_and_rebuilt(damage, tmp_path, capsys):
     ds = _rlds(tmp_path)
     clean = _store_values(FrameStore.build(ds, tmp_path / "clean", cameras=("top",)))
     store = _open_store_for_labelling(ds)
-    root = store.root
-    assert root == ds.path / "frame_store_label_ds"
+    root, link = store.root, ds.path / "frame_store_label_ds_top_native"
+    assert link.resolve() == root and root.parent == store_lock.versions_dir(link)
     name = {"zeroed": "joint_state.npy", "truncated": "pixels_top.npy", "garbage": "pixels_top.npy",
             "older": "index.json"}[damage]
     if damage == "zeroed":
@@ -211,7 +211,8 @@ def test_damaged_frame_store_is_named_and_rebuilt(damage, tmp_path, capsys):
     if damage == "older":
         assert "written without file digests" in line
     _assert_same(_store_values(rebuilt), clean)
-    _assert_same(_store_values(FrameStore(root)), clean)
+    _assert_same(_store_values(FrameStore(link)), clean)
+    assert rebuilt.root != root and root.is_dir()  # a new version; the old one kept for `store`
 
 
 def test_frame_store_of_a_regenerated_dataset_is_rebuilt(tmp_path, capsys):
