@@ -62,6 +62,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--batch", type=int, default=0, help="batch size (0: the config's)")
     ap.add_argument("--render_processes", type=int, default=2)
+    ap.add_argument("--sim_threads", type=int, default=2)
     ap.add_argument("--seeds", type=int_list, default=(5,), help="models trained together, e.g. 1,5")
     ap.add_argument("--profile", default="", help="directory for a jax.profiler trace of the 1-model device step")
     args = ap.parse_args(argv)
@@ -72,6 +73,7 @@ def main(argv=None) -> dict:
         entry = config.data.datasets[ds]
         entry.generate.episodes = entry.generate.annotate = n
         entry.generate.render_processes = args.render_processes
+        entry.generate.sim_threads = args.sim_threads
         t0 = time.perf_counter()
         stats = prepare_dataset(entry, ds, workdir, 0) or {}
         print(f"dataset {ds}: {n} episodes ready in {time.perf_counter() - t0:.1f} s"

@@ -64,6 +64,36 @@ class EncoderBlock(nn.Module):
         return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
 
 
+class PatchConv(nn.Module):
+    """`nn.Conv(features, (k, k), strides=(s, s))` with 'SAME' padding, the same parameters
+    (kernel [k, k, C, F], bias [F]) and initialisation, computed as one matrix product of the
+    image's k x k patches with the flattened kernel.
+
+    Why: the reward models run several conv encoders with their own weights as one vmapped
+    computation (a SARM's two backbones, seeds trained together).  A vmapped convolution
+    becomes a grouped one, which cuDNN runs through channel-slicing kernels at a fraction of
+    a plain convolution's speed; a vmapped matrix product is a batched GEMM."""
+
+    features: int
+    kernel: int = 3
+    stride: int = 2
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):  # [N, H, W, C] -> [N, ceil(H / s), ceil(W / s), F]
+        k, s, c = self.kernel, self.stride, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        out = [-(-n // s) for n in x.shape[1:3]]
+        # 'SAME': the total padding of each axis, its odd pixel on the high side (as XLA's).
+        pads = [max((o - 1) * s + k - n, 0) for o, n in zip(out, x.shape[1:3])]
+        x = jnp.pad(x.astype(self.dtype), [(0, 0)] + [(p // 2, p - p // 2) for p in pads] + [(0, 0)])
+        patches = jnp.concatenate(
+            [x[:, dy:dy + (out[0] - 1) * s + 1:s, dx:dx + (out[1] - 1) * s + 1:s] for dy in range(k) for dx in range(k)],
+            axis=-1)  # [N, H', W', k * k * C], in the kernel's (row, column, channel) order
+        return patches @ kernel.reshape(k * k * c, self.features).astype(self.dtype) + bias.astype(self.dtype)
+
+
 class ConvFrameEncoder(nn.Module):
     """A small image encoder trained jointly, for data without a pretrained frozen encoder."""
 
@@ -76,7 +106,7 @@ class ConvFrameEncoder(nn.Module):
         lead = images.shape[:-3]
         x = images.reshape((-1,) + images.shape[-3:]).astype(self.dtype) / 127.5 - 1.0
         for i, f in enumerate(self.features):
-            x = nn.Conv(f, (3, 3), strides=(2, 2), dtype=self.dtype, name=f"conv{i}")(x)
+            x = PatchConv(f, dtype=self.dtype, name=f"conv{i}")(x)
             x = nn.gelu(nn.GroupNorm(num_groups=8, dtype=self.dtype, name=f"norm{i}")(x))
         x = x.mean(axis=(1, 2))
         return nn.Dense(self.embed_dim, dtype=self.dtype, name="proj")(x).reshape(lead + (self.embed_dim,))
