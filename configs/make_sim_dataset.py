@@ -108,7 +108,7 @@ def get_config(arg=None):
         cameras=("top", "left_wrist"),
         image_format="raw",
         batch_size=64,  # episodes simulated together (host backend, vectorised demonstrator)
-        sim_threads=2,
-        render_processes=1 if a.smoke else 2,
+        sim_threads=0,  # 0: one per core
+        render_processes=1 if a.smoke else 0,
         sets=tuple(sets),
     ))

@@ -65,7 +65,7 @@ def _sim(task, episodes, profiles, protocols, failures=None, resolution=64, env=
         "task": task, "episodes": episodes, "profiles": dict(profiles), "protocols": tuple(protocols),
         "annotate": episodes, "failures": dict(failures or {}), "env": dict(env or {}),
         "seed": seed, "resolution": resolution, "cameras": ("top", "left_wrist"), "image_format": "raw",
-        "batch_size": 64, "sim_threads": 2, "render_processes": 2,
+        "batch_size": 64, "sim_threads": 0, "render_processes": 0,  # 0: one per core
     }
 
 

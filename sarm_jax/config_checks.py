@@ -95,8 +95,8 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("synthetic.mean_seconds", positive()),
     ("synthetic.protocols.*.num_episodes", integer(1)),
     ("resolution", integer(1)),
-    ("sim_threads", integer(1)),
-    ("render_processes", integer(1)),
+    ("sim_threads", integer(0)),  # 0: one per core
+    ("render_processes", integer(0)),
     # LeRobot import.
     ("encode_batch_size", integer(1)),
     ("sample_batch_size", integer(1)),
@@ -116,8 +116,8 @@ CHECKS: tuple[tuple[str, Check], ...] = (
         ("defect_rate", fraction()),
         ("per_class", integer(1)),
         ("num_stages", integer(1)),
-        ("sim_threads", integer(1)),
-        ("render_processes", integer(1)),
+        ("sim_threads", integer(0)),
+        ("render_processes", integer(0)),
     )),
 )
 

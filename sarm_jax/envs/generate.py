@@ -5,9 +5,11 @@ entry of `config.sets` under `workdir/<set name>`.  A set fixes the task, how ma
 the operator-profile mix, the injected failures (evaluation rollouts), which protocols get
 annotations and for how many episodes.  Episode i of a set is a pure function of
 (config.seed, set name, i): physics run on the host backend (MuJoCo C engine, jitted JAX
-demonstrator and task logic), frames are rendered on the CPU in `config.render_processes`
-processes, and the dataset writer (`sarm_jax.data.rlds.DatasetWriter`) stages every episode,
-so an interrupted run resumes where it stopped (`resume=True`) and a finished set is skipped.
+demonstrator and task logic, on the CPU backend), frames are rendered on the CPU in
+`config.render_processes` processes (0: one per core; `config.sim_threads` likewise) while
+the next batch is simulated, and the dataset writer (`sarm_jax.data.rlds.DatasetWriter`)
+stages every episode, so an interrupted run resumes where it stopped (`resume=True`) and a
+finished set is skipped.
 
 Tags on every episode: source=sim, task, operator_profile, failure (injected mode),
 outcome (SE / PSE / FE from simulator ground truth), success, seed.
@@ -135,27 +137,26 @@ def _generate_set(config, spec, root: pathlib.Path, progress) -> dict[str, float
         raise GeneratorError(f"set {spec.name!r}: unknown protocols {unknown}; expected some of {sorted(env.protocols)}")
     plan = episode_plan(spec)
     seed = _set_seed(config.seed, spec.name)
-    keys = jax.random.split(jax.random.key(seed), len(plan))
+    cpu = jax.local_devices(backend="cpu")[0]
+    with jax.default_device(cpu):
+        keys = jax.random.split(jax.random.key(seed), len(plan))
     protocols = {p: list(env.protocols[p]) for p in spec.protocols} if int(spec.annotate) > 0 else None
     counts = {"SE": 0, "PSE": 0, "FE": 0}
     frames = 0
     t_sim = t_render = 0.0
+    cores = os.cpu_count() or 1
     with DatasetWriter(directory, name=spec.name, protocols=protocols, resume=True,
-                       image_format=config.image_format) as writer:
+                       image_format=config.image_format) as writer, \
+            render.RenderPool(env, tuple(config.cameras), int(config.resolution),
+                              int(config.render_processes) or cores) as pool:
         todo = [i for i in range(len(plan)) if f"{spec.name}_{i:05d}" not in writer]
         if progress is not None:
             progress.update(len(plan) - len(todo))  # staged by an earlier, interrupted run
-        for start in range(0, len(todo), int(config.batch_size)):
-            idx = todo[start : start + int(config.batch_size)]
+
+        def write(idx, r, eps, frames_of):
+            nonlocal frames, t_render
             t0 = time.perf_counter()
-            r = rollouts.rollout_host(env, keys[np.array(idx)], [plan[i][0] for i in idx], [plan[i][1] for i in idx],
-                                      horizon=int(spec.get("horizon", env.config.max_steps)), nthread=int(config.sim_threads))
-            t_sim += time.perf_counter() - t0
-            eps = [r.episode(j) for j in range(len(idx))]
-            t0 = time.perf_counter()
-            qpos = np.concatenate([e["qpos"] for e in eps])
-            imgs = render.render_qpos(env, qpos, cameras=tuple(config.cameras), size=int(config.resolution),
-                                      processes=int(config.render_processes))
+            imgs = frames_of()
             t_render += time.perf_counter() - t0
             offset = 0
             for j, i in enumerate(idx):
@@ -169,6 +170,27 @@ def _generate_set(config, spec, root: pathlib.Path, progress) -> dict[str, float
                                     bool(r.success[j]), seed))
                 if progress is not None:
                     progress.update(1)
+
+        # Each batch renders in the pool's processes while the next one is simulated; the
+        # scripted physics and demonstrator run on the CPU backend whatever the default device
+        # (small per-step computations; on a GPU each step would wait on dispatches), so an
+        # episode is the same on every machine.
+        pending = None
+        for start in range(0, len(todo), int(config.batch_size)):
+            idx = todo[start : start + int(config.batch_size)]
+            t0 = time.perf_counter()
+            with jax.default_device(cpu):
+                r = rollouts.rollout_host(env, keys[np.array(idx)], [plan[i][0] for i in idx],
+                                          [plan[i][1] for i in idx], horizon=int(spec.get("horizon", env.config.max_steps)),
+                                          nthread=int(config.sim_threads) or cores)
+            eps = [r.episode(j) for j in range(len(idx))]
+            t_sim += time.perf_counter() - t0
+            job = pool.submit(np.concatenate([e["qpos"] for e in eps]))
+            if pending is not None:
+                write(*pending)
+            pending = (idx, r, eps, job)
+        if pending is not None:
+            write(*pending)
     out = {f"{spec.name}/episodes_written": float(len(todo)), f"{spec.name}/frames": float(frames),
            f"{spec.name}/sim_s": t_sim, f"{spec.name}/render_s": t_render}
     out.update({f"{spec.name}/{k}": float(v) for k, v in counts.items()})

@@ -64,11 +64,7 @@ def _work(args):
     return _render_chunk(model, data, renderer, qpos, cameras)
 
 
-def render_qpos(env, qpos: np.ndarray, cameras: Sequence[str] = ("top",), size: int = 224,
-                processes: int = 1, chunk: int = 64) -> dict[str, np.ndarray]:
-    """uint8 [N, size, size, 3] per camera for qpos [N, nq] of `env`'s scene."""
-    from sarm_jax.envs import scene
-
+def _check(env, qpos: np.ndarray, cameras: Sequence[str]) -> np.ndarray:
     qpos = np.asarray(qpos, np.float64)
     nq = env.mj_model.nq
     if qpos.ndim != 2 or qpos.shape[1] != nq:
@@ -76,15 +72,60 @@ def render_qpos(env, qpos: np.ndarray, cameras: Sequence[str] = ("top",), size: 
     unknown = [c for c in cameras if CAMERA_NAMES.get(c, c) not in ("top", "wrist")]
     if unknown:
         raise ValueError(f"unknown cameras {unknown}; expected some of {sorted(CAMERA_NAMES)}")
-    xml = scene.scene_xml(dataclasses.replace(env.scene_config, offscreen_size=max(size, 64)))
-    if processes <= 1 or len(qpos) <= chunk:
-        model, data, renderer = _make(xml, size)
-        try:
-            return _render_chunk(model, data, renderer, qpos, cameras)
-        finally:
-            renderer.close()
-    pieces = [qpos[i : i + chunk] for i in range(0, len(qpos), chunk)]
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(processes, initializer=_init_worker, initargs=(xml, size)) as pool:
-        parts = pool.map(_work, [(p, tuple(cameras)) for p in pieces])
-    return {c: np.concatenate([p[c] for p in parts]) for c in cameras}
+    return qpos
+
+
+class RenderPool:
+    """Renders batches of `env`'s states in `processes` worker processes kept for the pool's
+    life (each makes its GL context and scene once), in the background: `submit(qpos)` returns
+    a function that waits for the frames, so a generator simulates the next batch meanwhile.
+    With one process, or a batch of one chunk, the frames are rendered here, on `submit`."""
+
+    def __init__(self, env, cameras: Sequence[str] = ("top",), size: int = 224, processes: int = 1,
+                 chunk: int = 64):
+        from sarm_jax.envs import scene
+
+        self.env, self.cameras, self.chunk = env, tuple(cameras), int(chunk)
+        self._xml = scene.scene_xml(dataclasses.replace(env.scene_config, offscreen_size=max(size, 64)))
+        self._size, self._processes = int(size), int(processes)
+        self._pool = None
+        self._local = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool = None
+        if self._local is not None:
+            self._local[2].close()
+            self._local = None
+
+    def submit(self, qpos: np.ndarray):
+        qpos = _check(self.env, qpos, self.cameras)
+        if self._processes <= 1 or len(qpos) <= self.chunk:
+            if self._local is None:
+                self._local = _make(self._xml, self._size)
+            frames = _render_chunk(*self._local, qpos, self.cameras)
+            return lambda: frames
+        if self._pool is None:
+            self._pool = mp.get_context("spawn").Pool(self._processes, initializer=_init_worker,
+                                                      initargs=(self._xml, self._size))
+        pieces = [qpos[i : i + self.chunk] for i in range(0, len(qpos), self.chunk)]
+        job = self._pool.map_async(_work, [(p, self.cameras) for p in pieces])
+
+        def frames():
+            parts = job.get()
+            return {c: np.concatenate([p[c] for p in parts]) for c in self.cameras}
+        return frames
+
+
+def render_qpos(env, qpos: np.ndarray, cameras: Sequence[str] = ("top",), size: int = 224,
+                processes: int = 1, chunk: int = 64) -> dict[str, np.ndarray]:
+    """uint8 [N, size, size, 3] per camera for qpos [N, nq] of `env`'s scene."""
+    with RenderPool(env, cameras, size, processes, chunk) as pool:
+        return pool.submit(qpos)()

@@ -72,16 +72,20 @@ def test_interrupted_generation_resumes(tmp_path, monkeypatch):
     cfg = sim_config.get_config("smoke")
     cfg.batch_size = 1
     cfg.sets = (cfg.sets[0],)
-    real = generate.render.render_qpos
+    real = generate.render.RenderPool.submit
     calls = {"n": 0}
 
     def flaky(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("simulated interruption")
-        return real(*args, **kwargs)
+        frames = real(*args, **kwargs)
 
-    monkeypatch.setattr(generate.render, "render_qpos", flaky)
+        def wait():  # the third batch's frames never arrive
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise KeyboardInterrupt("simulated interruption")
+            return frames()
+        return wait
+
+    monkeypatch.setattr(generate.render.RenderPool, "submit", flaky)
     with pytest.raises(KeyboardInterrupt):
         sim_job.run(cfg, str(tmp_path))
     assert not (tmp_path / "lift_smoke_demos").exists()  # nothing half-written opens as a dataset
