@@ -6,7 +6,8 @@ runs each variant into `workdir/<variant>/` and writes `summary.{csv,md}`.
 
 A user error (a bad config value, a malformed dataset or annotation file; see
 `launcher.USER_ERRORS`) prints one line `error: ...`; `--verbose_errors` or `SARM_TRACEBACK=1`
-shows its traceback instead.
+shows its traceback instead.  Ctrl-C prints the step the run can resume from, and a finished
+run prints the directories its outputs are in.
 """
 
 import os
@@ -70,6 +71,11 @@ def main(argv):
     name = config_flags.get_config_filename(flags.FLAGS["config"])
     try:
         result = launcher.run(_CONFIG.value, _WORKDIR.value, _ONLY.value, config_name=name)
+    except KeyboardInterrupt:
+        if _VERBOSE_ERRORS.value or _env_traceback():
+            raise
+        print(launcher.interrupted_message(_WORKDIR.value), file=sys.stderr)
+        sys.exit(130)  # the shell's status for a process ended by SIGINT
     except Exception as e:
         if _VERBOSE_ERRORS.value or _env_traceback() or not launcher.is_user_error(e):
             raise
@@ -78,6 +84,7 @@ def main(argv):
         failed = [row["variant"] for row in result if row["status"] != "ok"]
         if failed:
             sys.exit(f"error: sweep variants failed: {failed} (see {_WORKDIR.value}/summary.md)")
+    print(f"outputs in {', '.join(str(p) for p in launcher.output_dirs(_CONFIG.value, _WORKDIR.value))}")
 
 
 if __name__ == "__main__":

@@ -99,5 +99,4 @@ def smoke(c: ml_collections.ConfigDict, batch_size: int, max_steps: int, every: 
     c.train.batch_size, c.train.max_steps = batch_size, max_steps
     c.train.log_every_steps = 1
     c.train.eval_every_steps = c.train.checkpoint_every_steps = every
-    c.train.progress = False
     c.eval.batch_size, c.eval.num_plots = 64, 1

@@ -62,5 +62,4 @@ def get_config(arg=None):
     c.window = common.window()
     if arg.smoke:
         c.max_episodes = 2
-        c.progress = False
     return c

@@ -82,6 +82,5 @@ def get_config(arg=None):
         c.train.warmup_steps = 2
         c.train.log_every_steps = 1
         c.train.checkpoint_every_steps = 3
-        c.train.progress = False
         c.eval.update(worlds=4, max_steps=30, at_steps=(3,), render=True)
     return c

@@ -223,7 +223,7 @@ def get_config(arg=None):
         c.rl.critic_hidden = (32, 32, 32)
         c.rl.num_inference_steps = 2
         c.rl.ema_start = 5
-        c.train.update(batch_size=8, num_steps=20, log_every_steps=5, checkpoint_every_steps=10, progress=False)
+        c.train.update(batch_size=8, num_steps=20, log_every_steps=5, checkpoint_every_steps=10)
         c.eval.worlds = 0
     if a.online:
         c.arms = ("raql", "bc", "online")

@@ -38,6 +38,12 @@ def integer(minimum: int) -> Check:
     return Check(lambda v: _is_int(v) and v >= minimum, f"an integer >= {minimum}")
 
 
+def integer_or_off(minimum: int, meaning: str) -> Check:
+    """An integer >= `minimum`, or -1, the sentinel whose `meaning` the message spells out (so
+    -5 is refused rather than read as -1)."""
+    return Check(lambda v: _is_int(v) and (v >= minimum or v == -1), f"an integer >= {minimum}, or -1 ({meaning})")
+
+
 def positive() -> Check:
     return Check(lambda v: _is_number(v) and v > 0, "a finite number > 0")
 
@@ -66,6 +72,8 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("train.log_every_steps", integer(1)),
     ("train.eval_every_steps", integer(1)),
     ("train.checkpoint_every_steps", integer(1)),
+    ("train.max_steps", integer_or_off(1, "train.epochs decides")),
+    ("train.halt_after_steps", integer_or_off(1, "no halt")),
     ("eval.batch_size", integer(1)),
     ("data.device_memory_fraction", fraction()),
     ("eval.num_plots", integer(0)),
@@ -80,6 +88,13 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("model.stage_conditioning_gt_prob", fraction()),
     ("encoder.image_size", integer(1)),
     ("encoder.hidden_dim", integer(1)),
+    # Policy training and MJX evaluation (configs/policy_sim.py, configs/raql.py).
+    ("train.num_steps", integer(1)),
+    ("train.warmup_steps", integer(0)),
+    ("eval.worlds", integer(0)),  # 0: no evaluation
+    ("eval.max_steps", integer(0)),  # 0: the task's episode limit
+    ("online.worlds", integer(1)),
+    ("online.max_steps", integer(0)),  # 0: the task's episode limit
     # Observation windows (every config that samples windows).
     ("window.observation_steps", integer(1)),
     ("window.frame_gap", integer(1)),

@@ -41,13 +41,18 @@ USER_ERRORS = (
     "sarm_jax.data.example_wire:WireError",
     "sarm_jax.data.frame_store:FrameStoreError",
     "sarm_jax.data.lerobot:LeRobotError",
+    "sarm_jax.data.lerobot_progress:ProgressExportError",
     "sarm_jax.data.rlds:DatasetError",
     "sarm_jax.data.sampling:SamplerError",
     "sarm_jax.data.video:VideoError",
     "sarm_jax.envs.generate:GeneratorError",
     "sarm_jax.envs.render:RenderError",
+    "sarm_jax.evaluators.policy_rollouts:PolicyRolloutError",
     "sarm_jax.evaluators.rollouts:EvaluationError",
     "sarm_jax.models.clip:CLIPError",
+    "sarm_jax.policy.data:PolicyDataError",
+    # A diverged policy loss: the message names the step and the settings to change.
+    "sarm_jax.policy.train:PolicyTrainingError",
     "sarm_jax.reward.train:TrainingError",
 )
 
@@ -66,16 +71,34 @@ def write_config(config: ml_collections.ConfigDict, workdir: Path) -> None:
     atomic_write_text(workdir / CONFIG_FILE, config.to_json_best_effort(indent=2, sort_keys=True) + "\n")
 
 
+def check_workdir_path(workdir: Path) -> None:
+    """Refuses a workdir that is, or lies under, an existing file (mkdir would raise an OSError)."""
+    for path in (workdir, *workdir.parents):
+        if path.exists():
+            if not path.is_dir():
+                where = "is a file" if path == workdir else f"lies under {path}, a file"
+                raise configlib.ConfigError(f"workdir {workdir} {where}; expected a directory (or a new path)")
+            return
+
+
 def _prepare(config: ml_collections.ConfigDict, workdir: Path, config_name: str):
-    """Checks a job's config and workdir, then creates the workdir with its config.json; returns
-    the job function.  The config's values are range-checked, its data paths and job resolved,
-    before the workdir is created, so a bad config leaves nothing behind."""
+    """Checks a job's config, inputs and workdir, then creates the workdir with its config.json;
+    returns the job function.  The config's values are range-checked, its data paths, inputs and
+    job resolved, before the workdir is created, so a bad config leaves nothing behind."""
+    check_workdir_path(workdir)
     config_checks.check_config(config)
     configlib.check_data_paths(config, config_name)
     job = configlib.resolve_job(config.job)
+    module = sys.modules[job.__module__]
+    # A job that reads files the user names (checkpoints, label files) checks them in its
+    # module's `check_inputs(config, workdir)`, so a typo is reported before data generation
+    # or training, and before the workdir exists.
+    check_inputs = getattr(module, "check_inputs", None)
+    if check_inputs is not None:
+        check_inputs(config, workdir)
     # A job that resumes from checkpoints names its check (`check_workdir(config, workdir)` in
     # the job's module): a workdir it cannot resume is refused before anything is written.
-    check = getattr(sys.modules[job.__module__], "check_workdir", None)
+    check = getattr(module, "check_workdir", None)
     if check is not None and (workdir / "checkpoints").is_dir():
         check(config, workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -173,6 +196,7 @@ def run_sweep(
               if (not only or name in only) and (errs := config_checks.range_errors(cfg))]
     if errors:
         raise configlib.ConfigError("; ".join(errors))
+    check_workdir_path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     write_config(config, workdir)
     selected = [(n, c) for n, c in variants if not only or n in only]
@@ -223,6 +247,36 @@ def write_summary(rows: list[dict[str, Any]], workdir: Path, first: Sequence[str
     for row in rows:
         lines.append("| " + " | ".join(_cell(row.get(c)).replace("|", "\\|") for c in columns) + " |")
     atomic_write_text(workdir / "summary.md", "\n".join(lines) + "\n")
+
+
+def output_dirs(config: ml_collections.ConfigDict, workdir: str | Path) -> list[Path]:
+    """The directories a finished run's outputs are in: the workdir, and those a job writes
+    beside its inputs (its module's `output_dirs(config, workdir)`, e.g. labels beside a dataset)."""
+    workdir = Path(workdir)
+    if config.get("sweep", None):
+        return [workdir]
+    job = configlib.resolve_job(config.job)
+    more = getattr(sys.modules[job.__module__], "output_dirs", None)
+    return [workdir, *(Path(p) for p in (more(config, workdir) if more else ()))]
+
+
+def _checkpoint_steps(directory: Path) -> list[int]:
+    # Orbax names a finished step's directory by the bare number; in-progress saves carry a suffix.
+    return [int(p.name) for p in directory.iterdir() if p.name.isdigit() and p.is_dir()]
+
+
+def interrupted_message(workdir: str | Path) -> str:
+    """What Ctrl-C prints: the step of the latest checkpoint of the run in progress (the most
+    recently written `checkpoints/` at most three levels under `workdir`, which covers a sweep's
+    variants and table3's stages), from which rerunning the same command resumes."""
+    workdir = Path(workdir)
+    found = [d for depth in range(4) for d in workdir.glob("/".join(["*"] * depth + ["checkpoints"]))
+             if d.is_dir() and _checkpoint_steps(d)]
+    if not found:
+        return "interrupted before the first checkpoint; rerun the same command to resume"
+    latest = max(found, key=lambda d: max((d / str(s)).stat().st_mtime for s in _checkpoint_steps(d)))
+    step = max(_checkpoint_steps(latest))
+    return f"interrupted at step {step}; rerun the same command to resume (latest checkpoint: {latest / str(step)})"
 
 
 def run(config: ml_collections.ConfigDict, workdir: str | Path, only: Sequence[str] | None = None,

@@ -29,6 +29,8 @@ def launch(*args):
     (REWARD, "train.checkpoint_every_steps=0", "train.checkpoint_every_steps must be an integer >= 1, got 0"),
     (REWARD, "train.learning_rate=-1", "train.learning_rate must be a finite number > 0, got -1.0"),
     ("configs/label_demo.py:smoke", "batch_size=-3", "batch_size must be an integer >= 1, got -3"),
+    (REWARD, "train.max_steps=-5", "train.max_steps must be an integer >= 1, or -1 (train.epochs decides), got -5"),
+    ("configs/policy_sim.py:smoke", "eval.worlds=-4", "eval.worlds must be an integer >= 0, got -4"),
 ])
 def test_launch_rejects_an_out_of_range_override_before_writing(tmp_path, spec, override, message):
     wd = tmp_path / "wd"
@@ -61,6 +63,8 @@ def _config(spec: str, **overrides):
     ("model.stage_conditioning_gt_prob", 1.01, "model.stage_conditioning_gt_prob must be a number in [0, 1], got 1.01"),
     ("model.num_layers", 0, "model.num_layers must be an integer >= 1, got 0"),
     ("model.num_heads", 3, "model.d_model (32) must be divisible by model.num_heads (3)"),
+    ("train.max_steps", 0, "train.max_steps must be an integer >= 1, or -1 (train.epochs decides), got 0"),
+    ("train.halt_after_steps", -2, "train.halt_after_steps must be an integer >= 1, or -1 (no halt), got -2"),
     ("data.datasets.sparse.generate.num_episodes", 0,
      "data.datasets.sparse.generate.num_episodes must be an integer >= 1, got 0"),
 ])
@@ -83,6 +87,9 @@ def test_epochs_must_be_positive_unless_max_steps_is():
     ("configs/import_lerobot.py", "sample_batch_size", -1, "sample_batch_size must be an integer >= 1, got -1"),
     ("configs/import_lerobot.py", "holdout_fraction", 1.5, "holdout_fraction must be a number in [0, 1], got 1.5"),
     ("configs/make_sim_dataset.py:smoke", "batch_size", 0, "batch_size must be an integer >= 1, got 0"),
+    ("configs/policy_sim.py:smoke", "eval.max_steps", -1, "eval.max_steps must be an integer >= 0, got -1"),
+    ("configs/policy_sim.py:smoke", "train.num_steps", 0, "train.num_steps must be an integer >= 1, got 0"),
+    ("configs/raql.py:online,smoke", "online.worlds", 0, "online.worlds must be an integer >= 1, got 0"),
 ])
 def test_other_config_kinds(spec, field, value, message):
     with pytest.raises(configlib.ConfigError) as e:

@@ -36,3 +36,16 @@ def test_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch
         fileio.atomic_write_text(path, "new")
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["t.txt"]
+
+
+def test_json_writes_null_for_nan_and_infinity(tmp_path):
+    import json
+
+    import numpy as np
+
+    path = fileio.atomic_write_json(tmp_path / "m.json", {
+        "loss": float("nan"), "rho": np.float32("inf"), "ok": 0.5, "curve": np.array([1.0, np.nan]),
+        "pair": (np.float64("-inf"), 2), "n": np.int64(3)})
+    assert json.loads(path.read_text()) == {"curve": [1.0, None], "loss": None, "n": 3, "ok": 0.5,
+                                            "pair": [None, 2], "rho": None}
+    assert "NaN" not in path.read_text() and "Infinity" not in path.read_text()

@@ -13,3 +13,18 @@ def quadratic(config, workdir):
 
 def read_own_config(config, workdir):
     return {"seen": json.loads(Path(workdir, "config.json").read_text())["x"]}
+
+
+def diverged(config, workdir):
+    return {"loss": float("nan"), "steps": 3}
+
+
+def interruptible(config, workdir):
+    """Saves 'checkpoints' at steps 2 and 5 (the bare step directories Orbax writes, and an
+    unfinished save), says so in ready.txt, then waits for the test's Ctrl-C."""
+    import time
+
+    for name in ("2", "5", "6.orbax-checkpoint-tmp-1"):
+        Path(workdir, "checkpoints", name).mkdir(parents=True)
+    Path(workdir, "ready.txt").write_text("ready\n")
+    time.sleep(120)

@@ -27,8 +27,7 @@ from flax import struct
 from sarm_jax.envs import versions
 
 versions.check_mujoco_versions()  # before importing mjx: a mismatched pair fails obscurely later
-
-from mujoco import mjx  # noqa: E402
+mjx = versions.import_mjx()
 
 from sarm_jax.envs import ik, scene  # noqa: E402
 

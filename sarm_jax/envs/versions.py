@@ -1,4 +1,6 @@
-"""The MuJoCo / MJX version check that `sarm_jax.envs.base` runs before it imports `mujoco.mjx`.
+"""The MuJoCo / MJX version check that `sarm_jax.envs.base` runs before it imports `mujoco.mjx`,
+and that import itself (`import_mjx`), without the notes mujoco-mjx prints about its optional
+NVIDIA Warp backend.
 
 `mujoco` and `mujoco-mjx` are separate distributions whose releases move together: MJX reads
 fields of the compiled `mujoco.MjModel`, so a pair with different minor versions may import
@@ -9,7 +11,14 @@ that into one ImportError that names both versions and the fix.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
 from importlib import metadata
+
+# mujoco-mjx prints these on import when NVIDIA Warp is not installed.  This project runs MJX's
+# JAX backend only, so a missing Warp changes nothing and the lines only alarm users.
+_WARP_NOTES = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
 
 def installed_version(dist: str) -> str | None:
@@ -43,3 +52,13 @@ def check_mujoco_versions() -> str:
         f"install matching versions, e.g. `pip install -r requirements.lock` or "
         f"`pip install mujoco=={pin} mujoco-mjx=={pin}`"
     )
+
+
+def import_mjx():
+    """`mujoco.mjx`, imported with its Warp notes dropped; anything else it prints is kept."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        from mujoco import mjx
+    kept = [line for line in out.getvalue().splitlines(keepends=True) if not line.startswith(_WARP_NOTES)]
+    sys.stdout.write("".join(kept))
+    return mjx

@@ -12,11 +12,27 @@ from pathlib import Path
 from sarm_jax.configlib import ConfigError
 from sarm_jax.reward.data import load_frozen_encoder
 from sarm_jax.reward.labelling import label_dataset, read_progress
-from sarm_jax.reward.model import RewardModel
+from sarm_jax.reward.model import RewardModel, checkpoint_directory
 
 
-def run(config, workdir: str) -> dict[str, float]:
-    datasets = [d.strip() for d in str(config.dataset).split(",") if d.strip()]
+def _datasets(config) -> list[str]:
+    return [d.strip() for d in str(config.dataset).split(",") if d.strip()]
+
+
+def check_inputs(config, workdir) -> None:
+    """The launcher's input check: the settings, the checkpoint and every dataset directory,
+    before the workdir is created."""
+    del workdir
+    _check_settings(config)
+    checkpoint_directory(config.checkpoint)
+    for d in _datasets(config):
+        if not Path(d).expanduser().is_dir():
+            raise ConfigError(f"dataset {d}: no such directory; expected a dataset directory of this project "
+                              "(configs/import_lerobot.py converts a LeRobot dataset)")
+
+
+def _check_settings(config) -> None:
+    datasets = _datasets(config)
     if not config.checkpoint or not datasets:
         raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>"
                           " (several: comma-separated)")
@@ -27,6 +43,19 @@ def run(config, workdir: str) -> dict[str, float]:
     if config.get("lerobot_root") not in (None, "", "auto") and len(datasets) > 1:
         raise ConfigError("lerobot_root names one LeRobot dataset but several datasets are labelled; use"
                           " lerobot_root=auto (each dataset's recorded import source)")
+
+
+def output_dirs(config, workdir) -> list[Path]:
+    """Where the labels go (the launcher prints it when the job ends)."""
+    if config.output:
+        return [Path(config.output).expanduser()]
+    return [Path(d).expanduser() / "progress" for d in _datasets(config)]
+
+
+def run(config, workdir: str) -> dict[str, float]:
+    _check_settings(config)
+    datasets = _datasets(config)
+    names = [Path(d).expanduser().resolve().name for d in datasets]
     model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
     # One model and one loaded encoder for every dataset of the run.
     encoder = load_frozen_encoder(model.config) if model.config.encoder.kind == "clip" else None

@@ -9,6 +9,12 @@ import ml_collections
 
 from sarm_jax.jobs.train_reward import prepare_dataset
 from sarm_jax.policy.train import check_workdir  # noqa: F401  (the launcher's resume check)
+from sarm_jax.policy.train import label_path
+
+
+def check_inputs(config, workdir) -> None:
+    """The launcher's input check: RA-BC's label file exists, before the data is generated."""
+    label_path(config, Path(workdir))
 
 
 def run(config, workdir: str) -> dict[str, float]:

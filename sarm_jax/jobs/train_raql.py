@@ -42,7 +42,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from sarm_jax.checkpoints import Checkpointer
+from sarm_jax.checkpoints import Checkpointer, stored_metadata
 from sarm_jax.configlib import ConfigError
 from sarm_jax.fileio import atomic_write_json
 from sarm_jax.policy.data import PolicyDataset
@@ -64,16 +64,17 @@ def load_pretrained(workdir, seed: int = 0) -> tuple[PolicyLearner, ml_collectio
     """(the latest `PolicyLearner` checkpoint of a policy workdir, its config, its metadata).
 
     Raises:
-      FileNotFoundError: when ``<workdir>/checkpoints`` has no metadata or no checkpoint.
+      ConfigError: when ``<workdir>/checkpoints`` holds no finished diffusion-policy checkpoint.
     """
     ckdir = Path(workdir).expanduser() / "checkpoints"
-    if not (ckdir / "model_metadata.json").is_file():
-        raise FileNotFoundError(f"{ckdir}: no model_metadata.json; expected the workdir of a configs/policy_sim.py run")
+    meta = stored_metadata(ckdir) if ckdir.is_dir() else None
+    if meta is None:
+        raise ConfigError(f"{workdir}: no finished checkpoint in {ckdir}; expected the workdir of a "
+                          "configs/policy_sim.py run")
+    if meta.get("kind") != "diffusion_policy":
+        raise ConfigError(f"{ckdir}: metadata kind is {meta.get('kind')!r}, expected 'diffusion_policy'")
     ckpt = Checkpointer(ckdir)
     try:
-        meta = ckpt.load_metadata()
-        if meta.get("kind") != "diffusion_policy":
-            raise FileNotFoundError(f"{ckdir}: metadata kind is {meta.get('kind')!r}, expected 'diffusion_policy'")
         pconf = ml_collections.ConfigDict(meta["config"])
         obs_dim, action_dim = int(meta["obs_dim"]), int(meta["action_dim"])
         stats = {"obs": (np.zeros(obs_dim), np.ones(obs_dim)), "action": (np.zeros(action_dim), np.ones(action_dim))}

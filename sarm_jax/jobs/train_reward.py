@@ -20,6 +20,7 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.data import rlds, store_lock
 from sarm_jax.data.synthetic import synthetic_episodes, synthetic_records
 from sarm_jax.reward.compat import check_workdir  # noqa: F401  (the launcher's resume check)
+from sarm_jax.reward.model import checkpoint_directory
 
 
 def _generate_synthetic(entry, name: str, path: Path, seed: int) -> None:
@@ -56,7 +57,10 @@ def _generate_sim(entry, name: str, path: Path, seed: int) -> None:
     spec = ml_collections.ConfigDict({k: g[k] for k in (
         "task", "episodes", "profiles", "protocols", "annotate", "failures", "env")})
     spec.name = path.name  # the set's directory is <root>/<name>
-    return generate_set(settings, spec, path.parent)
+    from tqdm import tqdm
+
+    with tqdm(total=int(spec.episodes), desc=f"generating {name}", unit="ep") as bar:
+        return generate_set(settings, spec, path.parent, progress=bar)
 
 
 GENERATORS = {"synthetic": _generate_synthetic, "synthetic_rollouts": _generate_synthetic_rollouts,
@@ -93,6 +97,18 @@ def prepare_datasets(config, workdir: Path) -> ml_collections.ConfigDict:
     if rollouts is not None:
         prepare_dataset(rollouts, "rollouts", workdir, config.seed * 1000 + 999)
     return config
+
+
+def check_inputs(config, workdir) -> None:
+    """The launcher's input check: a model to evaluate (`eval.checkpoint`, relative to the
+    workdir) holds a finished checkpoint, before any dataset is generated."""
+    source = config.get("eval", {}).get("checkpoint", "")
+    if source:
+        source = Path(source).expanduser()
+        try:
+            checkpoint_directory(source if source.is_absolute() else (Path(workdir) / source).resolve())
+        except ConfigError as e:
+            raise ConfigError(f"eval.checkpoint: {e}") from None
 
 
 def run(config, workdir: str) -> dict[str, float]:

@@ -71,17 +71,29 @@ def check_workdir(config, workdir: Path) -> None:
                           "use a new workdir or --config.train.resume=False to start over")
 
 
+def label_path(config, workdir: Path) -> Path | None:
+    """RA-BC's progress label file (`data.labels`, relative to the workdir), None for BC; raises
+    `ConfigError` when RA-BC has none or it does not exist (called before data generation, so a
+    typo costs no minutes)."""
+    if config.mode != "rabc":
+        return None
+    d = config.data
+    if not d.get("labels", ""):
+        raise ConfigError("mode='rabc' needs data.labels: a progress label file from whole-dataset labelling "
+                          "(configs/label_progress.py)")
+    labels = Path(d.labels).expanduser()
+    labels = labels if labels.is_absolute() else (Path(workdir) / labels).resolve()
+    if not labels.is_file():
+        raise ConfigError(f"data.labels: {labels} is not a file; expected the <name>.npz progress label file that "
+                          "configs/label_progress.py writes (<dataset>/progress/sarm.npz)")
+    return labels
+
+
 def open_data(config, workdir: Path) -> PolicyDataset:
     d = config.data
     path = Path(d.path).expanduser()
     path = path if path.is_absolute() else (workdir / path).resolve()
-    labels = None
-    if config.mode == "rabc":
-        if not d.get("labels", ""):
-            raise ConfigError("mode='rabc' needs data.labels: a progress label file from whole-dataset labelling "
-                              "(configs/label_progress.py)")
-        labels = Path(d.labels).expanduser()
-        labels = labels if labels.is_absolute() else (workdir / labels).resolve()
+    labels = label_path(config, workdir)
     p = config.policy
     return PolicyDataset.open(path, subset=d.get("subset", "") or None, labels=labels,
                               label_key=d.get("label_key", "progress_sparse"), n_obs_steps=int(p.n_obs_steps),

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data import digests, store_lock
@@ -243,8 +244,13 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
     # went is kept.
     every_head = during.progress
     rest = np.flatnonzero(~during.labelled)
-    if len(rest):
-        every_head[:, rest] = _label_rows(model, learner, inputs_fn, offsets, rest, batch_size)
+    # In chunks of whole batches (the same padded batches, so the same labels) for a progress bar.
+    chunk = 16 * batch_size
+    with tqdm(total=len(rest), desc=f"labelling {Path(ds.path).name}", unit="frame", disable=not len(rest)) as bar:
+        for a in range(0, len(rest), chunk):
+            rows = rest[a : a + chunk]
+            every_head[:, rows] = _label_rows(model, learner, inputs_fn, offsets, rows, batch_size)
+            bar.update(len(rows))
     for h, head in enumerate(heads):
         out = every_head[h]
         key = f"progress_{head}" if model.kind == "sarm" else "progress"

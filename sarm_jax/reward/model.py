@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from sarm_jax.checkpoints import Checkpointer
+from sarm_jax.checkpoints import METADATA, Checkpointer, stored_metadata
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.sampling import WindowSpec
 from sarm_jax.models.param_storage import as_layout, as_tree_layout
@@ -109,9 +109,7 @@ class RewardModel:
     @classmethod
     def from_checkpoint(cls, directory, step: int | None = None):
         """(model, learner) restored from a training workdir's `checkpoints/` (or that directory)."""
-        directory = Path(directory)
-        if (directory / "checkpoints").is_dir():
-            directory = directory / "checkpoints"
+        directory = checkpoint_directory(directory)
         ckpt = Checkpointer(directory)
         meta = ckpt.load_metadata()
         check_format(meta, directory)
@@ -126,6 +124,26 @@ class RewardModel:
         return model, as_layout(jax.device_put(restored), abstract.layout)
 
 
+
+
+def checkpoint_directory(path) -> Path:
+    """The checkpoint directory of a reward-model training workdir `path` (or `path` itself when
+    it is that directory); raises `ConfigError` naming `path` unless it holds a finished
+    checkpoint.  Reads only: `Checkpointer` would create a mistyped path as an empty directory."""
+    path = Path(path).expanduser()
+    directory = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+    expected = "expected a reward-model training workdir or its checkpoints/ directory"
+    if not path.exists():
+        raise ConfigError(f"{path}: no such directory; {expected}")
+    if not path.is_dir():
+        raise ConfigError(f"{path}: not a directory; {expected}")
+    meta = stored_metadata(directory)
+    if meta is None:
+        raise ConfigError(f"{path}: holds no finished reward-model checkpoint (no {METADATA} beside a saved "
+                          f"step); {expected}")
+    if meta.get("kind", "sarm") not in ("sarm", "rewind"):
+        raise ConfigError(f"{path}: a {meta['kind']!r} checkpoint; {expected}")
+    return directory
 
 
 def check_format(meta: dict, directory) -> None:

@@ -85,3 +85,17 @@ def test_version_check_rejects_mismatch(fake_versions):
     fake_versions("3.17.0", None)
     with pytest.raises(ImportError, match=r"mujoco-mjx \(not installed\).*mujoco==3.17.0 mujoco-mjx==3.17.0"):
         versions.check_mujoco_versions()
+
+
+def test_importing_the_envs_prints_no_warp_notes():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    # A fresh interpreter: this one imported mujoco.mjx already.  The notes go to stdout.
+    code = ("import sarm_jax.envs.base, mujoco.mjx.warp as w\n"
+            "print('without warp' if not w.WARP_INSTALLED else 'with warp')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[2])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "without warp\n"  # the case in which mujoco-mjx prints its notes

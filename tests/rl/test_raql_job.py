@@ -39,8 +39,11 @@ def test_load_pretrained_restores_the_checkpoint(tmp_path, actor):
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(moved.params)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(got.normalizer.maxs["action"], STATS["action"][1])
-    with pytest.raises(FileNotFoundError, match="no model_metadata.json"):
+    with pytest.raises(ConfigError) as e:
         train_raql.load_pretrained(tmp_path / "elsewhere")
+    assert str(e.value) == (f"{tmp_path / 'elsewhere'}: no finished checkpoint in {tmp_path / 'elsewhere/checkpoints'};"
+                            " expected the workdir of a configs/policy_sim.py run")
+    assert not (tmp_path / "elsewhere").exists()
 
 
 def test_finetune_runs_both_arms_and_eta_zero_is_exactly_bc(tmp_path, actor):
