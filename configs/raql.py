@@ -102,7 +102,7 @@ def rl_config() -> ml_collections.ConfigDict:
 def online_config() -> ml_collections.ConfigDict:
     """The online arm's settings ([ours] unless marked)."""
     o = ml_collections.ConfigDict()
-    o.worlds = 1024  # [issue] >= 1,024 MJX worlds collecting in parallel
+    o.worlds = 1024  # [ours] >= 1,024 MJX worlds collecting in parallel
     o.collect_steps = 32  # control steps per world per round (one lax.scan)
     o.updates_per_round = 20  # RA-QL updates after each round (~1,600 env steps per update)
     o.capacity = 1_000_000  # replay rows (chunk transitions), ~1 KB each on the device

@@ -14,7 +14,12 @@ data with configs/import_lerobot.py, which makes the hold-out split).  The T-shi
 private: without it the command exits with a message naming the missing paths;
 `configs/label_demo.py` runs without any data.
 
-Variants (after ':'):
+Variants (after ':', comma-separated):
+  own     your own task: one dataset (`data.datasets.data.path`, e.g. a LeRobot dataset imported
+          by configs/import_lerobot.py) trained under every protocol it annotates (sparse, and
+          dense when present), with the subtask names its annotations give:
+            python launch.py --config=configs/tshirt_sarm.py:own --workdir=workdirs/my_sarm \
+                --config.data.datasets.data.path=/data/my_rlds
   smoke   tiny model and 2 steps, for checking a dataset end to end.
 
 The recipe is `configs/common.py`'s defaults, whose paper values are marked there.
@@ -47,8 +52,15 @@ DENSE_REPORTED_PORTIONS = (0.09, 0.26, 0.15, 0.13, 0.08, 0.09, 0.09, 0.11)  # [p
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, smoke=False)
+    arg = parse_arg(arg, own=False, smoke=False)
     c = common.reward_config()
+    if arg.own:
+        c.data.datasets = ml_collections.ConfigDict({"data": {"path": "", "protocol": ""}})
+        c.data.missing_hint = ("Set --config.data.datasets.data.path to a dataset of this project with subtask "
+                               "annotations; import LeRobot v3 data with configs/import_lerobot.py")
+        if arg.smoke:
+            common.smoke(c, batch_size=4, max_steps=2, every=2)
+        return c
     c.data.datasets = ml_collections.ConfigDict({
         "sparse": {"path": "~/data/sarm/tshirt_sparse", "protocol": "sparse"},
         "dense": {"path": "~/data/sarm/tshirt_dense", "protocol": "dense"},

@@ -44,7 +44,7 @@ def test_one_frame_subtask_has_tau_one():
 
 
 def test_priors_use_share_of_annotated_frames_and_sum_to_one():
-    # With gaps, the prior is the share of the annotated frames (DESIGN.md section 2).
+    # With gaps, the prior is the share of the annotated frames (sarm_jax/data/annotations.py).
     alpha = temporal_proportions([[("A", 0, 1), ("B", 5, 10)], [("A", 3, 8), ("B", 9, 10)]], AB)
     np.testing.assert_allclose(alpha, [np.mean([2 / 8, 6 / 8]), np.mean([6 / 8, 2 / 8])])
     assert alpha.sum() == pytest.approx(1.0)

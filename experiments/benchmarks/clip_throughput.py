@@ -14,8 +14,8 @@ Rows (one per dtype x input x batch):
 - `uint8 HxW` (--large): uint8 frames -> Pillow-exact bicubic resize + crop -> embedding.
 Inputs are generated on the device, so host-to-device copies are not timed.  Timing: one
 compile + `--warmup` calls, then `--iters` calls, blocking on the result of the last one
-(calls queue on one stream, so this is throughput).  Target (DESIGN.md section 6): at least
-25,600 images/s on one H100/H200, the PyTorch bf16 figure at batch 1024.
+(calls queue on one stream, so this is throughput).  Target: at least 25,600 images/s on one
+H100/H200, the PyTorch bf16 figure at batch 1024 (RESULTS.md section 6).
 `--budget-s` stops the sweep early (rows not run are listed), so a run fits a time limit.
 `--cache-episodes=N` also times `sarm_jax.data.embeddings.build_cache` on N in-memory episodes.
 

@@ -4,7 +4,7 @@ Command (one GPU; the project installed with its GPU extra):
 
   PYTHONPATH=. python experiments/benchmarks/policy_train_throughput.py --batch=256 --steps=300
 
-Targets (issue 22): at least 150 steps/s at batch 256 on an H100 (UNet 256/512/1024, bfloat16
+Targets: at least 150 steps/s at batch 256 on an H100 (UNet 256/512/1024, bfloat16
 compute), an RA-BC overhead over BC of at most 3%, and an action chunk at batch 1 with 10 DDIM
 steps in at most 5 ms. Measured figures, with their machine, command and commit, belong in
 experiments/benchmarks/RESULTS.md.

@@ -10,7 +10,7 @@ Commands (one GPU; the project installed with its GPU extra, `pip install -e '.[
 
 The first scores with a random-weight SARM of the paper's size, the second with a trained one.
 
-Target (issue 23): SARM in the loop costs at most 20% of a collection step. Measured figures,
+Target: SARM in the loop costs at most 20% of a collection step. Measured figures,
 with their machine, command and commit, belong in experiments/benchmarks/RESULTS.md.
 
 What it measures: `sarm_jax.rl.online.make_collector` (one jitted call: `--collect_steps`

@@ -7,7 +7,7 @@ Command (one GPU, about 2-3 minutes; the project installed with its GPU extra,
       --source=dataset --clip=vit-b32 --episodes=40 --frames=500 --budget-s=420
   PYTHONPATH=. python experiments/benchmarks/sarm_label_throughput.py --source=arrays
 
-Targets (issue 5), paper-size model: >= 20,000 frames/s labelled from cached embeddings and
+Targets (RESULTS.md section 1), paper-size model: >= 20,000 frames/s labelled from cached embeddings and
 >= 10,000 frames/s including CLIP ViT-B/32 encoding of each frame once.  The verdict lines
 compare *dataset* frames/s with both heads labelled (the strict reading).  Per-head figures
 (one head's pass, the unit of `--source=arrays`) are printed beside them.  Measured figures,

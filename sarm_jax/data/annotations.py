@@ -1,6 +1,6 @@
 """Subtask annotations -> dataset priors and frame-wise progress targets (paper Eq. 1-2).
 
-Conventions (DESIGN.md section 2, pinned by tests):
+Conventions (pinned by tests/test_annotations.py and tests/test_labels.py):
 
 * A subtask is `(name, start, end)` with **inclusive** 0-based frame indices, length
   `end - start + 1`.  A trajectory is annotated under one protocol: an ordered list of K names.

@@ -1,8 +1,7 @@
 """Frozen-embedding cache: every frame of every camera encoded once, stored as float16 memmaps.
 
 Reward-model training and labelling read embeddings from here and never run the frozen encoder
-again (the public implementations re-encode every frame of every sample at every step,
-DESIGN.md section 5).  Layout, beside the dataset (`<dataset>.embeddings/` by default):
+again (the public implementations re-encode every frame of every sample at every step).  Layout, beside the dataset (`<dataset>.embeddings/` by default):
 
     <root>/<key>/                      key = encoder fingerprint (+ "-l2" when normalised)
       index.json                       format, fingerprint, cameras, per-episode rows and keys, texts,

@@ -15,7 +15,7 @@ LeRobot v3.0 layout (several episodes share one parquet / mp4 file):
 
 Annotation frames.  LeRobot's SARM annotation tool writes *shared* boundaries: a subtask's end
 frame equals the next one's start frame, and the last end frame may be the episode length T
-(`int(seconds * fps)`).  Our convention is inclusive and non-overlapping (DESIGN.md section 2).
+(`int(seconds * fps)`).  Our convention is inclusive and non-overlapping (`sarm_jax.data.annotations`).
 With `annotation_frames="lerobot"` (default) the importer maps a shared boundary
 `end_k == start_{k+1}` to `end_k = start_{k+1} - 1` and a final `end == T` to `T - 1`; the
 exporter writes contiguous subtasks back as shared boundaries, so ours -> LeRobot -> ours is

@@ -5,8 +5,9 @@ rollout) is rendered by copying each `qpos` into an `MjData`, running forward ki
 rendering the named cameras.  `processes > 1` spreads the frames over worker processes (spawned,
 each with its own GL context), which is what scales on the multi-core CPU machines.
 
-The GPU machines have no usable EGL by default; see DESIGN.md section 8.  Set `MUJOCO_GL=egl`
-before MuJoCo is first imported (this module does so if it is unset).
+Headless machines, the GPU hosts among them, often lack EGL: `make system-deps` installs Mesa's
+(libegl1, libgl1-mesa-dri).  Set `MUJOCO_GL=egl` before MuJoCo is first imported (this module
+does so if it is unset).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Derived stores never serve wrong data (issue 24): each store is damaged as a user's disk or
+"""Derived stores never serve wrong data: each store is damaged as a user's disk or
 an interrupted run would damage it (same-size garbage, a NaN row, zeroed or truncated files,
 an older format, a kill mid-build), then opened or rebuilt.  Every case must name the file in
 one line and either refuse or rebuild to exactly the values of a clean build."""

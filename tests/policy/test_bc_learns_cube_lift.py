@@ -1,5 +1,5 @@
 """A small diffusion policy BC-trained on a few scripted expert demonstrations lifts the cube in
-closed loop, where a random policy never does (issue 22's "a policy that learns").
+closed loop, where a random policy never does (a policy that learns).
 
 Demonstrations and evaluation run on the host physics backend (MuJoCo's C engine with the
 task's own JAX observation and termination code), which on this CPU machine is some 50x faster

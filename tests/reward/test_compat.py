@@ -1,6 +1,6 @@
 """A workdir or checkpoint against the run that uses it: resume, start over, label, evaluate.
 
-Written as the probes of issue 24 were: train a smoke model, rerun into its workdir with a
+Each test probes as a user would: train a smoke model, rerun into its workdir with a
 changed config, label a dataset of another shape, and assert the message and that nothing in
 the workdir was rewritten.
 """

@@ -1,4 +1,4 @@
-"""Diffusion-QL's pure pieces to the issue's exact values: max-Q backup, the normalised Q term
+"""Diffusion-QL's pure pieces to exact values worked out by hand: max-Q backup, the normalised Q term
 and its gradient, chunk discount and reward, TD target, Polyak and EMA-actor updates."""
 
 import jax

@@ -1,6 +1,6 @@
 """The RA-QL job's pieces: a policy workdir restores into the same PolicyLearner, both arms run
 on the same batches with evaluations at the expected steps and final checkpoints (with eta = 0
-the RA-QL actor equals continued BC bit for bit: the issue's "eta = 0 is exactly a BC update"
+the RA-QL actor equals continued BC bit for bit: "eta = 0 is exactly a BC update"
 through `DiffQLLearner.update` vs `PolicyLearner.update`), success
 rewards come from the tags, and the config refuses what it cannot run."""
 
