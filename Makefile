@@ -13,15 +13,16 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: demo test setup lock system-deps clean
 
-# Main job (about 21 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
-# SARM and ReWiND trained and evaluated (table + pictures); per-frame progress labels.
+# Main job (about 25 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
+# SARM and ReWiND trained and evaluated (pictures); per-frame progress labels; then the
+# short table (table1.md; every metric in summary.csv and table1.csv) and what it can decide.
 demo: $(STAMP)
 	$(PY) launch.py --config=configs/label_demo.py:smoke --workdir=$(WORKDIR)/annotation_labels
 	$(PY) launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=demo \
 	    --only=SARM,ReWiND --workdir=$(WORKDIR)
 	$(PY) launch.py --config=configs/label_progress.py --workdir=$(WORKDIR)/label_progress \
 	    --config.checkpoint=$(WORKDIR)/SARM --config.dataset=$(WORKDIR)/data/sparse
-	@cat $(WORKDIR)/summary.md
+	@$(PY) -m sarm_jax.evaluators.reward_table $(WORKDIR) $(WORKDIR)/table1 --short
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=30 tests

@@ -7,7 +7,8 @@ Command:
 Writes <dataset>/progress/<name>.npz (per-frame progress under each protocol head, with
 episode offsets) and <name>.json (settings and frames/s); see sarm_jax/reward/labelling.py.
 With --config.lerobot_root=auto (a dataset imported from LeRobot) or =<LeRobot root>, also
-<LeRobot root>/sarm_progress.parquet for LeRobot's own RA-BC (sarm_jax/data/lerobot_progress.py).
+LeRobot's RA-BC inputs: <LeRobot root>/sarm_progress.parquet (older releases) and the named
+scores <LeRobot root>/scores/<name>.parquet of `lerobot-score` (sarm_jax/data/lerobot_progress.py).
 """
 
 import ml_collections

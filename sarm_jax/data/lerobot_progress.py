@@ -1,4 +1,5 @@
-"""Our whole-dataset progress labels as LeRobot's RA-BC progress file, `sarm_progress.parquet`.
+"""Our whole-dataset progress labels in LeRobot's two RA-BC formats: the older progress file
+`sarm_progress.parquet`, and the named scores `scores/<name>.parquet` of `lerobot-score`.
 
 LeRobot's RA-BC (`lerobot/policies/sarm/rabc.py`, now `lerobot/rewards/sarm/rabc.py`,
 `RABCWeights`) reads a parquet file, by default `<dataset root>/sarm_progress.parquet`, written
@@ -17,6 +18,18 @@ column `progress_<head_mode>`, and gives a frame whose progress is NaN a fallbac
 (`sarm_jax.data.lerobot.import_lerobot`), matching episodes by id (`lerobot.episode_id_of`).
 Every LeRobot episode must be labelled with one value per frame: a missing label would become
 LeRobot's silent weight 1, so it is an error here instead.
+
+Named scores (`lerobot.datasets.scores` and `lerobot.rewards.scoring` on LeRobot's main branch,
+which RA-BC reads with `--sample_weighting.type=rabc --sample_weighting.score_name=<name>
+--sample_weighting.signal_name=<name>.sparse_progress`): `<dataset root>/scores/<name>.parquet`,
+the same three int64 identity columns (`index` increasing; frames grouped by episode, one row
+group per episode) and one float32 column per signal, `<name>.sparse_progress` /
+`<name>.dense_progress`; schema metadata `lerobot.scores.format` = "lerobot.scores",
+`lerobot.scores.schema_version` = "1", and two canonical JSON blocks (sorted keys, no spaces):
+`lerobot.scores.dataset` (lerobot_version, repo_id, revision, total_episodes, total_frames) and
+`lerobot.scores.info` = {"provenance": {"model": {type, id, revision}, "scorer": {...}},
+"signals": {signal: {description, greater_is_better, bounds, unit, allow_nan, labels}}}. RA-BC
+refuses a signal whose `greater_is_better` is not true. `write_lerobot_scores` writes it.
 """
 
 from __future__ import annotations
@@ -34,6 +47,9 @@ from sarm_jax.fileio import atomic_write_bytes
 
 PROGRESS_FILE = "sarm_progress.parquet"
 HEADS = ("sparse", "dense")
+SCORES_DIR = "scores"
+SCORES_FORMAT = "lerobot.scores"
+SCORES_SCHEMA_VERSION = 1
 
 
 class ProgressExportError(ValueError):
@@ -146,3 +162,56 @@ def write_sarm_progress(labels, lerobot_root, *, output=None, reward_model_path:
     buf = io.BytesIO()
     pq.write_table(table, buf)
     return atomic_write_bytes(out, buf.getvalue())
+
+
+def _canonical_json(value) -> bytes:
+    # LeRobot's store compares these blocks byte for byte when it resumes or merges scores.
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def scores_table(labels, lerobot_root, name: str = "sarm", reward_model_path: str = ""):
+    """The pyarrow table of LeRobot's named scores `scores/<name>.parquet` for the label file
+    `labels` over the LeRobot dataset at `lerobot_root` (the module docstring has the schema)."""
+    import pyarrow as pa
+
+    if not name.strip() or name.startswith(".") or "/" in name or "\\" in name:
+        raise ProgressExportError(f"score name {name!r} must be a file name without a leading dot")
+    progress = progress_table(labels, lerobot_root, reward_model_path)
+    heads = [h for h in HEADS if f"progress_{h}" in progress.column_names]
+    signals = {f"{name}.{h}_progress": progress.column(f"progress_{h}") for h in heads}
+    table = pa.table({k: progress.column(k) for k in ("index", "episode_index", "frame_index")}
+                     | dict(sorted(signals.items())))
+    info_json = pathlib.Path(lerobot_root).expanduser() / "meta" / "info.json"
+    info = json.loads(info_json.read_text()) if info_json.is_file() else {}
+    dataset = {"lerobot_version": None, "repo_id": None, "revision": None,
+               "total_episodes": int(info.get("total_episodes", len(set(progress.column("episode_index").to_pylist())))),
+               "total_frames": int(info.get("total_frames", progress.num_rows))}
+    described = {
+        f"{name}.{h}_progress": {
+            "description": f"SARM task progress from its {h} head (sarm_jax whole-dataset labelling: the "
+                           "prediction at the current frame of a window ending there).",
+            "greater_is_better": True, "bounds": [0.0, 1.0], "unit": None, "allow_nan": False, "labels": None}
+        for h in heads}
+    provenance = {"model": {"type": "sarm", "id": str(reward_model_path) or None, "revision": None},
+                  "scorer": {"sarm_jax_labels": os.fspath(pathlib.Path(labels).expanduser())}}
+    return table.replace_schema_metadata({
+        b"lerobot.scores.format": SCORES_FORMAT.encode(),
+        b"lerobot.scores.schema_version": str(SCORES_SCHEMA_VERSION).encode(),
+        b"lerobot.scores.dataset": _canonical_json(dataset),
+        b"lerobot.scores.info": _canonical_json({"provenance": provenance, "signals": described}),
+    })
+
+
+def write_lerobot_scores(labels, lerobot_root, *, name: str = "sarm", reward_model_path: str = "") -> pathlib.Path:
+    """Writes `<lerobot_root>/scores/<name>.parquet`, LeRobot's named scores, from the label file
+    `labels` (one row group per episode, as LeRobot's own writer does); returns its path."""
+    import pyarrow.parquet as pq
+
+    table = scores_table(labels, lerobot_root, name, reward_model_path)
+    episodes = table.column("episode_index").to_numpy()
+    starts = np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1]])
+    buf = io.BytesIO()
+    with pq.ParquetWriter(buf, table.schema, compression="snappy") as writer:
+        for a, b in zip(starts, [*starts[1:], len(episodes)]):
+            writer.write_table(table.slice(a, b - a), row_group_size=b - a)
+    return atomic_write_bytes(pathlib.Path(lerobot_root).expanduser() / SCORES_DIR / f"{name}.parquet", buf.getvalue())

@@ -7,11 +7,12 @@ on the same hold-out, and the comparison with the reference variant (SARM, or an
 base value with --reference) on the same rollouts: McNemar per seed and the seed-paired
 difference of rho with its t interval.
 
-    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1]
+    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1] [--short]
 
 writes OUT_STEM.csv and OUT_STEM.md (e.g. experiments/results/table1_cube_lift_state), with the
 workdir, the commit it was tabulated at, the device, the rollouts per class and the hold-out
-mode in the Markdown header.
+mode in the Markdown header; with --short, OUT_STEM.md is the main job's 8-column table and a
+sentence on what a run of that size can decide (`short_table`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from sarm_jax import stats
-from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison
+from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison, rho_difference
 from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 
 SEEDED = re.compile(r"^(?P<variant>.+)_seed(?P<seed>\d+)$")
@@ -119,8 +120,13 @@ def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) ->
                                               for s in common):
             tests = [paired_comparison(ref[s]["rollouts"], runs[v][s]["rollouts"]) for s in common]
             row[f"mcnemar_vs_{reference}"] = "; ".join(f"b={t['b']} c={t['c']} p={t['p']:.2g}" for t in tests)
-            diff = [ref[s]["rollouts"]["rho"] - runs[v][s]["rollouts"]["rho"] for s in common]
-            d = stats.mean_interval(diff)
+            pairable = all(k in r[s]["rollouts"] for r in (ref, runs[v]) for s in common
+                           for k in ("labels", "truth", "mean_progress"))
+            if len(common) == 1 and pairable:  # one seed: the paired bootstrap over its rollouts
+                s = common[0]
+                d = rho_difference(ref[s]["rollouts"], runs[v][s]["rollouts"], seed=s)
+            else:
+                d = stats.mean_interval([ref[s]["rollouts"]["rho"] - runs[v][s]["rollouts"]["rho"] for s in common])
             row[f"rho_{reference}_minus"] = d[0]
             row[f"rho_{reference}_minus_lo"], row[f"rho_{reference}_minus_hi"] = d[1], d[2]
         out.append(row)
@@ -158,9 +164,32 @@ def write(rows: list[dict], stem, header: Sequence[str] = (), reference: str = R
                   f"{_fmt(r['rho'], r['rho_lo'], r['rho_hi'], 3)} | {r['rho_per_seed']} | {r['SE']} | {r['PSE']} | "
                   f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + reference, '')} | {r['confusion']} |")
     md += ["", "Intervals: over seeds, Student t (a single seed: its stratified bootstrap over rollouts / "
-           "hold-out episodes). Class counts pooled over seeds; McNemar pairs each seed's rollouts with the "
-           f"same seed's {reference}. An interval written nan [nan, nan] has one seed only."]
+           "hold-out episodes, paired for the difference). Class counts pooled over seeds; McNemar pairs each "
+           f"seed's rollouts with the same seed's {reference}. An interval written nan [nan, nan] has one seed "
+           "whose reports lack the per-rollout labels."]
     atomic_write_text(stem.with_suffix(".md"), "\n".join(md) + "\n")
+
+
+def short_table(rows: list[dict], workdir, reference: str = REFERENCE) -> list[str]:
+    """The main job's ending: a table of 8 columns (Demo MSE, t/(T-1), rho, the class counts and
+    the difference to `reference`, with intervals) and one sentence on what a run of this size
+    can decide.  Every other field is in the full table."""
+    ref = f"rho_{reference}_minus"
+    seeds = max(r["seeds"] for r in rows)
+    lines = [f"| method | Demo MSE [95%] | t/(T-1) | rho [95%] | SE | PSE | FE | {reference} - method rho [95%] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        d = _fmt(r[ref], r[ref + "_lo"], r[ref + "_hi"], 3) if ref in r else ""
+        lines.append(f"| {r['variant']} | {_fmt(r['demo_mse'], r['demo_mse_lo'], r['demo_mse_hi'], 4)} | "
+                     f"{r['linear_demo_mse']:.4f} | {_fmt(r['rho'], r['rho_lo'], r['rho_hi'], 3)} | {r['SE']} | "
+                     f"{r['PSE']} | {r['FE']} | {d} |")
+    per_class = rows[0]["rollouts_per_class"].split("/")[0]
+    lines += ["", f"At this size ({per_class} rollouts per class, {seeds} training seed{'s' if seeds > 1 else ''}, a "
+              "small model trained for minutes) the table shows that every step runs and whether each model fits "
+              "the demonstrations better than the label-free t/(T-1) curve, but it cannot decide whether SARM is "
+              "better than ReWiND; the full-size tables are in experiments/results/ and the progress plots in "
+              f"{workdir}/<method>/holdout_progress/ and rollout_progress/."]
+    return lines
 
 
 def main(argv=None) -> None:
@@ -171,6 +200,8 @@ def main(argv=None) -> None:
     p.add_argument("--device", default="", help="where the runs trained (default: this machine's JAX device)")
     p.add_argument("--reference", default=REFERENCE,
                    help="the variant the others are compared with on the same rollouts (an ablation's base value)")
+    p.add_argument("--short", action="store_true",
+                   help="OUT_STEM.md and the printout: the 8-column table and what this size can decide")
     a = p.parse_args(argv)
     runs = collect(a.workdir)
     if not runs:
@@ -191,6 +222,8 @@ def main(argv=None) -> None:
               f"- rollouts per class (SE/PSE/FE) per seed: {per_class}; hold-out episodes: {rows[0]['holdout_episodes']}",
               f"- hold-out mode: {base['holdout'].get('mode', '?')}"]
     write(rows, a.out_stem, header, a.reference)
+    if a.short:
+        atomic_write_text(Path(a.out_stem).with_suffix(".md"), "\n".join(short_table(rows, a.workdir, a.reference)) + "\n")
     print(Path(a.out_stem).with_suffix(".md").read_text())
 
 

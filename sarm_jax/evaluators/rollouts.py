@@ -133,6 +133,28 @@ def paired_comparison(report_a: Mapping, report_b: Mapping) -> dict:
     return stats.mcnemar_exact(report_a["correct"], report_b["correct"])
 
 
+def rho_difference(report_a: Mapping, report_b: Mapping, n_resamples: int = 2000, seed: int = 0,
+                   level: float = 0.95) -> tuple[float, float, float]:
+    """rho(A) - rho(B) of two models on the same rollouts (rollout_eval.json reports), with a
+    paired stratified bootstrap interval: one resample of the rollouts within their true class
+    serves both models, and each model's xi is recomputed on it, as `rho_interval` does for one."""
+    for key in ("episodes", "truth"):
+        if list(report_a[key]) != list(report_b[key]):
+            raise EvaluationError(f"rho_difference: the two reports differ in {key!r}; pairing needs the same rollouts in the same order")
+    truth = np.asarray(list(report_a["truth"]), object)
+    # SE is decided per rollout (final and last-third progress), so the labels keep it; PSE/FE
+    # hang on xi, which each resample recomputes from the mean progress.
+    summaries = [(np.asarray(r["labels"]) == "SE", np.asarray(r["mean_progress"], np.float64))
+                 for r in (report_a, report_b)]
+
+    def diff(idx):
+        a, b = (rollout_score(labels_from_summaries(se[idx], mean[idx]), list(truth[idx])) for se, mean in summaries)
+        return a - b
+
+    lo, hi = stats.stratified_bootstrap(diff, truth.astype(str), n_resamples=n_resamples, seed=seed, level=level)
+    return float(diff(np.arange(truth.size))), lo, hi
+
+
 def evaluate_rollouts(ctx: EvalContext) -> dict:
     """rho and per-class counts over the SE/PSE/FE rollouts of `eval.rollouts.path` (an RLDS
     dataset whose episodes carry tags['outcome']); nothing without a path.  Writes

@@ -73,9 +73,11 @@ def run(config, workdir: str) -> dict[str, float]:
         metrics[f"{prefix}frames"] = float(z["offsets"][-1])
         if config.get("lerobot_root"):
             # LeRobot's own RA-BC reads this file (sarm_jax.data.lerobot_progress).
-            from sarm_jax.data.lerobot_progress import source_root, write_sarm_progress
+            from sarm_jax.data.lerobot_progress import source_root, write_lerobot_scores, write_sarm_progress
 
             root = source_root(d) if config.lerobot_root == "auto" else Path(config.lerobot_root).expanduser()
             out = write_sarm_progress(path, root, reward_model_path=str(config.checkpoint))
             print(f"LeRobot progress file -> {out}")
+            out = write_lerobot_scores(path, root, name=config.name, reward_model_path=str(config.checkpoint))
+            print(f"LeRobot scores '{config.name}' -> {out}")
     return metrics

@@ -1,4 +1,6 @@
-"""LeRobot interop for RA-BC: environment state on import, our labels as sarm_progress.parquet."""
+"""LeRobot interop for RA-BC: environment state on import, our labels as sarm_progress.parquet and
+as the named scores of `lerobot-score` (checked against the schema LeRobot's score store and RA-BC
+reader expect, `sarm_jax.data.lerobot_progress`; LeRobot itself is not installed here)."""
 
 import io
 import json
@@ -11,7 +13,8 @@ import pytest
 import lerobot_fixture as fx
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data import digests, lerobot, rlds
-from sarm_jax.data.lerobot_progress import PROGRESS_FILE, ProgressExportError, source_root, write_sarm_progress
+from sarm_jax.data.lerobot_progress import (PROGRESS_FILE, ProgressExportError, source_root, write_lerobot_scores,
+                                            write_sarm_progress)
 
 LENGTHS = (6, 4, 5)
 ENV_DIM = 2
@@ -97,6 +100,42 @@ def test_sarm_progress_parquet_round_trip(imported):
             np.testing.assert_array_equal(col[k][rows], values[k][f"episode_{i:06d}"])
 
 
+def test_lerobot_scores_file_has_the_score_store_schema(imported):
+    root, _, out = imported
+    rng = np.random.default_rng(1)
+    ids = [f"episode_{i:06d}" for i in (1, 2, 0)]
+    values = {k: {f"episode_{i:06d}": rng.uniform(size=n).astype(np.float32) for i, n in enumerate(LENGTHS)}
+              for k in ("progress_sparse", "progress_dense")}
+    labels = write_labels(out, ids, values)
+    path = write_lerobot_scores(labels, root, reward_model_path="workdirs/sarm")
+    assert path == root / "scores/sarm.parquet"
+    table = pq.read_table(path)
+    assert table.column_names == ["index", "episode_index", "frame_index", "sarm.dense_progress", "sarm.sparse_progress"]
+    assert [str(t) for t in table.schema.types] == ["int64", "int64", "int64", "float", "float"]
+    assert pq.ParquetFile(path).metadata.num_row_groups == len(LENGTHS)  # one per episode
+    col = {k: table.column(k).to_numpy() for k in table.column_names}
+    np.testing.assert_array_equal(col["index"], np.arange(sum(LENGTHS)))
+    np.testing.assert_array_equal(col["episode_index"], np.repeat(np.arange(3), LENGTHS))
+    np.testing.assert_array_equal(col["index"] - col["frame_index"], np.repeat(np.cumsum([0, *LENGTHS[:-1]]), LENGTHS))
+    for head in ("sparse", "dense"):
+        np.testing.assert_array_equal(col[f"sarm.{head}_progress"],
+                                      np.concatenate([values[f"progress_{head}"][f"episode_{i:06d}"] for i in range(3)]))
+    meta = table.schema.metadata
+    assert meta[b"lerobot.scores.format"] == b"lerobot.scores" and meta[b"lerobot.scores.schema_version"] == b"1"
+    dataset = json.loads(meta[b"lerobot.scores.dataset"])
+    assert dataset == {"lerobot_version": None, "repo_id": None, "revision": None, "total_episodes": 3,
+                       "total_frames": sum(LENGTHS)}
+    info = json.loads(meta[b"lerobot.scores.info"])
+    assert meta[b"lerobot.scores.info"] == json.dumps(info, sort_keys=True, separators=(",", ":")).encode()
+    assert info["provenance"]["model"] == {"type": "sarm", "id": "workdirs/sarm", "revision": None}
+    assert sorted(info["signals"]) == ["sarm.dense_progress", "sarm.sparse_progress"]
+    for descriptor in info["signals"].values():  # the fields of LeRobot's SignalDescriptor
+        assert sorted(descriptor) == ["allow_nan", "bounds", "description", "greater_is_better", "labels", "unit"]
+        assert descriptor["greater_is_better"] is True and descriptor["bounds"] == [0.0, 1.0]
+    with pytest.raises(ProgressExportError, match=r"score name '\.hidden' must be a file name"):
+        write_lerobot_scores(labels, root, name=".hidden")
+
+
 def test_every_lerobot_episode_needs_labels(imported, tmp_path):
     root, _, out = imported
     values = {"progress_sparse": {f"episode_{i:06d}": np.zeros(n, np.float32) for i, n in enumerate(LENGTHS)}}
@@ -133,6 +172,7 @@ def test_label_job_writes_the_lerobot_file_beside_the_import_source(imported, mo
     assert metrics["mean_progress_sparse"] == 0.25 and metrics["frames"] == sum(LENGTHS)
     table = pq.read_table(root / PROGRESS_FILE)
     np.testing.assert_array_equal(table.column("progress_dense").to_numpy(), 0.5)
+    np.testing.assert_array_equal(pq.read_table(root / "scores/sarm.parquet").column("sarm.sparse_progress"), 0.25)
     assert table.schema.metadata[b"reward_model_path"] == b"ckpt"
     cfg.dataset, cfg.lerobot_root = f"{out},{out}", str(root)
     with pytest.raises(ConfigError, match="lerobot_root names one LeRobot dataset but several"):

@@ -119,3 +119,41 @@ def test_ablation_notebook_tabulates_each_sweep_against_its_base(tmp_path, monke
     monkeypatch.setenv("ABLATIONS", f"frame_gap={tmp_path}/gap:gap8")
     with pytest.raises(ValueError, match=r"frame_gap: base variant 'gap8' has no finished run under .*\(have \['gap1', 'gap2'\]\)"):
         run_notebook("notebooks/05_ablations.ipynb")
+
+
+def _report(truth, labels, means, rho):
+    return {"episodes": [f"r{i}" for i in range(len(truth))], "truth": truth, "labels": labels,
+            "mean_progress": means, "rho": rho}
+
+
+def test_rho_difference_pairs_the_rollouts_and_recomputes_xi():
+    from sarm_jax.evaluators.rollouts import rho_difference
+
+    truth = ["SE"] * 4 + ["PSE"] * 4 + ["FE"] * 4
+    right = _report(truth, truth, [0.9] * 4 + [0.5] * 4 + [0.1] * 4, 1.0)
+    assert rho_difference(right, right) == (0.0, 0.0, 0.0)
+    # Two PSE rollouts read as low as the FE ones: xi moves and both become FE (and two FE PSE).
+    swapped = _report(truth, ["SE"] * 4 + ["PSE", "PSE", "FE", "FE", "PSE", "PSE", "FE", "FE"],
+                      [0.9] * 4 + [0.5, 0.5, 0.1, 0.1] + [0.5, 0.5, 0.1, 0.1], 1 / 3)
+    d, lo, hi = rho_difference(right, swapped, n_resamples=500)
+    assert d == pytest.approx(2 / 3) and 0 < lo <= d <= hi <= 1.5
+    with pytest.raises(reward_table.EvaluationError, match="differ in 'episodes'"):
+        rho_difference(right, {**swapped, "episodes": list("abcdefghijkl")})
+
+
+def test_short_table_has_eight_columns_and_says_what_the_size_decides(tmp_path):
+    truth = ["SE", "SE", "PSE", "PSE", "FE", "FE"]
+    _write(tmp_path, "SARM", 0.01, 1.0, [True] * 6, seed=0, labels=truth)
+    _write(tmp_path, "ReWiND", 0.02, 1 / 3, [True, True, True, False, True, False], seed=0,
+           labels=["SE", "SE", "PSE", "FE", "FE", "PSE"])
+    for name, means in (("SARM", [0.9, 0.9, 0.5, 0.5, 0.1, 0.1]), ("ReWiND", [0.9, 0.9, 0.5, 0.1, 0.1, 0.5])):
+        path = tmp_path / name / "rollout_eval.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), "mean_progress": means}))
+    rows = reward_table.table(reward_table.collect(tmp_path))
+    lines = reward_table.short_table(rows, "workdirs/demo")
+    assert lines[0] == "| method | Demo MSE [95%] | t/(T-1) | rho [95%] | SE | PSE | FE | SARM - method rho [95%] |"
+    assert lines[2] == "| SARM | 0.0100 [0.0090, 0.0110] | 0.0300 | 1.000 [0.900, 1.100] | 2/2 | 2/2 | 2/2 |  |"
+    assert lines[3].startswith("| ReWiND | 0.0200 [0.0190, 0.0210] | 0.0300 | 0.333 [0.233, 0.433] | 2/2 | 1/2 | 1/2 | 0.667 [")
+    assert all(line.count("|") == 9 for line in lines[:4])
+    assert lines[-1].startswith("At this size (2 rollouts per class, 1 training seed, a small model trained for "
+                                "minutes) the table shows") and "cannot decide whether SARM is better than ReWiND" in lines[-1]
