@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
+import signal
 from typing import Sequence
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -56,6 +57,9 @@ def _render_chunk(model, data, renderer, qpos: np.ndarray, cameras: Sequence[str
 
 
 def _init_worker(xml: str, size: int):
+    # Ctrl-C reaches the whole process group: left to the parent, it ends the pool (Pool's
+    # context exit terminates the workers) without one traceback per worker.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER["ctx"] = _make(xml, size)
 
 
