@@ -82,7 +82,9 @@ def get_config(arg=None):
     task = "unload" if arg.unload else "cube_lift"
     n_sparse, n_dense, per_class = 500, 200, EVAL_PER_CLASS
     if arg.demo:
-        n_sparse, n_dense, per_class = 48, 24, 4
+        # Up to 64 rollouts are simulated as one batch (generate.batch_size), so more of them
+        # cost mostly rendering: on 2 shared cores 12 took 127 s and 24 took 121 s.
+        n_sparse, n_dense, per_class = 48, 24, 12
     if arg.smoke:
         n_sparse, n_dense, per_class = 4, 4, 1
     resolution = 32 if arg.smoke else arg.resolution
