@@ -5,8 +5,9 @@ rollout) is rendered by copying each `qpos` into an `MjData`, running forward ki
 rendering the named cameras.  `processes > 1` spreads the frames over worker processes (spawned,
 each with its own GL context), which is what scales on the multi-core CPU machines.
 
-The GPU machines have no usable EGL by default; see DESIGN.md section 8.  Set `MUJOCO_GL=egl`
-before MuJoCo is first imported (this module does so if it is unset).
+Headless machines, the GPU hosts among them, often lack EGL: `make system-deps` installs Mesa's
+(libegl1, libgl1-mesa-dri).  Set `MUJOCO_GL=egl` before MuJoCo is first imported (this module
+does so if it is unset).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
+import signal
 from typing import Sequence
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -55,6 +57,9 @@ def _render_chunk(model, data, renderer, qpos: np.ndarray, cameras: Sequence[str
 
 
 def _init_worker(xml: str, size: int):
+    # Ctrl-C reaches the whole process group: left to the parent, it ends the pool (Pool's
+    # context exit terminates the workers) without one traceback per worker.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER["ctx"] = _make(xml, size)
 
 
