@@ -113,6 +113,11 @@ def _machine() -> str:
     return f"{gpu or 'no GPU'}; {os.cpu_count()} CPU cores"
 
 
+def collapse_progress(text: bytes) -> bytes:
+    """`text` with each line's carriage-return updates (progress bars) reduced to the last."""
+    return b"\n".join(next((p for p in reversed(line.split(b"\r")) if p), b"") for line in text.split(b"\n"))
+
+
 def pack(name: str, workdir: Path, archive: Path, meta: dict, log: Path | None) -> list[str]:
     """Writes `archive` (atomically) with the small files of every finished run under `workdir`,
     `meta` as campaign.json and the tail of `log`; returns the runs packed."""
@@ -125,7 +130,7 @@ def pack(name: str, workdir: Path, archive: Path, meta: dict, log: Path | None) 
             tar.addfile(info, io.BytesIO(data))
         add(f"{name}/campaign.json", json.dumps({**meta, "runs": runs}, indent=2).encode())
         if log is not None and log.exists():
-            add(f"{name}/launch.log", log.read_bytes()[-LOG_TAIL:])
+            add(f"{name}/launch.log", collapse_progress(log.read_bytes())[-LOG_TAIL:])
         for run in runs:
             for f in RUN_FILES:
                 if (workdir / run / f).exists():

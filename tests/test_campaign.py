@@ -87,3 +87,4 @@ def test_a_run_stops_at_its_budget_and_still_returns_its_archive(tmp_path, capsy
     assert meta["runs"] == [] and meta["commit"] == "abc1234" and meta["exit"] != 0 and len(meta["todo"]) == 30
     assert "budget of 3 s reached: stopping the sweep" in capsys.readouterr().out
     assert campaign.main(["status", "nope"]) == 2
+    assert campaign.collapse_progress(b"a\rtrain 1%\rtrain 2%\nb\r\n") == b"train 2%\nb\n"

@@ -31,9 +31,7 @@ def test_readme_commands_resolve_against_the_configs():
 def test_no_file_refers_outside_the_repository():
     files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
     pattern = re.compile(r"DESIGN\.md|\bshared/|design card|\.tex\b")
-    # sampling.py's docstring still names the design notes; that module is being rewritten on
-    # another branch, which drops the reference.
-    exempt = {"sarm_jax/data/sampling.py", "tests/test_readme.py"}
+    exempt = {"tests/test_readme.py"}
     found = [f"{f}:{i}" for f in files if f not in exempt and f.endswith((".py", ".md", ".ipynb", ".sh", ".toml"))
              for i, line in enumerate((REPO / f).read_text(errors="replace").splitlines(), 1) if pattern.search(line)]
     assert found == []

@@ -1,4 +1,4 @@
-"""Observation windows and the training batch sampler (paper Appendix, DESIGN.md section 3).
+"""Observation windows and the training batch sampler (paper Appendix, "Implementation Details").
 
 A window for frame t of an episode has `W = 1 + N + R` slots:
 
