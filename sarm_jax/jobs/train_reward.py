@@ -12,6 +12,7 @@ path holds no finished dataset (`path` empty: `<workdir>/data/<name>`), resumabl
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import ml_collections
@@ -84,7 +85,10 @@ def prepare_dataset(entry, name: str, workdir: Path, seed: int) -> dict | None:
     with store_lock.exclusive(path, "the dataset"):
         if not rlds.is_complete(path):
             print(f"generating dataset {name!r} ({generator}) into {path}")
+            t0 = time.perf_counter()
             stats = GENERATORS[generator](entry, name, path, seed)
+            timings = "".join(f", {k.rsplit('/', 1)[-1]} {v:.1f}" for k, v in (stats or {}).items() if k.endswith("_s"))
+            print(f"dataset {name!r} generated in {time.perf_counter() - t0:.1f} s{timings}", flush=True)
     entry.path = str(path)
     return stats
 
