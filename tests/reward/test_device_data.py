@@ -7,24 +7,18 @@ import jax
 import numpy as np
 import pytest
 
-from sarm_jax import configlib
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.jobs.train_reward import prepare_datasets
 from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.train import TrainingError, train_and_evaluate, train_and_evaluate_seeds
+from test_train import params_of, tiny_config
 
-REPO = Path(__file__).resolve().parents[2]
 
-
-def pixel_config(data_dir: Path, variant: str = "smoke", **train):
-    c = configlib.load_config(str(REPO / "configs/synthetic_sarm.py") + f":{variant}")
-    for name in ("sparse", "dense"):
-        c.data.datasets[name].path = str(data_dir / name)
+def pixel_config(data_dir: Path, **train):
+    """The synthetic smoke config with its conv encoder (pixels), rollouts beside the datasets."""
+    c = tiny_config(data_dir, "smoke", **train)
     c.eval.rollouts.path = str(data_dir / "rollouts")
-    c.train.progress = False
-    for k, v in train.items():
-        c.train[k] = v
     return c
 
 
@@ -76,16 +70,6 @@ def test_stores_over_the_budget_stay_on_the_host(data_dir):
     assert not WindowInputs(data, data.train, _batches(data)[0].texts, c.encoder.kind).on_device
     c.data.device_memory_fraction = 0.0
     assert not hold_on_device(c, load_reward_data(c))
-
-
-def params_of(workdir):
-    from sarm_jax.checkpoints import Checkpointer
-
-    ckpt = Checkpointer(Path(workdir) / "checkpoints")
-    step = ckpt.latest_step()
-    restored = ckpt._manager.restore(step)
-    ckpt.close()
-    return step, restored
 
 
 def test_seeds_trained_together_equal_runs_alone(data_dir, tmp_path):

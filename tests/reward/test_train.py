@@ -17,8 +17,8 @@ from sarm_jax.reward.train import TrainingError, train_and_evaluate
 REPO = Path(__file__).resolve().parents[2]
 
 
-def tiny_config(data_dir: Path, **train):
-    c = configlib.load_config(str(REPO / "configs/synthetic_sarm.py") + ":smoke,state")
+def tiny_config(data_dir: Path, variant: str = "smoke,state", **train):
+    c = configlib.load_config(str(REPO / "configs/synthetic_sarm.py") + f":{variant}")
     for name in ("sparse", "dense"):
         c.data.datasets[name].path = str(data_dir / name)
     c.train.progress = False

@@ -28,11 +28,14 @@ def smoke(tmp_path_factory):
     return config, workdir, metrics
 
 
+def _missing(v) -> bool:
+    return v is None or (isinstance(v, float) and np.isnan(v))
+
+
 def same(a: dict, b: dict) -> bool:
-    """Metric dicts equal, NaN matching NaN (a BC policy's kappa is NaN)."""
-    return a.keys() == b.keys() and all(
-        a[k] == b[k] or (isinstance(a[k], float) and isinstance(b[k], float) and np.isnan(a[k]) and np.isnan(b[k]))
-        for k in a)
+    """Metric dicts equal, NaN matching NaN or null, metrics.json's spelling of it (a BC
+    policy's kappa is NaN)."""
+    return a.keys() == b.keys() and all(a[k] == b[k] or (_missing(a[k]) and _missing(b[k])) for k in a)
 
 
 def parse_launch(command: str):
