@@ -61,3 +61,32 @@ def shard_batch(batch: dict, mesh: Mesh, axis: int = 0) -> dict:
 
 def replicate(tree, mesh: Mesh):
     return jax.device_put(tree, replicated(mesh))
+
+
+def stack(trees):
+    """Pytrees of the same structure stacked along a new leading axis (one entry per model of
+    a pack).
+
+    The first tree's static fields are kept: learners of configs that differ only in what the
+    pack allows hold equal models, and optimizers built alike (distinct objects of the same
+    function)."""
+    import jax.numpy as jnp
+
+    leaves = [jax.tree.leaves(t) for t in trees]
+    return jax.tree.unflatten(jax.tree.structure(trees[0]), [jnp.stack(x) for x in zip(*leaves)])
+
+
+def unstack(tree, k: int):
+    """Entry `k` of a stacked pytree."""
+    return jax.tree.map(lambda x: x[k], tree)
+
+
+def common_resume_step(ckpts, workdirs, error=RuntimeError) -> int | None:
+    """The step every model of a pack resumes from (None: they all start anew); raises `error`
+    for a pack whose workdirs hold checkpoints of different steps, naming them."""
+    steps = [c.latest_step() for c in ckpts]
+    if len(set(steps)) > 1:
+        found = ", ".join(f"{w}: {'none' if s is None else f'step {s}'}" for w, s in zip(workdirs, steps))
+        raise error(f"the runs trained together must resume from the same step; their latest checkpoints"
+                    f" differ ({found}); run them one by one, or with train.resume=False")
+    return steps[0]

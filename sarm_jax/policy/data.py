@@ -96,6 +96,25 @@ def _read_labels(path: pathlib.Path, key: str, dataset) -> dict[str, np.ndarray]
     return {e: progress[a:b] for e, a, b in zip(ids, offsets[:-1], offsets[1:])}
 
 
+def _checked_labels(labels: pathlib.Path, label_key: str, ds, metas: Sequence[dict]) -> dict[str, np.ndarray]:
+    """`_read_labels`, refusing a selected episode (index entry of `metas`) that has no label,
+    another frame count or a NaN, naming it."""
+    label_map = _read_labels(labels, label_key, ds)
+    for m in metas:
+        ep_where = f"{ds.path}, episode {m['episode_id']!r}"
+        p = label_map.get(m["episode_id"])
+        if p is None:
+            raise PolicyDataError(f"{labels}: no progress label for {ep_where} (every training frame "
+                                  "needs one; relabel the dataset)")
+        if len(p) != m["num_frames"]:
+            raise PolicyDataError(f"{labels}: {ep_where} has {len(p)} labelled frames, the episode has "
+                                  f"{m['num_frames']}")
+        if np.isnan(p).any():
+            raise PolicyDataError(f"{labels}: {ep_where}: progress is NaN (unlabelled) at frame "
+                                  f"{int(np.flatnonzero(np.isnan(p))[0])}")
+    return label_map
+
+
 @dataclasses.dataclass
 class PolicyDataset:
     """Low-dimensional observations and actions of the selected episodes, concatenated.
@@ -170,20 +189,8 @@ class PolicyDataset:
         label_map = None
         if labels is not None:
             labels = pathlib.Path(labels).expanduser()
-            label_map = _read_labels(labels, label_key, ds)
             # From the index alone, before any episode is read.
-            for m in metas:
-                ep_where = f"{where}, episode {m['episode_id']!r}"
-                p = label_map.get(m["episode_id"])
-                if p is None:
-                    raise PolicyDataError(f"{labels}: no progress label for {ep_where} (every training frame "
-                                          "needs one; relabel the dataset)")
-                if len(p) != m["num_frames"]:
-                    raise PolicyDataError(f"{labels}: {ep_where} has {len(p)} labelled frames, the episode has "
-                                          f"{m['num_frames']}")
-                if np.isnan(p).any():
-                    raise PolicyDataError(f"{labels}: {ep_where}: progress is NaN (unlabelled) at frame "
-                                          f"{int(np.flatnonzero(np.isnan(p))[0])}")
+            label_map = _checked_labels(labels, label_key, ds, metas)
 
         obs, act = [], []
         for m in metas:
@@ -206,10 +213,25 @@ class PolicyDataset:
             n_obs_steps=int(n_obs_steps), horizon=int(horizon), n_action_steps=int(n_action_steps),
             labels_path=labels, tags=[m["tags"] for m in metas],
         )
-        if label_map is not None:
-            out.progress = np.concatenate([label_map[e] for e in out.episode_ids])
-            out.deltas = np.asarray(rabc.progress_deltas_ragged(out.progress, offsets, out.n_action_steps), np.float32)
-        return out
+        return out if label_map is None else out._joined(label_map, labels)
+
+    def with_labels(self, labels, label_key: str = "progress_sparse") -> "PolicyDataset":
+        """This selection with the label file `labels` joined (checked as `open` checks it),
+        sharing its frames: runs that differ only in their labels read the episodes once."""
+        from sarm_jax.data.rlds import DatasetError, EpisodeDataset
+
+        try:
+            ds = EpisodeDataset.open(self.path, quiet=True)
+        except DatasetError as e:
+            raise PolicyDataError(str(e)) from None
+        labels = pathlib.Path(labels).expanduser()
+        metas = [ds.metadata(int(i)) for i in self.dataset_index]
+        return self._joined(_checked_labels(labels, label_key, ds, metas), labels)
+
+    def _joined(self, label_map: dict[str, np.ndarray], labels: pathlib.Path) -> "PolicyDataset":
+        progress = np.concatenate([label_map[e] for e in self.episode_ids])
+        deltas = np.asarray(rabc.progress_deltas_ragged(progress, self.offsets, self.n_action_steps), np.float32)
+        return dataclasses.replace(self, progress=progress, deltas=deltas, labels_path=labels)
 
     # ---- sizes ---------------------------------------------------------------------------
     @property

@@ -1,20 +1,27 @@
-"""Job body: train a diffusion policy by BC or RA-BC on one dataset, and evaluate it in MJX.
+"""Job body: train diffusion policies by BC or RA-BC on one dataset, and evaluate them in MJX.
 
-`train_and_evaluate(config, workdir)`:
-  1. opens `config.data.path` (generated first when `config.data.generator` says so) as a
+`train_and_evaluate(config, workdir)` trains one policy; `train_and_evaluate_many(configs,
+workdirs)` trains several that differ only in their seed and their per-sample weighting
+(`PACKABLE`: BC's weight 1, or RA-BC's progress weights from a label file) as one computation:
+  1. opens `config.data.path` (generated first when `config.data.generator` says so) once as a
      `PolicyDataset`, optionally a named subset (`data.subset`, e.g. the fastest successful
-     episodes) and, for RA-BC, joined with a whole-dataset progress label file (`data.labels`);
-  2. trains `PolicyLearner` with data parallelism over all devices, checkpointing every
-     `train.checkpoint_every_steps` and resuming from the latest checkpoint in the workdir
-     (a checkpoint of a different model, mode or data is refused, naming the fields);
-  3. at each step of `eval.at_steps` (and at the end) rolls the EMA policy out in
+     episodes), and joins each RA-BC run's whole-dataset progress label file (`data.labels`);
+  2. trains the runs' `PolicyLearner`s stacked along a leading axis and updated by one vmapped,
+     jitted step, with data parallelism over all devices.  Each run keeps its own parameters,
+     EMA, optimizer state, PRNG stream and RA-BC statistics; runs of one seed share that seed's
+     batches (the frames a run alone with that seed draws).  Each run checkpoints every
+     `train.checkpoint_every_steps` into its own workdir and resumes from the latest checkpoint
+     there (a checkpoint of a different model, mode or data is refused, naming the fields);
+  3. at each step of `eval.at_steps` (and at the end) rolls each run's EMA policy out in
      `eval.worlds` MJX worlds of `config.task` (0: no evaluation) and logs success with Wilson
      intervals.
 
-Outputs: checkpoints/, tensorboard/, train_log.csv, eval_<step>.json, success_curve.png,
-rollouts_<step>.png (a strip of frames of a few worlds, when `eval.render` is on), metrics.json
-(written by the launcher).  RA-BC's kappa is resolved here ("auto": `rabc.auto_kappa` over the
-training set's successful episodes) and logged with the weight statistics of every logged step.
+Outputs, per workdir: checkpoints/, tensorboard/, train_log.csv, eval_<step>.json,
+success_curve.png, rollouts_<step>.png (a strip of frames of a few worlds, when `eval.render` is
+on), metrics.json (written by the launcher).  RA-BC's kappa is resolved here ("auto":
+`rabc.auto_kappa` over the training set's successful episodes) and logged with the weight
+statistics of every logged step.  Each run's results equal those of the run alone up to
+floating-point reassociation.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel
@@ -35,11 +43,13 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.fileio import atomic_write_csv, atomic_write_json
 from sarm_jax.policy import rabc
 from sarm_jax.policy.data import PolicyDataset
-from sarm_jax.policy.learner import PolicyLearner
+from sarm_jax.policy.learner import PolicyLearner, train_step
 
 # Fields whose change makes a workdir's checkpoint another experiment (resume refused).
 IDENTITY = ("mode", "policy", "model", "diffusion", "rabc", "data.path", "data.subset", "data.labels",
             "data.label_key", "task", "seed")
+# What runs trained together may differ in: the seed, and what sets each sample's weight.
+PACKABLE = ("seed", "mode", "data.labels", "data.label_key")
 
 
 class PolicyTrainingError(RuntimeError):
@@ -89,13 +99,17 @@ def label_path(config, workdir: Path) -> Path | None:
     return labels
 
 
-def open_data(config, workdir: Path) -> PolicyDataset:
+def data_path(config, workdir: Path) -> Path:
+    path = Path(config.data.path).expanduser()
+    return path if path.is_absolute() else (Path(workdir) / path).resolve()
+
+
+def open_data(config, workdir: Path, with_labels: bool = True) -> PolicyDataset:
+    """`config.data`'s episodes, with RA-BC's progress labels joined unless `with_labels` is off."""
     d = config.data
-    path = Path(d.path).expanduser()
-    path = path if path.is_absolute() else (workdir / path).resolve()
-    labels = label_path(config, workdir)
+    labels = label_path(config, workdir) if with_labels else None
     p = config.policy
-    return PolicyDataset.open(path, subset=d.get("subset", "") or None, labels=labels,
+    return PolicyDataset.open(data_path(config, workdir), subset=d.get("subset", "") or None, labels=labels,
                               label_key=d.get("label_key", "progress_sparse"), n_obs_steps=int(p.n_obs_steps),
                               horizon=int(p.horizon), n_action_steps=int(p.n_action_steps))
 
@@ -184,61 +198,151 @@ def _write_logs(workdir: Path, history: list[dict], evals: list[dict]) -> None:
         plotting._save(fig, workdir / "success_curve.png")
 
 
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_pack(configs, workdirs) -> None:
+    """Refuses runs trained together that differ in more than `PACKABLE`, read different data
+    directories, repeat a run or share a workdir; one line naming what differs."""
+    if not configs or len(configs) != len(workdirs):
+        raise ConfigError(f"a pack needs one workdir per config, got {len(configs)} configs and {len(workdirs)} workdirs")
+    flat = [_flat(c.to_dict()) for c in configs]
+    differ = sorted({k for f in flat[1:] for k in set(f) | set(flat[0])
+                     if k not in PACKABLE and f.get(k) != flat[0].get(k)})
+    if differ:
+        raise ConfigError(f"policy runs trained together may differ only in {', '.join(PACKABLE)}; "
+                          f"these differ: {', '.join(differ)}")
+    paths = sorted({str(data_path(c, w)) for c, w in zip(configs, workdirs)})
+    if len(paths) > 1:
+        raise ConfigError(f"policy runs trained together must read one dataset; data.path resolves to {', '.join(paths)}")
+    runs = [(int(c.seed), c.mode) + ((str(label_path(c, w)), c.data.get("label_key", "progress_sparse"))
+                                     if c.mode == "rabc" else ()) for c, w in zip(configs, workdirs)]
+    if len(set(runs)) < len(runs) or len({str(Path(w).resolve()) for w in workdirs}) < len(workdirs):
+        raise ConfigError(f"policy runs trained together must be distinct runs in distinct workdirs, got {runs}")
+
+
+# One jitted function for every pack of the process: packs of equal shapes (a sweep's, a
+# test's runs alone) share its compilation.
+_packed_update = jax.jit(jax.vmap(train_step), donate_argnums=0)
+
+
+def _as_weighted(learner: PolicyLearner) -> PolicyLearner:
+    """A BC learner in RA-BC form, so BC and RA-BC runs share one vmapped step (whose static mode
+    is one): kappa = -inf gives every item weight 1 (Eq. 7, r > kappa) and frozen statistics keep
+    their initial state, so the step computes and logs what BC does."""
+    if learner.mode == "rabc":
+        return learner
+    return learner.replace(mode="rabc", kappa=jnp.asarray(-np.inf, jnp.float32), frozen_stats=jnp.asarray(True))
+
+
+def _own(stacked, k: int, original: PolicyLearner) -> PolicyLearner:
+    """Run `k` of the stacked learner in its own form (mode, kappa and statistics flag of
+    `original`, which training never changes): what a run alone checkpoints and evaluates."""
+    return parallel.unstack(stacked, k).replace(mode=original.mode, kappa=original.kappa,
+                                                frozen_stats=original.frozen_stats)
+
+
 def train_and_evaluate(config, workdir: str) -> dict[str, float]:
-    workdir = Path(workdir)
+    """Trains and evaluates one policy into `workdir`; returns its final metrics."""
+    return train_and_evaluate_many([config], [workdir])[0]
+
+
+def train_and_evaluate_many(configs, workdirs) -> list[dict[str, float]]:
+    """Trains the policies of `configs`, which share data and model and differ only in
+    `PACKABLE`, as one stacked learner updated by one vmapped, jitted step; each writes into
+    its own workdir what a run alone writes.  Returns the metrics per run."""
+    workdirs = [Path(w) for w in workdirs]
+    check_pack(configs, workdirs)
     parallel.maybe_initialize_distributed()
-    check_workdir(config, workdir)
-    data = open_data(config, workdir)
-    kappa = resolve_kappa(config, data)
+    for c, w in zip(configs, workdirs):
+        check_workdir(c, w)
+    config = configs[0]
+    base = open_data(config, workdirs[0], with_labels=False)
+    joined: dict[tuple, PolicyDataset] = {}
+    datas = []
+    for c, w in zip(configs, workdirs):
+        labels = label_path(c, w)
+        key = (labels, c.data.get("label_key", "progress_sparse"))
+        if labels is not None and key not in joined:
+            joined[key] = base.with_labels(*key)
+        datas.append(base if labels is None else joined[key])
+    kappas = [resolve_kappa(c, d) for c, d in zip(configs, datas)]
     t = config.train
     batch_size, total = int(t.batch_size), int(t.num_steps)
     mesh = parallel.make_mesh()
     if batch_size % mesh.devices.size:
         raise ConfigError(f"train.batch_size={batch_size} is not divisible by the {mesh.devices.size} devices")
-    learner = PolicyLearner.create(
-        jax.random.key(int(config.seed)), config, data.obs_dim, data.action_dim, data.stats(), kappa=kappa,
-        global_deltas=data.global_deltas() if config.mode == "rabc" and config.rabc.statistics == "global" else None)
-    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(learner.params))
-    print(f"diffusion policy ({config.model.kind}, {config.mode}): {n_params / 1e6:.2f}M parameters, "
-          f"{data.num_episodes} episodes / {data.num_frames} frames of {data.path}"
+    stats = base.stats()
+    learners = [PolicyLearner.create(
+        jax.random.key(int(c.seed)), c, base.obs_dim, base.action_dim, stats, kappa=kappa,
+        global_deltas=d.global_deltas() if c.mode == "rabc" and c.rabc.statistics == "global" else None)
+        for c, d, kappa in zip(configs, datas, kappas)]
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(learners[0].params))
+    modes = "+".join(dict.fromkeys(c.mode for c in configs))
+    print(f"diffusion policy ({config.model.kind}, {modes}): {n_params / 1e6:.2f}M parameters"
+          + (f" x {len(configs)} runs trained together" if len(configs) > 1 else "")
+          + f", {base.num_episodes} episodes / {base.num_frames} frames of {base.path}"
           + (f" ({config.data.subset})" if config.data.get("subset", "") else "")
-          + (f", kappa {kappa:.4g}" if kappa is not None else "")
+          + "".join(f", kappa {k:.4g}" for k in dict.fromkeys(k for k in kappas if k is not None))
           + f"; {total} steps of batch {batch_size} on {mesh.devices.size} device(s)")
 
-    if not t.get("resume", True) and (workdir / "checkpoints").exists():
-        print(f"train.resume=False: deleting {workdir / 'checkpoints'} and starting over")
-        shutil.rmtree(workdir / "checkpoints")
-    ckpt = Checkpointer(workdir / "checkpoints")
-    ckpt.save_metadata({"kind": "diffusion_policy", "identity": _identity(config), "config": config.to_dict(),
-                        "obs_dim": data.obs_dim, "action_dim": data.action_dim, "kappa": kappa})
-    if ckpt.latest_step() is not None:
-        learner = ckpt.restore(learner)
-        print(f"resuming from step {int(learner.step)}")
-    learner = parallel.replicate(learner, mesh)
-    start = int(learner.step)
+    ckpts = []
+    for c, w, kappa in zip(configs, workdirs, kappas):
+        if not t.get("resume", True) and (w / "checkpoints").exists():
+            print(f"train.resume=False: deleting {w / 'checkpoints'} and starting over")
+            shutil.rmtree(w / "checkpoints")
+        ckpts.append(Checkpointer(w / "checkpoints"))
+        ckpts[-1].save_metadata({"kind": "diffusion_policy", "identity": _identity(c), "config": c.to_dict(),
+                                 "obs_dim": base.obs_dim, "action_dim": base.action_dim, "kappa": kappa})
+    resume = parallel.common_resume_step(ckpts, workdirs, PolicyTrainingError)
+    if resume is not None:
+        learners = [ckpt.restore(lrn, resume) for ckpt, lrn in zip(ckpts, learners)]
+        print(f"resuming from step {resume}")
+    weighted = any(c.mode == "rabc" for c in configs)
+    learner = parallel.replicate(parallel.stack([_as_weighted(l) if weighted else l for l in learners]), mesh)
+    start = int(resume or 0)
+
+    seeds = [int(c.seed) for c in configs]
+    zeros = np.zeros((batch_size,), np.float32)
+
+    def next_batch(step: int) -> dict:
+        # Batch `step` of a seed depends on (seed, step) only (what `PolicyDataset.sample` draws
+        # from that generator), so a resumed or packed run draws what it would have alone.
+        frames = {s: np.random.default_rng([s, step]).integers(0, base.num_frames, size=batch_size)
+                  for s in dict.fromkeys(seeds)}
+        rows = {s: base.batch_at(f) for s, f in frames.items()}
+        batch = {k: np.stack([rows[s][k] for s in seeds]) for k in ("obs", "action")}
+        if weighted:
+            batch["progress_delta"] = np.stack([zeros if d.deltas is None or c.mode != "rabc" else d.deltas[frames[s]]
+                                                for c, d, s in zip(configs, datas, seeds)])
+        return batch
 
     worlds = int(config.eval.worlds)  # 0: train only
     evaluator = make_evaluator(config, worlds) if worlds > 0 else None
     at_steps = [] if evaluator is None else sorted(
         {int(s) for s in config.eval.get("at_steps", ()) if 0 < int(s) <= total} | {total})
-    history_path = workdir / "train_history.json"
-    history = [h for h in (json.loads(history_path.read_text()) if history_path.exists() else []) if h["step"] <= start]
-    evals = [json.loads((workdir / f"eval_{s}.json").read_text()) for s in at_steps
-             if s <= start and (workdir / f"eval_{s}.json").exists()]
+    history_paths = [w / "train_history.json" for w in workdirs]
+    histories = [[h for h in (json.loads(p.read_text()) if p.exists() else []) if h["step"] <= start]
+                 for p in history_paths]
+    evals = [[json.loads((w / f"eval_{s}.json").read_text()) for s in at_steps
+              if s <= start and (w / f"eval_{s}.json").exists()] for w in workdirs]
 
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    writer = SummaryWriter(str(workdir / "tensorboard"))
+    writers = [SummaryWriter(str(w / "tensorboard")) for w in workdirs]
     log_every = max(1, int(t.log_every_steps))
-    rng = np.random.default_rng([int(config.seed), 0x5A3])
     timed = None
     bar = tqdm(total=total, initial=start, desc="policy", disable=not t.get("progress", True))
     for step in range(start, total):
-        # Batch `step` depends on (seed, step) only, so a resumed run draws what it would have.
-        batch = data.sample(np.random.default_rng([int(config.seed), step]), batch_size)
-        batch = {k: v for k, v in batch.items() if k in ("obs", "action", "progress_delta")}
-        learner, info = learner.update(parallel.shard_batch(batch, mesh))
+        learner, info = _packed_update(learner, parallel.shard_batch(next_batch(step), mesh, 1))
         done = step + 1
         bar.update(1)
         if timed is None:
@@ -246,41 +350,50 @@ def train_and_evaluate(config, workdir: str) -> dict[str, float]:
             timed = (done, time.time())
         save = done % int(t.checkpoint_every_steps) == 0 or done in at_steps
         if done % log_every == 0 or save:
-            scalars = {k: float(v) for k, v in jax.device_get(info).items()}
-            if not all(math.isfinite(v) for v in scalars.values()):
-                writer.close()
-                raise PolicyTrainingError(f"non-finite policy loss at step {done} ({scalars}); stopped. "
-                                          "Lower train.learning_rate or check the data.")
-            entry = {"step": done, **scalars}
-            if done > timed[0]:
-                entry["steps_per_s"] = (done - timed[0]) / max(1e-9, time.time() - timed[1])
-            for k, v in entry.items():
-                if k != "step":
-                    writer.add_scalar(k, v, done)
-            history.append(entry)
-            bar.set_postfix(loss=f"{scalars['loss']:.4f}")
+            per_run = jax.device_get(info)
+            for k, (w, writer, history) in enumerate(zip(workdirs, writers, histories)):
+                scalars = {key: float(v[k]) for key, v in per_run.items()}
+                if not all(math.isfinite(v) for v in scalars.values()):
+                    for wr in writers:
+                        wr.close()
+                    raise PolicyTrainingError(f"non-finite policy loss at step {done} in {w} ({scalars}); stopped. "
+                                              "Lower train.learning_rate or check the data.")
+                entry = {"step": done, **scalars}
+                if done > timed[0]:
+                    entry["steps_per_s"] = (done - timed[0]) / max(1e-9, time.time() - timed[1])
+                for key, v in entry.items():
+                    if key != "step":
+                        writer.add_scalar(key, v, done)
+                history.append(entry)
+            bar.set_postfix(loss=f"{float(per_run['loss'][0]):.4f}")
             if save:
-                ckpt.save(done, jax.device_get(learner))
-                atomic_write_json(history_path, history)
+                host = jax.device_get(learner)
+                for k, (ckpt, path, history) in enumerate(zip(ckpts, history_paths, histories)):
+                    ckpt.save(done, _own(host, k, learners[k]))
+                    atomic_write_json(path, history)
             if done in at_steps:
-                summary = _evaluate(config, evaluator, learner, done, workdir)
-                evals.append(summary)
-                for k in ("success_rate", "return_mean"):
-                    if k in summary:
-                        writer.add_scalar(f"eval/{k}", summary[k], done)
-                print(f"step {done}: success {summary['success_rate']:.3f} "
-                      f"[{summary['success_rate_lo']:.3f}, {summary['success_rate_hi']:.3f}] "
-                      f"over {summary['n_worlds']} worlds")
+                for k, (c, w, writer) in enumerate(zip(configs, workdirs, writers)):
+                    summary = _evaluate(c, evaluator, _own(learner, k, learners[k]), done, w)
+                    evals[k].append(summary)
+                    for key in ("success_rate", "return_mean"):
+                        if key in summary:
+                            writer.add_scalar(f"eval/{key}", summary[key], done)
+                    print(f"step {done}{f' ({w.name})' if len(configs) > 1 else ''}: success "
+                          f"{summary['success_rate']:.3f} [{summary['success_rate_lo']:.3f}, "
+                          f"{summary['success_rate_hi']:.3f}] over {summary['n_worlds']} worlds")
             timed = (done, time.time())
     bar.close()
-    writer.close()
-    ckpt.close()
-    atomic_write_json(history_path, history)
-    _write_logs(workdir, history, evals)
-    last = evals[-1] if evals else {}
-    metrics = {"steps": float(int(learner.step)), "kappa": float(kappa) if kappa is not None else float("nan")}
-    metrics.update({k: float(v) for k, v in (history or [{}])[-1].items() if k != "step"})
-    for e in evals:
-        metrics[f"success_rate@{e['step']}"] = float(e["success_rate"])
-    metrics.update({f"eval_{k}": float(v) for k, v in last.items() if isinstance(v, (int, float))})
-    return metrics
+    results = []
+    for k, (w, kappa) in enumerate(zip(workdirs, kappas)):
+        writers[k].close()
+        ckpts[k].close()
+        atomic_write_json(history_paths[k], histories[k])
+        _write_logs(w, histories[k], evals[k])
+        metrics = {"steps": float(int(learner.step[k])), "kappa": float(kappa) if kappa is not None else float("nan")}
+        metrics.update({key: float(v) for key, v in (histories[k] or [{}])[-1].items() if key != "step"})
+        for e in evals[k]:
+            metrics[f"success_rate@{e['step']}"] = float(e["success_rate"])
+        last = evals[k][-1] if evals[k] else {}
+        metrics.update({f"eval_{key}": float(v) for key, v in last.items() if isinstance(v, (int, float))})
+        results.append(metrics)
+    return results

@@ -42,6 +42,8 @@ from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.sarm_learner import count_params
 
+stack, unstack = parallel.stack, parallel.unstack
+
 
 class TrainingError(RuntimeError):
     pass
@@ -91,14 +93,7 @@ def _holdout_batch(config, data, spec: WindowSpec, texts, batch_size: int):
 
 
 def _resume_step(ckpts: list[Checkpointer], workdirs: list[Path]) -> int | None:
-    """The step every model of a pack resumes from (None: they all start anew); refuses a pack
-    whose workdirs hold checkpoints of different steps, naming them."""
-    steps = [c.latest_step() for c in ckpts]
-    if len(set(steps)) > 1:
-        found = ", ".join(f"{w}: {'none' if s is None else f'step {s}'}" for w, s in zip(workdirs, steps))
-        raise TrainingError(f"the runs trained together must resume from the same step; their latest checkpoints"
-                            f" differ ({found}); run them one by one, or with train.resume=False")
-    return steps[0]
+    return parallel.common_resume_step(ckpts, workdirs, TrainingError)
 
 
 def _history_until(path: Path, step: int) -> list[dict]:
@@ -107,22 +102,8 @@ def _history_until(path: Path, step: int) -> list[dict]:
     return [h for h in history if h["step"] <= step]
 
 
-def stack(trees):
-    """Pytrees of the same structure stacked along a new leading axis (one entry per model).
-
-    The first tree's static fields are kept: learners of configs that differ only in the seed
-    hold equal models, and optimizers built alike (distinct objects of the same function)."""
-    leaves = [jax.tree.leaves(t) for t in trees]
-    return jax.tree.unflatten(jax.tree.structure(trees[0]), [jnp.stack(x) for x in zip(*leaves)])
-
-
 def _stack_host(batches: list[dict]) -> dict:
     return {k: np.stack([np.asarray(b[k]) for b in batches]) for k in batches[0]}
-
-
-def unstack(tree, k: int):
-    """Entry `k` of a stacked pytree."""
-    return jax.tree.map(lambda x: x[k], tree)
 
 
 # What the device gather reads of a sampler batch (the rest only describes it).
