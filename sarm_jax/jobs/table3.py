@@ -9,6 +9,9 @@ Per task of `config.tasks` (cube_lift, unload2, unload3), under <workdir>/<task>
                        data/<set>/progress/<rm>.npz);
   <method>/seed<k>/    the policy runs (configs/policy_sim.py): BC on all data, BC on the
                        duration-filtered subset, RA-BC with ReWiND progress, RA-BC with SARM.
+                       Runs over the same data train together as one pack
+                       (`policy.train.train_and_evaluate_many`): BC on all data and both
+                       RA-BC methods x seeds in one, the filtered subset's seeds in another.
 A stage whose metrics.json exists is not run again, so the job continues where it stopped (on a
 GPU machine that starts empty, rerun the same command with the same workdir).
 <workdir>/table3.csv and table3.md: per task and method, success at each evaluation step
@@ -71,10 +74,27 @@ def policy_config(config, task: str, method: str, seed: int, labels: Path | None
     c = load_config(f"{REPO / 'configs/policy_sim.py'}:{','.join(a for a in arg if a)}")
     c.seed = int(seed)
     c.data.path = str(config.root / task / "data" / c.data.name)
+    c.packed_job = "sarm_jax.jobs.train_policy:run_many"
     if labels is not None:
         c.data.labels = str(labels)
         c.data.label_key = m["label_key"]
     return _apply(c, config.get("policy_overrides", {}))
+
+
+def _train_policies(runs: list[tuple[str, ml_collections.ConfigDict, Path]]) -> None:
+    """Trains the unfinished runs of (name, config, workdir), those over the same data and model
+    together as one pack."""
+    from sarm_jax.launcher import METRICS_FILE, run_jobs_together
+    from sarm_jax.policy.train import pack_key
+
+    packs: dict[str, list] = {}
+    for name, c, w in runs:
+        if not (w / METRICS_FILE).exists():
+            packs.setdefault(pack_key(c), []).append((name, c, w))
+    for pack in packs.values():
+        names, configs, workdirs = zip(*pack)
+        print("== " + ", ".join(str(w) for w in workdirs))
+        run_jobs_together(configs, workdirs, names)
 
 
 def label_config(config, checkpoint: Path, dataset: Path, name: str) -> ml_collections.ConfigDict:
@@ -96,13 +116,14 @@ def run_task(config, task: str, root: Path) -> None:
         _stage(reward_config(config, task, kind), root / f"reward_{kind}")
         _stage(label_config(config, root / f"reward_{kind}", dataset, kind), root / f"label_{kind}")
         labels[kind] = dataset / "progress" / f"{kind}.npz"
+    runs = []
     for method in config.methods:
         m = METHODS[method]
         if m["mode"] == "rabc" and m["reward"] not in labels:
             continue
-        for seed in config.seeds:
-            _stage(policy_config(config, task, method, seed, labels.get(m.get("reward"))),
-                   root / method / f"seed{seed}")
+        runs += [(f"{task}/{method}/seed{seed}", policy_config(config, task, method, seed, labels.get(m.get("reward"))),
+                  root / method / f"seed{seed}") for seed in config.seeds]
+    _train_policies(runs)
 
 
 def collect(root: Path) -> list[dict]:

@@ -48,7 +48,9 @@ from sarm_jax.policy.learner import PolicyLearner, train_step
 # Fields whose change makes a workdir's checkpoint another experiment (resume refused).
 IDENTITY = ("mode", "policy", "model", "diffusion", "rabc", "data.path", "data.subset", "data.labels",
             "data.label_key", "task", "seed")
-# What runs trained together may differ in: the seed, and what sets each sample's weight.
+# What runs trained together may differ in: the seed, and what sets each sample's weight.  A
+# `data.subset` is other data, not a weighting: as a 0/1 weight over the all-data stream, a run on
+# the fastest 10% of the successful episodes would keep a few percent of each batch.
 PACKABLE = ("seed", "mode", "data.labels", "data.label_key")
 
 
@@ -206,6 +208,12 @@ def _flat(tree: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def pack_key(config) -> str:
+    """What runs trained together share: the config without its `PACKABLE` fields."""
+    return json.dumps({k: v for k, v in _flat(config.to_dict()).items() if k not in PACKABLE}, sort_keys=True,
+                      default=str)
 
 
 def check_pack(configs, workdirs) -> None:

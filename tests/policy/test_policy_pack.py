@@ -111,8 +111,11 @@ def test_runs_trained_together_equal_runs_alone(data, tmp_path):
     assert packed[0]["rabc_count"] == 0 and packed[1]["rabc_count"] == packed[2]["rabc_count"] == 32
     assert 0 < packed[1]["weight_mean"] < 1 and packed[1]["rabc_mu"] != packed[2]["rabc_mu"]
     assert float(_final(configs[0], tmp_path / "packed0").kappa) == 1.0  # BC's own form is checkpointed
-    # Runs of one seed trained on the same batches; the seeds on different ones.
-    assert packed[0]["bc_loss"] != packed[3]["bc_loss"]
+    # Runs of one seed start from the same parameters and draw the same batch and noise, so their
+    # first unweighted losses agree; the other seed's differ.
+    first = [json.loads((tmp_path / f"packed{k}" / "train_history.json").read_text())[0]["bc_loss"] for k in range(4)]
+    assert first[0] == pytest.approx(first[1], rel=1e-6) and first[2] == pytest.approx(first[3], rel=1e-6)
+    assert abs(first[0] - first[3]) > 1e-3
 
 
 def test_a_pack_refuses_runs_that_differ_beyond_seed_and_weighting(data, tmp_path):
@@ -131,3 +134,30 @@ def test_a_pack_refuses_runs_that_differ_beyond_seed_and_weighting(data, tmp_pat
     with pytest.raises(ConfigError, match=r"must be distinct runs in distinct workdirs, got \[\(0, 'bc'\), \(0, 'bc'\)\]"):
         train_and_evaluate_many([a, run_config(path, "bc", 0)], [tmp_path / "a", tmp_path / "b"])
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_table3_packs_all_data_runs_apart_from_the_filtered_subset(tmp_path, monkeypatch):
+    """Table 3's policy runs of one task form two packs: BC on all data and both RA-BC methods
+    x seeds over the all-data stream, and the filtered subset's seeds, which are other data."""
+    from sarm_jax import launcher
+    from sarm_jax.configlib import load_config
+    from sarm_jax.jobs import table3
+    from sarm_jax.policy.train import check_pack
+
+    config = load_config(f"{table3.REPO}/configs/table3.py:smoke")
+    config.root = tmp_path
+    labels = {"rewind": tmp_path / "rewind.npz", "sarm": tmp_path / "sarm.npz"}
+    for p in labels.values():
+        p.write_bytes(b"")
+    runs = [(f"{m}/seed{s}", table3.policy_config(config, "cube_lift", m, s, labels.get(table3.METHODS[m].get("reward"))),
+             tmp_path / m / f"seed{s}") for m in table3.METHODS for s in (0, 1)]
+    calls = []
+    monkeypatch.setattr(launcher, "run_jobs_together", lambda cs, ws, ns: calls.append((list(ns), cs, ws)))
+    table3._train_policies(runs)
+    assert [names for names, _, _ in calls] == [
+        ["BC_all/seed0", "BC_all/seed1", "RABC_ReWiND/seed0", "RABC_ReWiND/seed1", "RABC_SARM/seed0",
+         "RABC_SARM/seed1"],
+        ["BC_filtered/seed0", "BC_filtered/seed1"]]
+    for _, configs, workdirs in calls:
+        check_pack(configs, workdirs)
+        assert {c.packed_job for c in configs} == {"sarm_jax.jobs.train_policy:run_many"}
