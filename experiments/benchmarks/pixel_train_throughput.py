@@ -37,7 +37,7 @@ from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.jobs.train_reward import prepare_dataset
 from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.model import RewardModel
-from sarm_jax.reward.train import stack, training_step
+from sarm_jax.reward.train import training_step
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
     inputs = WindowInputs(data, data.train, texts, config.encoder.kind)
     for m in sorted({1, *args.seeds}):
         step, tables, next_batch = training_step(inputs, samplers[:m], batch_size, 0)
-        state["l"] = parallel.replicate(stack(learners[:m]), mesh)
+        state["l"] = parallel.replicate(parallel.stack(learners[:m]), mesh)
         fixed = parallel.shard_batch(next_batch(0), mesh, 1)
 
         def device_loop(i, step=step, tables=tables, next_batch=next_batch):

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax import parallel, plotting
@@ -41,8 +40,6 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.sarm_learner import count_params
-
-stack, unstack = parallel.stack, parallel.unstack
 
 
 class TrainingError(RuntimeError):
@@ -218,7 +215,7 @@ def train_and_evaluate_seeds(configs, workdirs) -> list[dict[str, float]]:
     if resume is not None:
         learners = [ckpt.restore(lrn, resume) for ckpt, lrn in zip(ckpts, learners)]
         print(f"resumed from the checkpoint{'s' if len(ckpts) > 1 else ''} at step {resume}")
-    learner = parallel.replicate(stack(learners), mesh)
+    learner = parallel.replicate(parallel.stack(learners), mesh)
     start = int(resume or 0)
     update, tables, next_batch = training_step(inputs_fn, samplers, local, offset)
     eval_step = jax.jit(jax.vmap(lambda l, b: l.evaluate(b)))
@@ -269,7 +266,7 @@ def train_and_evaluate_seeds(configs, workdirs) -> list[dict[str, float]]:
             if save:
                 host = jax.device_get(learner)
                 for k, (ckpt, path, history) in enumerate(zip(ckpts, history_paths, histories)):
-                    ckpt.save(done, unstack(host, k))
+                    ckpt.save(done, parallel.unstack(host, k))
                     atomic_write_json(path, history)
                 last_good = done
             timed = (done, time.time())
@@ -281,7 +278,7 @@ def train_and_evaluate_seeds(configs, workdirs) -> list[dict[str, float]]:
         writers[k].close()
         atomic_write_json(history_paths[k], histories[k])
         _curve_plot(w, histories[k])
-        own = unstack(learner, k)
+        own = parallel.unstack(learner, k)
         # The last logged metrics, and the evaluators' once training is complete.
         metrics = {"steps": float(int(own.step)), **{key: v for key, v in (histories[k] or [{}])[-1].items()
                                                       if key != "step"}}
