@@ -13,7 +13,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: demo test setup lock system-deps clean
 
-# Main job (about 25 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
+# Main job (about 10 min on 2 CPU cores): annotations -> labels; MJX cube-lift data ->
 # SARM and ReWiND trained and evaluated (pictures); per-frame progress labels; then the
 # short table (table1.md; every metric in summary.csv and table1.csv) and what it can decide.
 demo: $(STAMP)
