@@ -15,6 +15,7 @@ memory the OS reports available.
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Mapping, Sequence
 
@@ -36,43 +37,34 @@ def free_bytes(device=None) -> int:
     return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
 
 
-def num_rows(store) -> int:
-    return int(store.num_rows)
-
-
-def row_bytes(store, cameras: Sequence[str]) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Per-row shape and dtype of each array `store.gather` serves."""
+def _row_layout(store, cameras: Sequence[str]) -> tuple[dict[str, tuple[tuple[int, ...], np.dtype]], int]:
+    """Per-row shape and dtype of each array `store.gather` serves, and a row's bytes in all."""
     one = store.gather(np.zeros((1,), np.int64), cameras)
-    return {k: (np.asarray(v).shape[1:], np.asarray(v).dtype) for k, v in one.items()}
+    layout = {k: (np.asarray(v).shape[1:], np.asarray(v).dtype) for k, v in one.items()}
+    return layout, sum(int(np.prod(s)) * np.dtype(d).itemsize for s, d in layout.values())
 
 
 def store_nbytes(store, cameras: Sequence[str]) -> int:
-    layout = row_bytes(store, cameras)
-    per_row = sum(int(np.prod(s)) * np.dtype(d).itemsize for s, d in layout.values())
-    return per_row * num_rows(store)
+    return _row_layout(store, cameras)[1] * int(store.num_rows)
 
 
-@jax.jit
+@functools.partial(jax.jit, donate_argnums=0)
 def _write(buffer, part, start):
     return jax.lax.dynamic_update_slice_in_dim(buffer, part, start, axis=0)
-
-
-_write_donated = jax.jit(_write.__wrapped__, donate_argnums=0)
 
 
 def upload(store, cameras: Sequence[str], sharding=None) -> dict[str, jax.Array]:
     """Every row of `store` on the device(s) of `sharding` (default: the first device), one
     array per key of `store.gather`, filled chunk by chunk."""
-    n = num_rows(store)
-    layout = row_bytes(store, cameras)
-    per_row = max(1, sum(int(np.prod(s)) * np.dtype(d).itemsize for s, d in layout.values()))
-    chunk = max(1, _CHUNK_BYTES // per_row)
+    n = int(store.num_rows)
+    layout, per_row = _row_layout(store, cameras)
+    chunk = max(1, _CHUNK_BYTES // max(1, per_row))
     put = (lambda x: jax.device_put(x, sharding)) if sharding is not None else jax.device_put
     out = {k: put(np.zeros((n,) + s, d)) for k, (s, d) in layout.items()}
     for start in range(0, n, chunk):
         part = store.gather(np.arange(start, min(n, start + chunk), dtype=np.int64), cameras)
         for k, v in part.items():
-            out[k] = _write_donated(out[k], put(np.asarray(v, layout[k][1])), np.int32(start))
+            out[k] = _write(out[k], put(np.asarray(v, layout[k][1])), np.int32(start))
     return out
 
 
@@ -84,7 +76,6 @@ class DeviceTables:
         self.fraction = float(fraction)
         self.sharding = sharding
         self.arrays: dict[str, dict[str, jax.Array]] = {}
-        self.rows: dict[str, int] = {}
 
     @property
     def nbytes(self) -> int:
@@ -98,12 +89,10 @@ class DeviceTables:
             return False
         for name, store in new.items():
             self.arrays[name] = upload(store, self.cameras, self.sharding)
-            self.rows[name] = num_rows(store)
         return True
 
     def drop(self, name: str) -> None:
         self.arrays.pop(name, None)
-        self.rows.pop(name, None)
 
     def holds(self, names) -> bool:
         return all(n in self.arrays for n in names)
