@@ -58,6 +58,9 @@ def reward_config() -> ml_collections.ConfigDict:
     c.model.head_dim = 512  # [paper]
     c.model.dropout = 0.1
     c.model.stage_conditioning_gt_prob = 0.75  # the subtask model sees the true stage this often
+    # [ours] Evaluate, label and checkpoint-serve an EMA of the parameters with this decay
+    # (warmed up over the first steps, see reward/sarm_learner.py:update_ema); 0: the raw ones.
+    c.model.ema_decay = 0.0
 
     c.train = ml_collections.ConfigDict()
     c.train.learning_rate = 5e-5  # [paper] AdamW
@@ -67,6 +70,9 @@ def reward_config() -> ml_collections.ConfigDict:
     c.train.max_steps = -1  # > 0: overrides epochs
     c.train.warmup_fraction = 0.05  # [ours] linear warmup, then cosine decay to 1% (the paper names neither)
     c.train.grad_clip_norm = 1.0  # [ours] global-norm clipping (not in the paper); 0: none
+    # [ours] Pixel encoders: each training window's frames are shifted by up to this many
+    # pixels (pad-and-crop, one offset per window and camera, as DrQ); 0: none.
+    c.train.random_shift = 0
     c.train.log_every_steps = 50
     c.train.eval_every_steps = 500
     c.train.checkpoint_every_steps = 1000

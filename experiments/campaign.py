@@ -52,6 +52,7 @@ TABLES = {
     "table1_cube_lift_smoke": _table("table1", "smoke", 2, "SARM", "Table 1, cube-lift, smoke size"),
     "table1_cube_lift_pixels": _table("table1", "resolution=64", 5, "SARM", "Table 1, cube-lift, pixels"),
     "table1_unload_pixels": _table("table1", "unload", 5, "SARM", "Table 1, unload, pixels"),
+    "recipe_cube_lift_pixels": _table("recipe", "resolution=64", 5, "SARM", "Training recipe, cube-lift, pixels"),
     "frame_gap_cube_lift_pixels": _table("frame_gap", "resolution=64", 3, "gap1", "Frame gap, cube-lift, pixels"),
     "layers_cube_lift_pixels": _table("layers", "resolution=64", 3, "layers4", "Layers, cube-lift, pixels"),
     "observation_steps_cube_lift_pixels": _table("observation_steps", "resolution=64", 3, "steps8",

@@ -32,7 +32,10 @@ Sweeps:
                      over seeds (notebooks/02_table1.ipynb).
   frame_gap          gap between observation steps: half, the base's, double (the recipe's 30:
                      15 / 30 / 60 frames; a base gap of 1, the simulated cube-lift's: 1 / 2 / 4).
-  layers             4 / 8 (paper default) / 12 transformer layers.
+  recipe             the base recipe beside a learning rate of 1e-4, 4 epochs, an EMA of the
+                     parameters (decay 0.999), frame shifts of up to 4 pixels; ReWiND at 1e-4
+                     and at 4 epochs (pixel bases: configs/sim_sarm.py).
+  layers             2 / 4 / 8 (paper default) / 12 transformer layers.
   observation_steps  4 / 8 / 12 steps over the base's window span (steps x gap; the recipe's
                      8 x 30 = 8 s at 30 fps: gap 60 / 30 / 20), gaps rounded, at least 1.
   joint_state        with and without the joint-state token.
@@ -59,7 +62,18 @@ SWEEPS = {
         ("wo_rewind", {"window.rewind_prob": 0.0}),
         ("SARM_VB", {"eval.brightness": 0.3, "eval.checkpoint": "../SARM"}),
     ],
-    "layers": [(f"layers{n}", {"model.num_layers": n}) for n in (4, 8, 12)],
+    # Training-recipe changes that may make a pixel SARM train the same way every seed, each
+    # against the base recipe, and ReWiND given the same care.
+    "recipe": [
+        ("SARM", {}),
+        ("lr1e-4", {"train.learning_rate": 1e-4}),
+        ("epochs4", {"train.epochs": 4}),
+        ("ema", {"model.ema_decay": 0.999}),
+        ("shift4", {"train.random_shift": 4}),
+        ("ReWiND_lr1e-4", {"model.kind": "rewind", "train.learning_rate": 1e-4}),
+        ("ReWiND_epochs4", {"model.kind": "rewind", "train.epochs": 4}),
+    ],
+    "layers": [(f"layers{n}", {"model.num_layers": n}) for n in (2, 4, 8, 12)],
     "joint_state": [("joint_state", {"data.use_joint_state": True}),
                     ("vision_only", {"data.use_joint_state": False})],
     "wrist_cameras": [("top_only", {"data.cameras": ("top",)}),

@@ -69,6 +69,7 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("train.weight_decay", non_negative()),
     ("train.warmup_fraction", fraction()),
     ("train.grad_clip_norm", non_negative()),  # 0: no clipping
+    ("train.random_shift", integer(0)),
     ("train.log_every_steps", integer(1)),
     ("train.eval_every_steps", integer(1)),
     ("train.checkpoint_every_steps", integer(1)),
@@ -86,6 +87,7 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("model.head_dim", integer(1)),
     ("model.dropout", fraction(below_one=True)),  # a rate of 1 zeroes every activation
     ("model.stage_conditioning_gt_prob", fraction()),
+    ("model.ema_decay", fraction(below_one=True)),
     ("encoder.image_size", integer(1)),
     ("encoder.hidden_dim", integer(1)),
     # Policy training and MJX evaluation (configs/policy_sim.py, configs/raql.py).

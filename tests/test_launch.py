@@ -152,7 +152,8 @@ def test_sweep_variant_with_unknown_field_is_rejected():
 
 @pytest.mark.parametrize("name,key,values", [
     ("frame_gap", "window.frame_gap", [15, 30, 60]),
-    ("layers", "model.num_layers", [4, 8, 12]),
+    ("layers", "model.num_layers", [2, 4, 8, 12]),
+    ("recipe", "train.learning_rate", [5e-5, 1e-4, 5e-5, 5e-5, 5e-5, 1e-4, 5e-5]),
     ("joint_state", "data.use_joint_state", [True, False]),
     ("wrist_cameras", "data.cameras", [("top",), ("top", "left_wrist", "right_wrist")]),
     ("observation_steps", "window.observation_steps", [4, 8, 12]),
@@ -188,6 +189,17 @@ def test_sweeps_module_needs_exactly_one_sweep_name(arg):
         configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{arg}" if arg else str(REPO / "experiments/sweeps.py"))
 
 
+def test_recipe_sweep_changes_one_setting_per_arm_over_the_pixel_base():
+    c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:recipe,base=configs/sim_sarm.py,base_arg=smoke")
+    v = dict(launcher.sweep_variants(c))
+    base = v["SARM"]
+    assert base.model.ema_decay == 0.0 and base.train.random_shift == 0 and base.train.epochs == 2
+    assert v["ema"].model.ema_decay == 0.999 and v["shift4"].train.random_shift == 4
+    assert v["epochs4"].train.epochs == 4 and v["lr1e-4"].train.learning_rate == 1e-4
+    assert v["ReWiND_lr1e-4"].model.kind == v["ReWiND_epochs4"].model.kind == "rewind"
+    assert {x.data.datasets.sparse.path for x in v.values()} == {"../data/sparse"}
+
+
 def test_table1_sweep_shares_the_generated_data():
     c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:table1,base=configs/sim_sarm.py,base_arg=smoke")
     variants = dict(launcher.sweep_variants(c))
@@ -200,7 +212,7 @@ def test_table1_sweep_shares_the_generated_data():
 def test_ablations_over_a_generating_base_share_its_data_and_the_recipe_keeps_its_paths():
     c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:layers,base=configs/sim_sarm.py,base_arg=smoke,seeds=2")
     variants = dict(launcher.sweep_variants(c))
-    assert list(variants) == [f"layers{n}_seed{k}" for n in (4, 8, 12) for k in (0, 1)]
+    assert list(variants) == [f"layers{n}_seed{k}" for n in (2, 4, 8, 12) for k in (0, 1)]
     assert {v.data.datasets.dense.path for v in variants.values()} == {"../data/dense"}
     assert {v.eval.rollouts.path for v in variants.values()} == {"../data/rollouts"}
     recipe = configlib.load_config(str(REPO / "configs/tshirt_sarm.py"))

@@ -184,6 +184,8 @@ def as_tree_layout(learner):
                              is_leaf=layout.is_stored)
     # A kept compute-dtype copy is derived from the parameters: not saved, made again by as_layout.
     copy = {"compute_copy": None} if getattr(learner, "compute_copy", None) is not None else {}
+    if getattr(learner, "ema_params", None) is not None:
+        copy["ema_params"] = layout.unravel(learner.ema_params)
     return learner.replace(params=layout.unravel(learner.params), opt_state=opt_state, layout=None, **copy)
 
 
@@ -205,6 +207,8 @@ def as_layout(learner, layout: PackedLayout | PairedLayout | None):
     opt_state = jax.tree.map(lambda x: layout.ravel(x, _one_dtype(x)) if is_params(x) else x, learner.opt_state,
                              is_leaf=is_params)
     stored = learner.replace(params=layout.ravel(learner.params), opt_state=opt_state, layout=layout)
+    if getattr(learner, "ema_params", None) is not None:
+        stored = stored.replace(ema_params=layout.ravel(learner.ema_params))
     if getattr(learner, "grad_dtype", None) is not None:
         stored = stored.replace(compute_copy=compute_copy(stored.params, layout, stored.grad_dtype))
     return stored

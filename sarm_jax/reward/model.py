@@ -90,11 +90,15 @@ class RewardModel:
                             mu_dtype=jnp.bfloat16 if bf16 else None)
         key = jax.random.PRNGKey(self.config.seed)
         m = self.config.model
+        # Checkpoints written before these fields kept no EMA and shifted no frames.
+        extra = {"ema_decay": float(m.get("ema_decay", 0.0)),
+                 "random_shift": int(t.get("random_shift", 0))}
         if self.kind == "rewind":
             from sarm_jax.reward.rewind import ReWiNDLearner
-            return ReWiNDLearner.create(key, example, backbone, tx, m.head_dim, m.head_layers, packed=on_gpu())
+            return ReWiNDLearner.create(key, example, backbone, tx, m.head_dim, m.head_layers, packed=on_gpu(),
+                                        **extra)
         return SARMLearner.create(key, example, self.num_stages, self.priors, backbone, tx, m.head_dim,
-                                  m.head_layers, m.stage_conditioning_gt_prob, fused=on_gpu())
+                                  m.head_layers, m.stage_conditioning_gt_prob, fused=on_gpu(), **extra)
 
     def metadata(self, example: dict, total_steps: int) -> dict:
         return {

@@ -18,7 +18,7 @@ import optax
 from sarm_jax.models.param_storage import PackedLayout, param_tree, store
 from sarm_jax.models.transformer import MLPHead
 from sarm_jax.reward.sarm import backbone_module
-from sarm_jax.reward.sarm_learner import INPUT_KEYS, gradient_step, masked_mean
+from sarm_jax.reward.sarm_learner import INPUT_KEYS, gradient_step, inference_params, initial_ema, masked_mean
 
 
 class ReWiNDModel(nn.Module):
@@ -40,11 +40,15 @@ class ReWiNDLearner(struct.PyTreeNode):
     model: ReWiNDModel = struct.field(pytree_node=False)
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     layout: PackedLayout | None = struct.field(pytree_node=False, default=None)
+    ema_params: Any = None  # as SARMLearner's
+    ema_decay: float = struct.field(pytree_node=False, default=0.0)
+    random_shift: int = struct.field(pytree_node=False, default=0)
 
     @classmethod
     def create(cls, rng, example_inputs, backbone: dict, tx, head_dim: int = 512, head_layers: int = 2,
-               packed: bool = False):
-        """`packed`: the small tensors in one vector (`PackedLayout`; the GPU path)."""
+               packed: bool = False, ema_decay: float = 0.0, random_shift: int = 0):
+        """`packed`: the small tensors in one vector (`PackedLayout`; the GPU path); `ema_decay`
+        and `random_shift` as `SARMLearner.create`'s."""
         model = ReWiNDModel(dict(backbone), head_dim, head_layers)
         r_init, rng = jax.random.split(rng)
         inputs = {k: jnp.asarray(v) for k, v in example_inputs.items() if k in INPUT_KEYS}
@@ -52,10 +56,12 @@ class ReWiNDLearner(struct.PyTreeNode):
         layout = None
         if packed:
             params, layout = store(params)
-        return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx, layout)
+        return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, model, tx, layout,
+                   initial_ema(params, ema_decay), float(ema_decay), int(random_shift))
 
     def param_tree(self, params=None):
-        return param_tree(self.params if params is None else params, self.layout)
+        """The parameter pytree of `params` (default: the ones inference uses)."""
+        return param_tree(inference_params(self) if params is None else params, self.layout)
 
     def loss(self, params, batch, rng, deterministic: bool = False):
         inputs = {k: batch[k] for k in INPUT_KEYS if k in batch}
@@ -75,6 +81,6 @@ class ReWiNDLearner(struct.PyTreeNode):
         return self.predict(inputs)["progress"][None]
 
     def evaluate(self, batch) -> dict:
-        _, info = self.loss(self.params, batch, jax.random.PRNGKey(0), deterministic=True)
+        _, info = self.loss(inference_params(self), batch, jax.random.PRNGKey(0), deterministic=True)
         info["progress_mse_inference"] = info["progress_mse"]
         return info

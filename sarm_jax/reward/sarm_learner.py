@@ -27,6 +27,7 @@ import numpy as np
 import optax
 
 from sarm_jax.models.param_storage import PairedLayout, compute_copy, large_in, param_tree, store
+from sarm_jax.reward.augment import random_shift
 from sarm_jax.reward.sarm import StageModel, SubtaskModel, predict_progress
 
 INPUT_KEYS = ("frames", "env_state", "text", "text_id", "state", "mask", "protocol")
@@ -67,13 +68,19 @@ class SARMLearner(struct.PyTreeNode):
     layout: PairedLayout | None = struct.field(pytree_node=False, default=None)  # set: fused
     grad_dtype: Any = struct.field(pytree_node=False, default=None)  # of the large matrices' gradients
     compute_copy: Any = None  # the packed matrices in grad_dtype, kept between steps
+    ema_params: Any = None  # an exponential moving average of `params` (same layout), when kept
+    ema_decay: float = struct.field(pytree_node=False, default=0.0)
+    random_shift: int = struct.field(pytree_node=False, default=0)  # pixels, training windows only
 
     @classmethod
     def create(cls, rng, example_inputs: dict, num_stages: Sequence[int], priors, backbone: dict,
                tx: optax.GradientTransformation, head_dim: int = 512, head_layers: int = 2,
-               gt_stage_prob: float = 0.75, fused: bool = False) -> "SARMLearner":
+               gt_stage_prob: float = 0.75, fused: bool = False, ema_decay: float = 0.0,
+               random_shift: int = 0) -> "SARMLearner":
         """`fused`: the GPU step (see the module docstring); the gradients of its large matrices
-        come in the backbone's compute dtype when that is not float32 (the same values)."""
+        come in the backbone's compute dtype when that is not float32 (the same values).
+        `ema_decay` > 0 keeps an EMA of the parameters that inference and evaluation use
+        (`update_ema`); `random_shift` shifts training frames (`augment.random_shift`)."""
         num_stages = tuple(int(k) for k in num_stages)
         stage_model = StageModel(num_stages, dict(backbone), head_dim, head_layers)
         subtask_model = SubtaskModel(num_stages, dict(backbone), head_dim, head_layers)
@@ -91,15 +98,17 @@ class SARMLearner(struct.PyTreeNode):
             grad_dtype = None if dtype == jnp.float32 else dtype
         copy = compute_copy(params, layout, grad_dtype) if layout is not None else None
         return cls(jnp.zeros((), jnp.int32), params, tx.init(params), rng, jnp.asarray(priors, jnp.float32),
-                   stage_model, subtask_model, tx, gt_stage_prob, layout, grad_dtype, copy)
+                   stage_model, subtask_model, tx, gt_stage_prob, layout, grad_dtype, copy,
+                   initial_ema(params, ema_decay), float(ema_decay), int(random_shift))
 
     @property
     def fused(self) -> bool:
         return self.layout is not None
 
     def param_tree(self, params=None):
-        """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: this learner's)."""
-        return param_tree(self.params if params is None else params, self.layout)
+        """The parameter pytree {"stage": ..., "subtask": ...} of `params` (default: the ones
+        inference uses, `inference_params`)."""
+        return param_tree(inference_params(self) if params is None else params, self.layout)
 
     def _forward(self, params, inputs, targets, rng, deterministic: bool):
         """(stage logits, tau) of the per-model parameter tree, the two models in sequence."""
@@ -222,10 +231,35 @@ class SARMLearner(struct.PyTreeNode):
         return progress.reshape((heads, b) + progress.shape[1:])
 
     def evaluate(self, batch) -> dict:
-        _, info = self.loss(self.params, batch, jax.random.PRNGKey(0), deterministic=True)
+        _, info = self.loss(inference_params(self), batch, jax.random.PRNGKey(0), deterministic=True)
         pred = self.predict(batch)
         info["progress_mse_inference"] = masked_mean((pred["progress"] - batch["progress"]) ** 2, batch["mask"])
         return info
+
+
+def initial_ema(params, decay: float):
+    """The EMA a learner starts with: a copy of its parameters, or None when `decay` is 0."""
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(f"model.ema_decay must be in [0, 1), got {decay}")
+    return jax.tree.map(jnp.array, params) if decay > 0 else None
+
+
+def inference_params(learner):
+    """The stored parameters inference and evaluation use: the EMA where the learner keeps one."""
+    return learner.params if learner.ema_params is None else learner.ema_params
+
+
+def update_ema(ema, params, decay: float, step):
+    """One EMA step towards `params`, after optimizer step `step` (0-based).  The decay is
+    warmed up as min(decay, (1 + step) / (10 + step)), so the random initialisation's weight in
+    the average fades within the first hundred steps instead of ~1 / (1 - decay)."""
+    d = jnp.minimum(decay, (1.0 + step) / (10.0 + step)).astype(jnp.float32)
+    return jax.tree.map(lambda e, p: (d * e + (1.0 - d) * p).astype(e.dtype), ema, params)
+
+
+# Folded into a step's key for the augmentation's draws, so that the dropout and conditioning
+# draws of the loss stay what they are without augmentation.
+_AUGMENT_STREAM = 0x5A17
 
 
 def gradient_step(learner, batch):
@@ -234,8 +268,12 @@ def gradient_step(learner, batch):
     Works on the stored parameters as they are (packed: the small tensors' gradient, moments and
     update are single vectors).  A learner's `grad_dtype` differentiates at its large matrices
     cast to that dtype (its kept `compute_copy`); the optimizer still updates the float32
-    parameters."""
+    parameters.  A `random_shift` shifts the batch's frames first, and a kept EMA follows the
+    updated parameters."""
     rng = jax.random.fold_in(learner.rng, learner.step)
+    if learner.random_shift > 0 and "frames" in batch and batch["frames"].dtype == jnp.uint8:
+        shifted = random_shift(batch["frames"], jax.random.fold_in(rng, _AUGMENT_STREAM), learner.random_shift)
+        batch = {**batch, "frames": shifted}
     dtype, copy = getattr(learner, "grad_dtype", None), getattr(learner, "compute_copy", None)
     view = large_in(learner.params, learner.layout, dtype, copy)
     grads, info = jax.grad(learner.loss, has_aux=True)(view, batch, rng)
@@ -247,6 +285,8 @@ def gradient_step(learner, batch):
     info["grad_norm"] = optax.tree_utils.tree_norm(grads)
     params = optax.apply_updates(learner.params, updates)
     kept = {} if copy is None else {"compute_copy": compute_copy(params, learner.layout, dtype)}
+    if learner.ema_params is not None:
+        kept["ema_params"] = update_ema(learner.ema_params, params, learner.ema_decay, learner.step)
     return learner.replace(step=learner.step + 1, params=params, opt_state=opt_state, **kept), info
 
 

@@ -282,3 +282,30 @@ def test_non_finite_loss_without_a_checkpoint_says_so(data_dir, tmp_path):
     with pytest.raises(TrainingError, match=r"stopped\. No checkpoint was written yet\."):
         train_and_evaluate(c, str(tmp_path))
     assert not list((tmp_path / "checkpoints").glob("[0-9]*"))
+
+
+def test_an_ema_run_resumes_to_the_uninterrupted_result_and_is_served_from_its_checkpoint(data_dir, tmp_path):
+    from sarm_jax.configlib import ConfigError
+    from sarm_jax.reward.compat import check_workdir
+    from sarm_jax.reward.model import RewardModel
+    from sarm_jax.reward.sarm_learner import inference_params
+
+    def config(decay=0.9, **train):
+        c = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=3, **train)
+        c.model.ema_decay = decay
+        return c
+
+    full = train_and_evaluate(config(), str(tmp_path / "full"))
+    train_and_evaluate(config(halt_after_steps=3), str(tmp_path / "cut"))
+    with pytest.raises(ConfigError, match="model.ema_decay"):
+        check_workdir(config(decay=0.5), str(tmp_path / "cut"))
+    resumed = train_and_evaluate(config(), str(tmp_path / "cut"))
+    (_, a), (_, b) = params_of(tmp_path / "full"), params_of(tmp_path / "cut")
+    assert "ema_params" in a and jax.tree.structure(a["ema_params"]) == jax.tree.structure(a["params"])
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert resumed["demo_mse"] == pytest.approx(full["demo_mse"], rel=1e-6)
+    _, learner = RewardModel.from_checkpoint(tmp_path / "full")
+    assert learner.ema_decay == 0.9 and inference_params(learner) is learner.ema_params
+    for x, y in zip(jax.tree.leaves(learner.ema_params), jax.tree.leaves(a["ema_params"])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
