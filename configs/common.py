@@ -80,7 +80,7 @@ def reward_config() -> ml_collections.ConfigDict:
     c.train.progress = True
     c.train.resume = True  # False: start over, deleting the workdir's checkpoints
 
-    c.evals = ("demo_mse", "rollouts")  # sarm_jax.evaluators, run in this order
+    c.evals = ("demo_mse", "paced_demo_mse", "rollouts")  # sarm_jax.evaluators, run in this order
     c.eval = ml_collections.ConfigDict()
     c.eval.mode = "sparse"  # [paper] two-scheme models are evaluated through the sparse head
     c.eval.holdout_from = ()  # dataset names whose hold-out is evaluated; empty: every trained one
@@ -90,6 +90,8 @@ def reward_config() -> ml_collections.ConfigDict:
     c.eval.checkpoint = ""  # evaluate a model trained elsewhere instead of training
     # SE/PSE/FE rollouts: an RLDS dataset whose episodes carry tags['outcome'], or a generator.
     c.eval.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
+    # [ours] Demonstrations whose pace varies (pauses), scored like the hold-out; empty: none.
+    c.eval.paced = ml_collections.ConfigDict({"path": "", "generator": ""})
     return c
 
 

@@ -10,10 +10,12 @@ Command:
 Generates (once, resumably, into <workdir>/data/) the task's mixed-quality demonstrations of
 expert / average / poor scripted operators with automatic subtask annotations — a
 sparse-annotated set and a dense-annotated set of distinct episodes, the paper's 500 and 200 —
-and 100 SE / 100 PSE / 100 FE rollouts labelled by simulator ground truth; trains the stage and
-subtask models with twin heads on the union (a small conv encoder on the top camera trained
-jointly, joint state, learned task text), evaluates the hold-out Demo MSE in sparse mode and the
-rollout classification (rho, per-class counts), and writes plots, metrics and checkpoints.
+100 SE / 100 PSE / 100 FE rollouts labelled by simulator ground truth, and 50 demonstrations
+whose pace varies (hesitant and careless operators); trains the stage and subtask models with
+twin heads on the union (a small conv encoder on the top camera trained jointly, joint state,
+learned task text), evaluates the Demo MSE in sparse mode on the hold-out and on the paced
+set, and the rollout classification (rho, per-class counts), and writes plots, metrics and
+checkpoints.
 
 Variants (after ':'):
   unload   the long-horizon unload task instead of cube-lift
@@ -41,6 +43,7 @@ from configs import common
 from sarm_jax.configlib import parse_arg
 
 MIXED = {"expert": 0.4, "average": 0.4, "poor": 0.2}
+PACED = {"hesitant": 0.5, "careless": 0.5}
 
 # The window on the task's time scale: the paper's 8 observation steps, with the gap chosen as
 # the largest that leaves >= 90% of windows full (all 8 slots inside the episode, frame t >= 7 *
@@ -80,13 +83,13 @@ def get_config(arg=None):
     arg = parse_arg(arg, unload=False, demo=False, small=False, smoke=False, rewind=False, state=False,
                     mixed_rollouts=False, resolution=64)
     task = "unload" if arg.unload else "cube_lift"
-    n_sparse, n_dense, per_class = 500, 200, EVAL_PER_CLASS
+    n_sparse, n_dense, per_class, n_paced = 500, 200, EVAL_PER_CLASS, 50
     if arg.demo:
         # Up to 64 rollouts are simulated as one batch (generate.batch_size), so more of them
         # cost mostly rendering: on 2 shared cores 12 took 127 s and 24 took 121 s.
-        n_sparse, n_dense, per_class = 48, 24, 12
+        n_sparse, n_dense, per_class, n_paced = 48, 24, 12, 8
     if arg.smoke:
-        n_sparse, n_dense, per_class = 4, 4, 1
+        n_sparse, n_dense, per_class, n_paced = 4, 4, 1, 2
     resolution = 32 if arg.smoke else arg.resolution
     env = {"n_cubes": 2} if (task == "unload" and (arg.smoke or arg.demo)) else {}
     c = common.reward_config()
@@ -107,6 +110,15 @@ def get_config(arg=None):
         "generate": _sim(task, 3 * per_class, MIXED if arg.mixed_rollouts else {"expert": 1}, ("sparse", "dense"),
                          failures=_eval_failures(task, per_class), resolution=resolution, env=env, seed=2),
     })
+    # Demonstrations whose pace varies, both annotations, none trained on: the Demo MSE where
+    # t/(T-1) is a poor guess.  The hesitant operator (the expert's motions, long pauses) and the
+    # careless one (rushes, misgrasps and drops).  On 16 cube-lift episodes of each (seed 5, the
+    # sparse priors 0.445 / 0.555), t/(T-1)'s per-episode MSE was 0.0084 and 0.0098, against
+    # 0.0017 on the training mix.
+    c.eval.paced = ml_collections.ConfigDict({
+        "path": "", "generator": "sim",
+        "generate": _sim(task, n_paced, PACED, ("sparse", "dense"), resolution=resolution, env=env, seed=3),
+    })
     if arg.demo or arg.small:
         common.small_model(c, 128, 2, 4)
         c.encoder.image_size = 32
@@ -118,6 +130,7 @@ def get_config(arg=None):
         for name in ("sparse", "dense"):
             c.data.datasets[name].generate.render_processes = 1
         c.eval.rollouts.generate.render_processes = 1
+        c.eval.paced.generate.render_processes = 1
     if arg.state:
         # The embedding MLP as wide as the transformer.
         c.encoder = ml_collections.ConfigDict({"kind": "env_state", "hidden_dim": c.model.d_model})

@@ -37,7 +37,8 @@ from sarm_jax.data import rlds
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "experiments" / "results"
-RUN_FILES = ("config.json", "metrics.json", "holdout_eval.json", "rollout_eval.json", "train_history.json")
+RUN_FILES = ("config.json", "metrics.json", "holdout_eval.json", "paced_eval.json", "rollout_eval.json",
+             "train_history.json")
 LOG_TAIL = 200_000  # bytes of the sweep's log kept in an archive
 
 
@@ -140,9 +141,10 @@ def pack(name: str, workdir: Path, archive: Path, meta: dict, log: Path | None) 
     return runs
 
 
-def run(name: str, budget_s: float, out: Path, workdir: Path, commit: str, extra: list[str]) -> list[str]:
+def run(name: str, budget_s: float, out: Path, workdir: Path, commit: str, extra: list[str],
+        root: Path = RESULTS) -> list[str]:
     start = time.time()
-    runs = todo(name)
+    runs = todo(name, root)
     out.mkdir(parents=True, exist_ok=True)
     archive, log = out / f"{name}.tgz", out / f"{name}.log"
     meta = {"table": name, "sweep": sweep_arg(name), "commit": commit, "machine": _machine(), "todo": runs}

@@ -162,6 +162,8 @@ def get_config(arg=None):
         for dataset in config.data.datasets.keys():
             config.data.datasets[dataset].path = f"../data/{dataset}"
         config.eval.rollouts.path = "../data/rollouts"
+        if config.eval.paced.generator:
+            config.eval.paced.path = "../data/paced"
     if name in SUMMARY_COLUMNS:
         config.summary_columns = SUMMARY_COLUMNS[name]
     return config

@@ -18,8 +18,9 @@ def _run(root, name, seed, rho=0.8):
     rollouts = {"rho": rho, "rho_lo": rho - 0.1, "rho_hi": rho + 0.1, "episodes": ["a", "b", "c"],
                 "correct": [True, True, False], "SE_correct": 1, "SE_total": 1, "PSE_correct": 1, "PSE_total": 1,
                 "FE_correct": 0, "FE_total": 1}
-    for f, v in (("holdout_eval.json", holdout), ("rollout_eval.json", rollouts), ("config.json", {"seed": seed}),
-                 ("metrics.json", {"rollout_rho": rho})):
+    paced = {**holdout, "demo_mse": 0.02, "linear_demo_mse": 0.05}
+    for f, v in (("holdout_eval.json", holdout), ("paced_eval.json", paced), ("rollout_eval.json", rollouts),
+                 ("config.json", {"seed": seed}), ("metrics.json", {"rollout_rho": rho})):
         (d / f).write_text(json.dumps(v))
     (d / "checkpoints").mkdir()
     (d / "checkpoints" / "big.bin").write_bytes(b"x" * 1000)  # never packed
@@ -59,9 +60,10 @@ def test_archives_hold_finished_runs_and_merge_regenerates_the_table(tmp_path):
     assert campaign.merge([archive], root) == [TABLE]
     run = root / "runs" / TABLE / "SARM_seed0"
     assert json.loads((run / "provenance.json").read_text()) == {"commit": "abc1234", "machine": "H100; 16 CPU cores"}
-    assert sorted(p.name for p in run.iterdir()) == sorted([*campaign.RUN_FILES[:4], "provenance.json"])
+    assert sorted(p.name for p in run.iterdir()) == sorted([*campaign.RUN_FILES[:5], "provenance.json"])
     md = (root / f"{TABLE}.md").read_text()
     assert "H100; 16 CPU cores at abc1234" in md and "| ReWiND | 1 |" in md
+    assert "| paced Demo MSE [95%] | paced t/(T-1) |" in md and "| 0.0200 [0.0090, 0.0110] | 0.0500 |" in md
     assert campaign.finished(TABLE, root) == {"SARM_seed0", "ReWiND_seed0"}
     (run / "metrics.json").write_text(json.dumps({"kept": True}))
     campaign.merge([archive], root)  # a merged run is kept
@@ -80,7 +82,7 @@ def test_merge_refuses_an_archive_of_no_table(tmp_path):
 
 def test_a_run_stops_at_its_budget_and_still_returns_its_archive(tmp_path, capsys):
     out = tmp_path / "out"
-    packed = campaign.run(TABLE, 3, out, tmp_path / "work", "abc1234", [])
+    packed = campaign.run(TABLE, 3, out, tmp_path / "work", "abc1234", [], root=tmp_path / "results")
     assert packed == []
     with tarfile.open(out / f"{TABLE}.tgz") as tar:
         meta = json.loads(tar.extractfile(f"{TABLE}/campaign.json").read())

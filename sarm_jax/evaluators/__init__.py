@@ -1,8 +1,9 @@
 """Evaluators of a trained reward model, chosen by name in `config.evals` (big_vision style).
 
 Each is a function `(EvalContext) -> dict` of flat metrics, run in the order named; the run's
-final metrics are their union.  `demo_mse`: the hold-out Demo MSE; `rollouts`: the SE/PSE/FE
-classification of `eval.rollouts`.  A new evaluator (policy success, say) is one more entry
+final metrics are their union.  `demo_mse`: the hold-out Demo MSE; `paced_demo_mse`: the Demo
+MSE of `eval.paced`, demonstrations whose pace varies; `rollouts`: the SE/PSE/FE classification
+of `eval.rollouts`.  A new evaluator (policy success, say) is one more entry
 of `EVALUATORS`.
 """
 
@@ -12,11 +13,11 @@ from pathlib import Path
 
 from sarm_jax.configlib import ConfigError
 from sarm_jax.evaluators.base import EvalContext
-from sarm_jax.evaluators.demo_mse import evaluate_holdout
+from sarm_jax.evaluators.demo_mse import evaluate_holdout, evaluate_paced
 from sarm_jax.evaluators.rollouts import evaluate_rollouts
 
-EVALUATORS = {"demo_mse": evaluate_holdout, "rollouts": evaluate_rollouts}
-DEFAULT_EVALS = ("demo_mse", "rollouts")
+EVALUATORS = {"demo_mse": evaluate_holdout, "paced_demo_mse": evaluate_paced, "rollouts": evaluate_rollouts}
+DEFAULT_EVALS = ("demo_mse", "paced_demo_mse", "rollouts")
 
 
 def evaluate(config, model, data, learner, workdir) -> dict:

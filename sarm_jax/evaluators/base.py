@@ -54,6 +54,6 @@ def vb_copy(config, data: RewardData, name: str, source_name: str, episode_ids, 
 
 
 def dataset_path(config, name: str) -> Path:
-    if name == "rollouts":
-        return Path(config.eval.rollouts.path).expanduser()
+    if name in ("rollouts", "paced"):
+        return Path(config.eval[name].path).expanduser()
     return Path(config.data.datasets[name].path).expanduser()

@@ -1,5 +1,11 @@
 """Demo MSE (paper, Q1): single-step MSE of predicted against ground-truth progress over every
-frame of the held-out demonstrations, and its evaluator (curves and a JSON report).
+frame of the held-out demonstrations, and its evaluators (curves and a JSON report).
+
+`evaluate_holdout` scores the training sets' hold-out split.  `evaluate_paced` scores a set of
+demonstrations whose pace varies (`eval.paced`: on the simulated tasks, a hesitant operator's
+long pauses), never trained on: there elapsed time is a poor guide to progress, so the
+label-free t/(T-1) curve, hard to beat on regularly paced demonstrations, is no longer a
+strong baseline.
 
 Reported per frame (every frame counts once, the paper's figure) and per episode (the mean of
 the episodes' MSEs), each with a 95% percentile-bootstrap interval over episodes (frames of one
@@ -66,6 +72,46 @@ def demo_mse_report(predicted: Sequence[np.ndarray], truth: Sequence[np.ndarray]
     return out
 
 
+def _report_line(label: str, out: dict, prefix: str, count: int) -> str:
+    g = lambda k: out[prefix + k]  # noqa: E731
+    return (f"{label}: {g('demo_mse'):.5f} [95% {g('demo_mse_lo'):.5f}, {g('demo_mse_hi'):.5f}] per frame, "
+            f"{g('demo_mse_episode'):.5f} [{g('demo_mse_episode_lo'):.5f}, {g('demo_mse_episode_hi'):.5f}] per episode "
+            f"over {count} episodes; t/(T-1): {g('linear_demo_mse'):.5f}, constant 0.5: {g('const_demo_mse'):.5f}")
+
+
+def evaluate_paced(ctx: EvalContext) -> dict:
+    """Demo MSE over the demonstrations of `eval.paced` (nothing without a path), labelled with
+    the training priors, through the `eval.mode` head, beside the t/(T-1) and constant
+    baselines: metrics prefixed `paced_`, and paced_eval.json."""
+    from sarm_jax.reward.data import add_eval_dataset, label_annotated
+
+    config, model, data, learner, workdir = ctx.config, ctx.model, ctx.data, ctx.learner, ctx.workdir
+    paced = config.eval.get("paced", None)
+    if paced is None or not paced.get("path", ""):
+        return {}
+    metas = add_eval_dataset(config, data, "paced", paced.path)
+    labelled = label_annotated(metas, data.label_protocols, data.label_proportions)
+    episodes = [e for e in labelled if e.protocol == ctx.mode] or labelled
+    if not episodes:
+        raise EvaluationError(f"eval.paced ({paced.path}): no episode is annotated under the model's protocols "
+                              f"{sorted(data.label_proportions)} and passes the trajectory check")
+    if ctx.vb:
+        vb_copy(config, data, "vb_paced", "paced", [e.episode_id.partition("/")[2] for e in episodes], workdir)
+        episodes = [dataclasses.replace(e, episode_id="vb_" + e.episode_id) for e in episodes]
+    preds = curves(config, model, learner, data, episodes, [head_for(model, ctx.mode, e.protocol) for e in episodes])
+    truths = [e.progress for e in episodes]
+    report = demo_mse_report(preds, truths, n_resamples=int(config.eval.get("bootstrap_resamples", 2000)),
+                             seed=int(config.seed))
+    out = {f"paced_{k}": v for k, v in report.items()}
+    out["paced_episodes"] = float(len(episodes))
+    atomic_write_json(workdir / "paced_eval.json", {
+        **report, "mode": ctx.mode, "episodes": [e.episode_id for e in episodes],
+        "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
+    })
+    print(_report_line(f"paced demo MSE ({ctx.mode} mode)", out, "paced_", len(episodes)))
+    return out
+
+
 def evaluate_holdout(ctx: EvalContext) -> dict:
     """Demo MSE over the hold-out episodes through the `eval.mode` head; writes
     holdout_eval.json and the first `eval.num_plots` curves."""
@@ -99,8 +145,5 @@ def evaluate_holdout(ctx: EvalContext) -> dict:
             "episodes": [e.episode_id for e in holdout],
             "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
         })
-        print(f"hold-out demo MSE ({mode} mode{', VB' if vb else ''}): {out['demo_mse']:.5f} "
-              f"[95% {out['demo_mse_lo']:.5f}, {out['demo_mse_hi']:.5f}] per frame, {out['demo_mse_episode']:.5f} "
-              f"[{out['demo_mse_episode_lo']:.5f}, {out['demo_mse_episode_hi']:.5f}] per episode over {len(holdout)} "
-              f"episodes; t/(T-1): {out['linear_demo_mse']:.5f}, constant 0.5: {out['const_demo_mse']:.5f}")
+        print(_report_line(f"hold-out demo MSE ({mode} mode{', VB' if vb else ''})", out, "", len(holdout)))
     return out

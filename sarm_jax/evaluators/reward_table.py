@@ -5,7 +5,8 @@ Per variant: the Demo MSE and rollout rho as the mean over seeds with a Student-
 interval, the per-class counts pooled over seeds, the label-free t/(T-1) and constant baselines
 on the same hold-out, and the comparison with the reference variant (SARM, or an ablation's
 base value with --reference) on the same rollouts: McNemar per seed and the seed-paired
-difference of rho with its t interval.
+difference of rho with its t interval.  Where every seed of a variant scored `eval.paced`
+(paced_eval.json), its Demo MSE on demonstrations whose pace varies, beside that set's t/(T-1).
 
     python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1] [--short]
 
@@ -54,8 +55,10 @@ def collect(workdir) -> dict[str, dict[int, dict]]:
             variant, seed = d.name, int(json.loads(cfg.read_text()).get("seed", 0)) if cfg.exists() else 0
         if seed in runs.get(variant, {}):
             raise EvaluationError(f"{d}: variant {variant!r} seed {seed} appears twice under {workdir}")
+        paced = d / "paced_eval.json"
         runs.setdefault(variant, {})[seed] = {"holdout": json.loads(h.read_text()),
-                                              "rollouts": json.loads(r.read_text())}
+                                              "rollouts": json.loads(r.read_text()),
+                                              "paced": json.loads(paced.read_text()) if paced.exists() else None}
     return runs
 
 
@@ -90,6 +93,17 @@ def _natural(name: str) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
+def _paced_columns(reports: Sequence[Mapping | None]) -> dict:
+    """The paced Demo MSE over seeds with its t/(T-1) baseline, where every seed has one."""
+    if not reports or any(r is None for r in reports):
+        return {}
+    mse = _interval([r["demo_mse"] for r in reports], (reports[0]["demo_mse_lo"], reports[0]["demo_mse_hi"]),
+                    (0.0, float("inf")))
+    return {"paced_demo_mse": mse[0], "paced_demo_mse_lo": mse[1], "paced_demo_mse_hi": mse[2],
+            "paced_linear_demo_mse": reports[0]["linear_demo_mse"],
+            "paced_const_demo_mse": reports[0]["const_demo_mse"], "paced_episodes": len(reports[0]["episodes"])}
+
+
 def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) -> list[dict]:
     """One row per variant (the paper's order first), as described in the module docstring."""
     names = [v for v in ORDER if v in runs] + sorted(set(runs) - set(ORDER), key=_natural)
@@ -114,6 +128,7 @@ def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) ->
             "rollouts_per_class": "/".join(str(rs[0][c + "_total"]) for c in CLASSES),
             "confusion": _confusion(rs),
         }
+        row.update(_paced_columns([runs[v][s].get("paced") for s in seeds]))
         ref = runs.get(reference, {})
         common = [s for s in seeds if s in ref]
         if v != reference and common and all(runs[v][s]["rollouts"]["episodes"] == ref[s]["rollouts"]["episodes"]
@@ -153,14 +168,21 @@ def write(rows: list[dict], stem, header: Sequence[str] = (), reference: str = R
     stem.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_csv(stem.with_suffix(".csv"), rows)
     ref = f"rho_{reference}_minus"
+    paced = any("paced_demo_mse" in r for r in rows)
     md = [*header, "",
-          f"| variant | seeds | Demo MSE [95%] | per episode | t/(T-1) | const | rho [95%] | rho per seed | SE | PSE | FE "
+          f"| variant | seeds | Demo MSE [95%] | per episode | t/(T-1) | const | "
+          + ("paced Demo MSE [95%] | paced t/(T-1) | " if paced else "")
+          + f"rho [95%] | rho per seed | SE | PSE | FE "
           f"| {reference} - variant rho [95%] | McNemar vs {reference} per seed | true->called SE/PSE/FE |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|" + ("---|---|" if paced else "") + "---|---|---|---|---|---|---|---|"]
     for r in rows:
         d = _fmt(r[ref], r[ref + "_lo"], r[ref + "_hi"], 3) if ref in r else ""
+        p = ""
+        if paced:
+            p = (f"{_fmt(r['paced_demo_mse'], r['paced_demo_mse_lo'], r['paced_demo_mse_hi'], 4)} | "
+                 f"{r['paced_linear_demo_mse']:.4f} | ") if "paced_demo_mse" in r else " | | "
         md.append(f"| {r['variant']} | {r['seeds']} | {_fmt(r['demo_mse'], r['demo_mse_lo'], r['demo_mse_hi'], 4)} | "
-                  f"{r['demo_mse_per_episode']:.4f} | {r['linear_demo_mse']:.4f} | {r['const_demo_mse']:.4f} | "
+                  f"{r['demo_mse_per_episode']:.4f} | {r['linear_demo_mse']:.4f} | {r['const_demo_mse']:.4f} | {p}"
                   f"{_fmt(r['rho'], r['rho_lo'], r['rho_hi'], 3)} | {r['rho_per_seed']} | {r['SE']} | {r['PSE']} | "
                   f"{r['FE']} | {d} | {r.get('mcnemar_vs_' + reference, '')} | {r['confusion']} |")
     md += ["", "Intervals: over seeds, Student t (a single seed: its stratified bootstrap over rollouts / "

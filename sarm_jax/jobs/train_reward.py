@@ -20,6 +20,7 @@ import ml_collections
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data import rlds, store_lock
 from sarm_jax.data.synthetic import synthetic_episodes, synthetic_records
+from sarm_jax.evaluators import DEFAULT_EVALS
 from sarm_jax.reward.compat import check_workdir  # noqa: F401  (the launcher's resume check)
 from sarm_jax.reward.model import checkpoint_directory
 
@@ -97,9 +98,12 @@ def prepare_datasets(config, workdir: Path) -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict(config.to_dict())
     for i, name in enumerate(config.data.datasets.keys()):
         prepare_dataset(config.data.datasets[name], name, workdir, config.seed * 1000 + i)
-    rollouts = config.get("eval", {}).get("rollouts", None)
-    if rollouts is not None:
-        prepare_dataset(rollouts, "rollouts", workdir, config.seed * 1000 + 999)
+    # An evaluation set is made only for a run whose evaluators read it.
+    evals = tuple(config.get("evals", DEFAULT_EVALS))
+    for name, evaluator, offset in (("rollouts", "rollouts", 999), ("paced", "paced_demo_mse", 998)):
+        entry = config.get("eval", {}).get(name, None)
+        if entry is not None and evaluator in evals:
+            prepare_dataset(entry, name, workdir, config.seed * 1000 + offset)
     return config
 
 

@@ -180,7 +180,9 @@ def time_labels(ep: EpisodeLabels) -> EpisodeLabels:
     return dataclasses.replace(ep, stage=np.zeros(t, np.int32), tau=y, progress=y)
 
 
-def _label_holdout(records, protocols, proportions) -> list[EpisodeLabels]:
+def label_annotated(records, protocols, proportions) -> list[EpisodeLabels]:
+    """Ground-truth labels of evaluation episodes (metadata records): one per annotation under
+    a protocol of `proportions` that passes the trajectory check, from the training priors."""
     out = []
     for rec in records:
         for p, subs in rec["annotations"].items():
@@ -254,7 +256,7 @@ def load_reward_data(config) -> RewardData:
     if not protocols:
         raise ConfigError(f"the datasets trained on ({train_on}) have no usable annotation")
     train = [e for e in priors_set.episodes if e.episode_id.partition("/")[0] in train_on and e.protocol in protocols]
-    holdout = _label_holdout(holdout_records, all_protocols, priors_set.proportions)
+    holdout = label_annotated(holdout_records, all_protocols, priors_set.proportions)
     if config.model.get("kind", "sarm") == "rewind":
         train = [time_labels(e) for e in train]  # evaluation keeps the annotation-based truth
     summaries["labels"] = priors_set.report()
