@@ -72,10 +72,23 @@ def head_for(model: RewardModel, mode: str, protocol: str | None) -> int:
     return 0
 
 
+# One jitted prediction for every evaluator, episode set and seed: it compiles once per learner
+# structure and batch shape (the seeds of a pack share both) instead of once per call.
+_predict_progress = jax.jit(lambda learner, x: learner.predict(x)["progress"])
+
+
 def curves(config, model, learner, data, episodes, heads) -> list[np.ndarray]:
-    """Progress curves of whole episodes (of `data`'s stores), episode i through head heads[i]."""
+    """Progress curves of whole episodes (of `data`'s stores), episode i through head heads[i].
+
+    The frames of all episodes go through `predict_frames` as one stream of full batches, so
+    short episodes share batches instead of each padding its own."""
     inputs_fn = WindowInputs(data, episodes, model.texts_for(e.task for e in episodes), config.encoder.kind)
-    predict_fn = jax.jit(lambda l, x: l.predict(x)["progress"])
-    bs = int(config.eval.get("batch_size", 256))
-    return [predict_episode(model, learner, inputs_fn, i, e.num_frames, h, predict_fn, bs)
-            for i, (e, h) in enumerate(zip(episodes, heads))]
+    lengths = np.array([int(e.num_frames) for e in episodes], np.int64)
+    if lengths.size == 0:
+        return []
+    episode = np.repeat(np.arange(lengths.size), lengths)
+    frames = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    protocol = np.repeat(np.asarray(heads, np.int64), lengths)
+    y = predict_frames(model, learner, inputs_fn, episode, frames, protocol, _predict_progress,
+                       int(config.eval.get("batch_size", 256)))
+    return np.split(y, np.cumsum(lengths)[:-1])

@@ -178,6 +178,17 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     np.testing.assert_allclose(z["progress_dense_smoothed"], smooth_progress(z["progress_dense"], z["offsets"], 5),
                                atol=1e-6)
     assert json.loads((tmp_path / "labels/sarm.json").read_text())["frames"] == n
+    # The evaluators' curves (all episodes' frames in one stream of batches) are each episode's own.
+    from sarm_jax.reward.predict import curves
+
+    eps, heads = data.holdout[:3], [1, 0, 1][: len(data.holdout[:3])]
+    c.eval.batch_size = 16
+    got = curves(c, model, learner, data, eps, heads)
+    assert [len(g) for g in got] == [e.num_frames for e in eps]
+    for j, (e, h) in enumerate(zip(eps, heads)):
+        own = predict_episode(model, learner, WindowInputs(data, eps, model.texts, "state"), j, e.num_frames, h,
+                              jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
+        np.testing.assert_allclose(got[j], own, atol=1e-6)
 
 
 def test_smoothing_stays_inside_episodes():
