@@ -163,6 +163,8 @@ class RewardData:
     label_proportions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     encoder: object = None
     device: DeviceTables | None = None  # the stores held on the accelerator (`hold_on_device`)
+    # Evaluation stores added by `add_eval_dataset`: name -> (resolved dataset path, episode ids).
+    eval_sources: dict[str, tuple[str, tuple[str, ...]]] = dataclasses.field(default_factory=dict)
 
     @property
     def protocol_names(self) -> tuple[str, ...]:
@@ -272,14 +274,22 @@ def load_reward_data(config) -> RewardData:
 def add_eval_dataset(config, data: RewardData, name: str, path) -> list[dict]:
     """Opens a dataset evaluated in full (rollouts, perturbed copies), adds its store to `data`,
     and returns its episodes' metadata (ids prefixed with `name/`)."""
-    ds = EpisodeDataset.open(Path(path).expanduser(), quiet=True)
+    resolved = Path(path).expanduser().resolve()
+    ds = EpisodeDataset.open(resolved, quiet=True)
     metas = []
     for i in range(len(ds)):
         m = dict(ds.metadata(i))
         m["episode_id"] = f"{name}/{m['episode_id']}"
         metas.append(m)
+    # The seeds of a pack evaluate the same sets in turn: a store already open for the same
+    # dataset (a rebuilt dataset resolves to a new version directory) is kept, and so is its
+    # copy on the device.
+    source = (str(resolved), tuple(m["episode_id"] for m in metas))
+    if name in data.stores and data.eval_sources.get(name) == source:
+        return metas
     data.stores[name] = open_store(config, ds, name, data.encoder,
                                    sorted({m["task"] for m in metas}))
+    data.eval_sources[name] = source
     if data.device is not None:  # a store of this name held before may hold other episodes
         data.device.drop(name)
         hold_on_device(config, data, [name])

@@ -119,3 +119,25 @@ def test_a_pack_resumes_only_from_a_common_step(data_dir, tmp_path):
     a = pixel_config(data_dir, max_steps=4, checkpoint_every_steps=2)
     with pytest.raises(TrainingError, match=r"resume from the same step; .*s0: step 2, .*s1: none"):
         train_and_evaluate_seeds([a, b], [tmp_path / "s0", tmp_path / "s1"])
+
+
+def test_an_evaluation_set_added_again_keeps_its_store_and_a_new_one_replaces_it(data_dir, tmp_path):
+    """The seeds of a pack add the same rollouts in turn: the store and its device copy are kept;
+    another dataset under the same name replaces both."""
+    import shutil
+
+    from sarm_jax.reward.data import add_eval_dataset
+
+    c = pixel_config(data_dir)
+    data = load_reward_data(c)
+    assert hold_on_device(c, data)
+    metas = add_eval_dataset(c, data, "rollouts", data_dir / "rollouts")
+    store, table = data.stores["rollouts"], data.device.arrays["rollouts"]
+    again = add_eval_dataset(c, data, "rollouts", data_dir / "rollouts")
+    assert again == metas and data.stores["rollouts"] is store and data.device.arrays["rollouts"] is table
+    other = tmp_path / "other"
+    shutil.copytree(data_dir / "dense", other)
+    replaced = add_eval_dataset(c, data, "rollouts", other)
+    assert [m["episode_id"].partition("/")[0] for m in replaced] == ["rollouts"] * len(replaced)
+    assert data.stores["rollouts"] is not store and data.device.arrays["rollouts"] is not table
+    assert data.stores["rollouts"].num_rows == sum(m["num_frames"] for m in replaced)
