@@ -1,6 +1,6 @@
 r"""Fill a result table over several short GPU runs on machines that start empty.
 
-  python -m experiments.campaign run TABLE --budget_s=540 [--out=DIR] [--workdir=DIR]
+  python -m experiments.campaign run TABLE [TABLE ...] --budget_s=540 [--out=DIR] [--workdir=DIR]
   python -m experiments.campaign merge ARCHIVE [ARCHIVE ...]
   python -m experiments.campaign status [TABLE]
 
@@ -12,7 +12,9 @@ result files (config, metrics, hold-out and rollout evaluations, training histor
 into `<out>/<TABLE>.tgz` as soon as the run finishes, with the log and the machine's
 description, so a run cut off at its limit still returns what finished.  At the budget the
 sweep is stopped.  SARM (VB) evaluates the SARM checkpoint of its seed, which is not brought
-back: a VB run still to do is run with its SARM seed.
+back: a VB run still to do is run with its SARM seed.  Several tables run one after the other
+within the one budget; tables over the same base and base_arg read one generated data
+directory (`<workdir>/data_<base>_<base_arg>`), so a machine generates the sets once.
 
 `merge` unpacks returned archives into `experiments/results/runs/<TABLE>/<run>/` (a run
 already there is kept) and regenerates `experiments/results/<TABLE>.{csv,md}` with
@@ -26,6 +28,7 @@ import argparse
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -152,6 +155,7 @@ def run(name: str, budget_s: float, out: Path, workdir: Path, commit: str, extra
         print(f"{name}: every run is merged already")
         return []
     print(f"{name}: {len(runs)} runs to do ({', '.join(runs)}) within {budget_s:.0f} s", flush=True)
+    _share_data(name, workdir)
     cmd = [sys.executable, str(REPO / "launch.py"), f"--config={REPO / sweep_arg(name)}", f"--workdir={workdir}",
            f"--only={','.join(runs)}", *extra]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -185,6 +189,33 @@ def run(name: str, budget_s: float, out: Path, workdir: Path, commit: str, extra
                                                "exit": child.returncode}, log)
     print(f"{name}: {len(packed)} runs in {archive} after {time.time() - start:.0f} s (sweep exit {child.returncode})")
     return packed
+
+
+def _share_data(name: str, workdir: Path) -> None:
+    """Points the table's `data/` (where its sweep generates the sets) at the directory shared by
+    every table over the same base and base_arg, beside the table's workdir."""
+    t = _spec(name)
+    key = re.sub(r"[^A-Za-z0-9]+", "_", f"{Path(t['base']).stem}_{t['base_arg']}").strip("_")
+    shared = workdir.parent / f"data_{key}"
+    shared.mkdir(parents=True, exist_ok=True)
+    link = workdir / "data"
+    workdir.mkdir(parents=True, exist_ok=True)
+    if not link.exists() and not link.is_symlink():
+        link.symlink_to(shared.resolve(), target_is_directory=True)
+
+
+def run_tables(names: list[str], budget_s: float, out: Path, root_workdir: Path, commit: str,
+               extra: list[str]) -> dict[str, list[str]]:
+    """`run` for each table in turn, each within what is left of the one budget (a table is not
+    started with less than a minute left)."""
+    start, done = time.time(), {}
+    for name in names:
+        left = budget_s - (time.time() - start)
+        if left < 60:
+            print(f"{name}: not started, {left:.0f} s of the budget left", flush=True)
+            continue
+        done[name] = run(name, left, out, root_workdir / name, commit, extra)
+    return done
 
 
 def merge(archives: list[Path], root: Path = RESULTS) -> list[str]:
@@ -244,7 +275,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run")
-    r.add_argument("table")
+    r.add_argument("tables", nargs="+")
     r.add_argument("--budget_s", type=float, default=540)
     r.add_argument("--out", default=os.environ.get("OUT", "/tmp/campaign_out"))
     r.add_argument("--workdir", default="/tmp/campaign")
@@ -258,8 +289,9 @@ def main(argv=None) -> int:
         p.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         if a.command == "run":
-            _spec(a.table)
-            run(a.table, a.budget_s, Path(a.out), Path(a.workdir) / a.table, a.commit or _commit(), extra)
+            for t in a.tables:
+                _spec(t)
+            run_tables(a.tables, a.budget_s, Path(a.out), Path(a.workdir), a.commit or _commit(), extra)
         elif a.command == "merge":
             merge([Path(x) for x in a.archives])
         else:

@@ -90,3 +90,20 @@ def test_a_run_stops_at_its_budget_and_still_returns_its_archive(tmp_path, capsy
     assert "budget of 3 s reached: stopping the sweep" in capsys.readouterr().out
     assert campaign.main(["status", "nope"]) == 2
     assert campaign.collapse_progress(b"a\rtrain 1%\rtrain 2%\nb\r\n") == b"train 2%\nb\n"
+
+
+def test_tables_over_one_base_share_their_generated_data(tmp_path, capsys):
+    campaign._share_data("table1_cube_lift_pixels", tmp_path / "table1_cube_lift_pixels")
+    campaign._share_data("recipe_cube_lift_pixels", tmp_path / "recipe_cube_lift_pixels")
+    campaign._share_data("table1_unload_pixels", tmp_path / "table1_unload_pixels")
+    a, b, c = (tmp_path / t / "data" for t in ("table1_cube_lift_pixels", "recipe_cube_lift_pixels",
+                                               "table1_unload_pixels"))
+    assert a.resolve() == b.resolve() == (tmp_path / "data_sim_sarm_resolution_64").resolve()
+    assert c.resolve() == (tmp_path / "data_sim_sarm_unload").resolve()
+    (a / "sparse").mkdir()
+    assert (b / "sparse").is_dir()  # one table's set is the other's
+    campaign._share_data("table1_cube_lift_pixels", tmp_path / "table1_cube_lift_pixels")  # again: kept
+    assert (a / "sparse").is_dir()
+    # With less than a minute of the budget left a table is not started.
+    assert campaign.run_tables(["table1_unload_pixels"], 30, tmp_path / "out", tmp_path, "abc", []) == {}
+    assert "table1_unload_pixels: not started, 30 s of the budget left" in capsys.readouterr().out
