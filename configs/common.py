@@ -39,6 +39,10 @@ def reward_config() -> ml_collections.ConfigDict:
     # gathered there, when they fit this fraction of its free memory; 0: always gather on the host.
     c.data.device_memory_fraction = 0.5
     c.protocols = ml_collections.ConfigDict()  # protocol -> subtask names; empty: from the datasets
+    # [LeRobot] annotation_mode "single_stage": True trains SARM without subtask annotations, one
+    # stage "task" covering each whole episode (sparse head only, prior 1) with target progress
+    # t / (T - 1); annotations, where the datasets have them, only give the hold-out truth.
+    c.data.single_stage = False
 
     c.window = window()
 

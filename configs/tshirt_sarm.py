@@ -20,6 +20,8 @@ Variants (after ':', comma-separated):
           dense when present), with the subtask names its annotations give:
             python launch.py --config=configs/tshirt_sarm.py:own --workdir=workdirs/my_sarm \
                 --config.data.datasets.data.path=/data/my_rlds
+          A dataset without subtask annotations trains with --config.data.single_stage=True
+          (one stage covering each episode, configs/common.py).
   smoke   tiny model and 2 steps, for checking a dataset end to end.
 
 The recipe is `configs/common.py`'s defaults, whose paper values are marked there.

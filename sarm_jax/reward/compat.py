@@ -175,6 +175,7 @@ def model_inputs(model, learner) -> dict:
         "joint_state_dim": dims.pop() if len(dims) == 1 else None,
         "protocols": {p: list(v) for p, v in model.protocol_names.items()},
         "tasks": list(model.texts),
+        "single_stage": bool(cfg.data.get("single_stage", False)),
     }
 
 
@@ -192,7 +193,8 @@ def dataset_differences(model: Mapping, dataset: Mapping) -> list[str]:
     """Why a model (`model_inputs`) cannot label a dataset (`dataset_inputs`), one entry per field.
 
     Protocols the dataset annotates under another list of subtasks than the model's heads mean
-    another task; unseen tasks matter only for a learned text table (a frozen encoder embeds any)."""
+    another task (not for a `data.single_stage` model, whose one stage covers any); unseen tasks
+    matter only for a learned text table (a frozen encoder embeds any)."""
     out = []
     dim = model.get("joint_state_dim")
     if dim is not None and dim != dataset["joint_state_dim"]:
@@ -201,8 +203,8 @@ def dataset_differences(model: Mapping, dataset: Mapping) -> list[str]:
     if missing:
         out.append(f"cameras: the model reads {model['cameras']}, the dataset lacks {missing} "
                    f"(it has {dataset['cameras']})")
-    for p, names in dataset["protocols"].items():
-        if p in model["protocols"] and list(names) != list(model["protocols"][p]):
+    for p, names in dataset["protocols"].items():  # a single-stage model reads no annotation
+        if p in model["protocols"] and list(names) != list(model["protocols"][p]) and not model.get("single_stage"):
             out.append(f"protocol {p!r}: the model's subtasks are {model['protocols'][p]}, "
                        f"the dataset's {list(names)}")
     unseen = sorted(set(dataset["tasks"]) - set(model["tasks"]))

@@ -26,6 +26,9 @@ from sarm_jax.reward.sarm import ENV_STATE
 
 # Protocols in a fixed order: the model's head index of a protocol is its position here.
 PROTOCOL_ORDER = ("sparse", "dense")
+# `data.single_stage` (LeRobot's annotation_mode "single_stage"): one stage of this name covers
+# every episode, under the sparse head, with prior 1.
+SINGLE_STAGE = {"sparse": ("task",)}
 
 
 class EmbeddingStore:
@@ -180,6 +183,15 @@ def time_labels(ep: EpisodeLabels) -> EpisodeLabels:
     return dataclasses.replace(ep, stage=np.zeros(t, np.int32), tau=y, progress=y)
 
 
+def single_stage_labels(episode_id: str, task: str, num_frames: int) -> EpisodeLabels:
+    """The targets of `data.single_stage`, as LeRobot's SARM computes them for its
+    annotation_mode "single_stage": stage 0 ("task") on every frame, tau = progress = t / (T - 1)
+    (0 for a one-frame episode), under the sparse protocol.  Read from no annotation."""
+    ep = EpisodeLabels(episode_id, task, "sparse", np.zeros(num_frames, np.int32), np.zeros(num_frames, np.float32),
+                       np.zeros(num_frames, np.float32))
+    return time_labels(ep)
+
+
 def _label_holdout(records, protocols, proportions) -> list[EpisodeLabels]:
     out = []
     for rec in records:
@@ -211,6 +223,7 @@ def load_reward_data(config) -> RewardData:
         if unknown:
             raise ConfigError(f"{field} names datasets {unknown} that data.datasets lacks; it has {names}")
     cameras = tuple(config.data.cameras) if reads_images(config.encoder.kind) else ()
+    single_stage = bool(config.data.get("single_stage", False))
     train_records, holdout_records, stores, summaries, datasets = {}, [], {}, {}, {}
     declared = {k: tuple(v) for k, v in (config.get("protocols") or {}).items()}
     for name in names:
@@ -229,7 +242,7 @@ def load_reward_data(config) -> RewardData:
                     f"but the config declares {list(declared[p])}"
                 )
             declared.setdefault(p, tuple(pnames))
-        if wanted and wanted not in ds.protocols:
+        if wanted and wanted not in ds.protocols and not single_stage:
             raise ConfigError(f"dataset {name!r} ({entry.path}) has no {wanted!r} annotations; it has {sorted(ds.protocols)}")
         for split in ("train", "holdout"):
             for i in ds.split(split):
@@ -246,25 +259,77 @@ def load_reward_data(config) -> RewardData:
         raise ConfigError(f"protocols {unknown} are not supported; expected names from {PROTOCOL_ORDER}")
     all_train = [r for n in names for r in train_records.get(n, [])]
     all_protocols = {p: declared[p] for p in PROTOCOL_ORDER if p in declared and any(p in r["annotations"] for r in all_train)}
-    if not all_protocols:
-        raise ConfigError("no training episode carries an annotation under the configured protocols")
-    priors_set = build_labels(all_train, all_protocols)
-    used = {p for n in train_on for r in train_records.get(n, []) for p in r["annotations"]}
-    protocols = {p: v for p, v in all_protocols.items() if p in used and p in priors_set.proportions}
-    if not protocols:
-        raise ConfigError(f"the datasets trained on ({train_on}) have no usable annotation")
-    train = [e for e in priors_set.episodes if e.episode_id.partition("/")[0] in train_on and e.protocol in protocols]
-    holdout = _label_holdout(holdout_records, all_protocols, priors_set.proportions)
-    if config.model.get("kind", "sarm") == "rewind":
-        train = [time_labels(e) for e in train]  # evaluation keeps the annotation-based truth
-    summaries["labels"] = priors_set.report()
+    if single_stage:
+        protocols, proportions, train, holdout, all_protocols, all_proportions, summaries["labels"] = \
+            _single_stage_data(train_records, holdout_records, train_on, all_train, all_protocols)
+    else:
+        if not all_protocols:
+            raise ConfigError("no training episode carries an annotation under the configured protocols; "
+                              "--config.data.single_stage=True trains without annotations")
+        priors_set = build_labels(all_train, all_protocols)
+        used = {p for n in train_on for r in train_records.get(n, []) for p in r["annotations"]}
+        protocols = {p: v for p, v in all_protocols.items() if p in used and p in priors_set.proportions}
+        if not protocols:
+            raise ConfigError(f"the datasets trained on ({train_on}) have no usable annotation")
+        train = [e for e in priors_set.episodes if e.episode_id.partition("/")[0] in train_on and e.protocol in protocols]
+        holdout = _label_holdout(holdout_records, all_protocols, priors_set.proportions)
+        if config.model.get("kind", "sarm") == "rewind":
+            train = [time_labels(e) for e in train]  # evaluation keeps the annotation-based truth
+        summaries["labels"] = priors_set.report()
+        proportions = {p: priors_set.proportions[p] for p in protocols}
+        all_proportions = dict(priors_set.proportions)
     encoder = load_frozen_encoder(config) if config.encoder.kind == "clip" else None
     all_tasks = sorted({r["task"] for r in all_train + holdout_records})
     for name, ds in datasets.items():
         if name in train_on or name in holdout_from:
             stores[name] = open_store(config, ds, name, encoder, all_tasks)
-    return RewardData(protocols, {p: priors_set.proportions[p] for p in protocols}, train, holdout, stores,
-                      cameras, summaries, all_protocols, dict(priors_set.proportions), encoder)
+    return RewardData(protocols, proportions, train, holdout, stores, cameras, summaries, all_protocols,
+                      all_proportions, encoder)
+
+
+def _single_stage_data(train_records, holdout_records, train_on, all_train, annotated):
+    """`load_reward_data`'s labels under `data.single_stage`: every training episode of the
+    datasets trained on gets `single_stage_labels`, whatever it annotates.  The hold-out truth is
+    the annotations' where the training splits give priors for them (so Demo MSE is comparable
+    with annotated runs, as for ReWiND), else the single-stage targets; the periodic hold-out
+    loss reads the single-stage targets (`hold_out_targets`)."""
+    train = [single_stage_labels(r["episode_id"], r["task"], int(r["num_frames"]))
+             for n in train_on for r in train_records.get(n, [])]
+    if not train:
+        raise ConfigError(f"the datasets trained on ({train_on}) have no episode in their training split")
+    priors = None
+    if annotated:
+        try:
+            priors = build_labels(all_train, annotated)
+        except ann.AnnotationError:  # no usable annotation: the hold-out is scored on t / (T - 1)
+            priors = None
+    holdout, truth = [], "t / (T - 1), the single-stage targets (the data give no usable annotation)"
+    if priors is not None:
+        holdout = _label_holdout(holdout_records, annotated, priors.proportions)
+        truth = f"their annotations ({', '.join(priors.proportions)}), as an annotated run's"
+    labelled = {e.episode_id for e in holdout}
+    holdout += [single_stage_labels(r["episode_id"], r["task"], int(r["num_frames"]))
+                for r in holdout_records if r["episode_id"] not in labelled]
+    report = (f"[single stage] annotations not read: {len(train)} training episodes, each one stage 'task' with "
+              f"progress t / (T - 1); hold-out truth: {truth}")
+    proportions = {"sparse": np.ones(1, np.float32)}
+    truth_protocols = {p: annotated[p] for p in priors.proportions} if priors else dict(SINGLE_STAGE)
+    truth_proportions = dict(priors.proportions) if priors else dict(proportions)
+    return dict(SINGLE_STAGE), proportions, train, holdout, truth_protocols, truth_proportions, report
+
+
+def hold_out_targets(config, data: RewardData) -> list[EpisodeLabels]:
+    """The hold-out episodes whose targets the periodic evaluation loss compares with: those of
+    the trained protocols, or under `data.single_stage` every hold-out episode once with the
+    single-stage targets it trains on (its annotation truth has other stages)."""
+    if not config.data.get("single_stage", False):
+        return [e for e in data.holdout if e.protocol in data.protocols]
+    seen, out = set(), []
+    for e in data.holdout:
+        if e.episode_id not in seen:
+            seen.add(e.episode_id)
+            out.append(single_stage_labels(e.episode_id, e.task, e.num_frames))
+    return out
 
 
 def add_eval_dataset(config, data: RewardData, name: str, path) -> list[dict]:

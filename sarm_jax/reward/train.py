@@ -37,7 +37,7 @@ from sarm_jax.evaluators import evaluate
 from sarm_jax.fileio import atomic_write_csv, atomic_write_json
 from sarm_jax.reward import compat
 from sarm_jax.configlib import ConfigError
-from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
+from sarm_jax.reward.data import WindowInputs, hold_on_device, hold_out_targets, load_reward_data
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.sarm_learner import count_params
 
@@ -79,8 +79,9 @@ def _evaluate_trained_elsewhere(config, data, workdir: Path) -> dict[str, float]
 
 def _holdout_batch(config, data, spec: WindowSpec, texts, batch_size: int):
     """A fixed batch of hold-out windows (no augmentation) for the periodic evaluation, from the
-    hold-out episodes of the trained protocols (cross-validated sets hold others); or None."""
-    own = [e for e in data.holdout if e.protocol in data.protocols]
+    hold-out episodes of the trained protocols (cross-validated sets hold others), with the
+    targets the model trains on (`hold_out_targets`); or None."""
+    own = hold_out_targets(config, data)
     if not own:
         return None
     plain = WindowSpec(spec.observation_steps, spec.frame_gap, spec.max_rewind, 0.0, 0.0)

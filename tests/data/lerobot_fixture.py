@@ -86,10 +86,12 @@ def build(
     truncate_video: dict | None = None,
     image_keys=(),
     seed: int = 0,
+    annotated: bool = True,
 ) -> list[FixtureEpisode]:
     """Writes the dataset under `root`; returns what was written, per episode.
 
-    Every episode gets sparse annotations, those in `dense_episodes` also dense ones.
+    Every episode gets sparse annotations, those in `dense_episodes` also dense ones; with
+    `annotated=False` none does (no SARM columns, no temporal proportions).
     `truncate_video={episode: k}` drops the last k frames of that episode from every video
     (the parquet keeps them), for the "video shorter than its parquet" error.  `image_keys` are
     stored as LeRobot `image` features: PNG bytes in the data parquet.
@@ -100,8 +102,8 @@ def build(
     truncate_video = truncate_video or {}
     episodes = []
     for i, n in enumerate(lengths):
-        columns = _annotation_columns(n, i, "sparse")
-        if i in dense_episodes:
+        columns = _annotation_columns(n, i, "sparse") if annotated else {}
+        if i in dense_episodes and annotated:
             columns.update(_annotation_columns(n, i, "dense"))
         episodes.append(
             FixtureEpisode(
@@ -209,7 +211,7 @@ def build(
         "features": features,
     }
     (root / "meta/info.json").write_text(json.dumps(info, indent=2))
-    if proportions:
+    if proportions and annotated:
         # Key order is the protocol order (LeRobot's SARM reads the subtask list from it).
         (root / "meta/temporal_proportions_sparse.json").write_text(json.dumps({"reach": 0.3, "grasp": 0.3, "lift": 0.4}))
         (root / "meta/temporal_proportions_dense.json").write_text(
