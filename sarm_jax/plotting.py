@@ -1,4 +1,5 @@
-"""PNG figures people look at: progress curves and observation windows (matplotlib, no display)."""
+"""PNG figures people look at: progress curves, stage probabilities over an episode and observation
+windows (matplotlib, no display)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,38 @@ def plot_progress(path, curves: Mapping[str, np.ndarray], title: str, fps: float
     ax.set_ylabel("progress")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)
+
+
+def plot_stage_probabilities(path, progress: np.ndarray, stage_probs: np.ndarray, stage_names: Sequence[str],
+                             title: str, label: np.ndarray | None = None, label_stage: np.ndarray | None = None,
+                             fps: float = 30.0) -> Path:
+    """One episode frame by frame: predicted progress beside its label (top), and each stage's
+    probability stacked (below, `stage_probs` [T, K]), with the label's stage changes marked.
+    Without stages (K = 0, ReWiND) the lower panel says so."""
+    fig, (ax_p, ax_s) = plt.subplots(2, 1, figsize=(8, 4.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    frames = np.arange(len(progress))
+    ax_p.plot(frames, progress, lw=1.6, color="C0", label="predicted")
+    if label is not None:
+        ax_p.plot(frames, label, lw=1.4, ls="--", color="C2", label="label")
+    ax_p.set_ylim(-0.05, 1.1)
+    ax_p.set_ylabel("progress")
+    ax_p.set_title(title, fontsize=9)
+    ax_p.legend(fontsize=7, loc="upper left")
+    if stage_probs.shape[-1]:
+        colors = plt.cm.tab10(np.arange(stage_probs.shape[-1]) % 10)
+        ax_s.stackplot(frames, *stage_probs.T, colors=colors, alpha=0.85, labels=list(stage_names))
+        ax_s.legend(fontsize=6, loc="upper left", ncol=min(len(stage_names), 5))
+    else:
+        ax_s.text(0.5, 0.5, "no stages (a single-head progress model)", ha="center", va="center",
+                  transform=ax_s.transAxes, fontsize=8)
+    if label_stage is not None:
+        for ax in (ax_p, ax_s):
+            for change in np.flatnonzero(np.diff(label_stage)) + 1:
+                ax.axvline(change, color="k", lw=0.8, alpha=0.6)
+    ax_s.set_ylim(0, 1)
+    ax_s.set_ylabel("stage probability")
+    ax_s.set_xlabel(f"frame ({fps:g} fps)")
     return _save(fig, path)
 
 
