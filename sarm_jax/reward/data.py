@@ -213,6 +213,7 @@ def load_reward_data(config) -> RewardData:
     whose hold-out split is evaluated (default: the trained ones), e.g. a dense-only model
     cross-validated on the sparse hold-out.  Priors of every protocol come from the training
     splits of all datasets annotated with it, so ground truth is the same for every model.
+    With `data.single_stage` no annotation is needed (`_single_stage_data`).
     """
     entries = config.data.datasets
     names = list(entries.keys())
@@ -303,15 +304,14 @@ def _single_stage_data(train_records, holdout_records, train_on, all_train, anno
             priors = build_labels(all_train, annotated)
         except ann.AnnotationError:  # no usable annotation: the hold-out is scored on t / (T - 1)
             priors = None
-    holdout, truth = [], "t / (T - 1), the single-stage targets (the data give no usable annotation)"
-    if priors is not None:
-        holdout = _label_holdout(holdout_records, annotated, priors.proportions)
-        truth = f"their annotations ({', '.join(priors.proportions)}), as an annotated run's"
+    holdout = _label_holdout(holdout_records, annotated, priors.proportions) if priors is not None else []
     labelled = {e.episode_id for e in holdout}
     holdout += [single_stage_labels(r["episode_id"], r["task"], int(r["num_frames"]))
                 for r in holdout_records if r["episode_id"] not in labelled]
+    by_annotation = f" by their annotations ({', '.join(priors.proportions)})" if priors is not None else ""
     report = (f"[single stage] annotations not read: {len(train)} training episodes, each one stage 'task' with "
-              f"progress t / (T - 1); hold-out truth: {truth}")
+              f"progress t / (T - 1); hold-out truth: {len(labelled)} episodes{by_annotation}, "
+              f"{len(holdout_records) - len(labelled)} by t / (T - 1)")
     proportions = {"sparse": np.ones(1, np.float32)}
     truth_protocols = {p: annotated[p] for p in priors.proportions} if priors else dict(SINGLE_STAGE)
     truth_proportions = dict(priors.proportions) if priors else dict(proportions)

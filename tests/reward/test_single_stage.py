@@ -66,6 +66,8 @@ def test_targets_are_one_stage_with_linear_progress_over_every_training_episode(
     # The hold-out truth stays the annotations' (5 dense stages here); the periodic loss reads
     # the single-stage targets the model trains on.
     assert {e.protocol for e in data.holdout} == {"sparse", "dense"} and max(e.stage.max() for e in data.holdout) > 0
+    assert data.summaries["labels"].endswith("hold-out truth: 2 episodes by their annotations (sparse, dense), "
+                                             "0 by t / (T - 1)")
     for e in hold_out_targets(_single(tiny_config(data_dir)), data):
         np.testing.assert_array_equal(e.stage, 0)
         np.testing.assert_allclose(e.progress, _linear(e.num_frames), atol=1e-7)
@@ -94,6 +96,9 @@ def test_unannotated_lerobot_import_trains_only_in_single_stage_mode(unannotated
     assert str(e.value) == ("no training episode carries an annotation under the configured protocols; "
                             "--config.data.single_stage=True trains without annotations")
     c = _single(_own(unannotated))
+    assert load_reward_data(c).summaries["labels"] == (
+        "[single stage] annotations not read: 3 training episodes, each one stage 'task' with progress t / (T - 1); "
+        "hold-out truth: 0 episodes, 1 by t / (T - 1)")
     c.train.max_steps = 2
     metrics = train_and_evaluate(c, str(tmp_path / "wd"))
     assert metrics["steps"] == 2 and metrics["holdout_episodes"] == 1
