@@ -59,7 +59,7 @@ def plot_stage_probabilities(path, progress: np.ndarray, stage_probs: np.ndarray
     if stage_probs.shape[-1]:
         colors = plt.cm.tab10(np.arange(stage_probs.shape[-1]) % 10)
         ax_s.stackplot(frames, *stage_probs.T, colors=colors, alpha=0.85, labels=list(stage_names))
-        ax_s.legend(fontsize=6, loc="upper left", ncol=min(len(stage_names), 5))
+        ax_s.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the stacks, not over them
     else:
         ax_s.text(0.5, 0.5, "no stages (a single-head progress model)", ha="center", va="center",
                   transform=ax_s.transAxes, fontsize=8)
