@@ -22,7 +22,7 @@ demo: $(STAMP)
 	    --only=SARM,ReWiND --workdir=$(WORKDIR)
 	$(PY) launch.py --config=configs/label_progress.py --workdir=$(WORKDIR)/label_progress \
 	    --config.checkpoint=$(WORKDIR)/SARM --config.dataset=$(WORKDIR)/data/sparse
-	@$(PY) -m sarm_jax.evaluators.reward_table $(WORKDIR) $(WORKDIR)/table1 --short
+	@$(PY) -m experiments.tables.reward_table $(WORKDIR) $(WORKDIR)/table1 --short
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile --durations=30 tests

@@ -74,7 +74,7 @@ def reward_config() -> ml_collections.ConfigDict:
     c.train.progress = True
     c.train.resume = True  # False: start over, deleting the workdir's checkpoints
 
-    c.evals = ("demo_mse", "rollouts")  # sarm_jax.evaluators, run in this order
+    c.evals = ("demo_mse", "rollouts")  # sarm_jax.reward.evaluators, run in this order
     c.eval = ml_collections.ConfigDict()
     c.eval.mode = "sparse"  # [paper] two-scheme models are evaluated through the sparse head
     c.eval.holdout_from = ()  # dataset names whose hold-out is evaluated; empty: every trained one

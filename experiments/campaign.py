@@ -16,7 +16,7 @@ back: a VB run still to do is run with its SARM seed.
 
 `merge` unpacks returned archives into `experiments/results/runs/<TABLE>/<run>/` (a run
 already there is kept) and regenerates `experiments/results/<TABLE>.{csv,md}` with
-`sarm_jax.evaluators.reward_table`; the next `run` skips the merged runs, so a table fills up
+`experiments.tables.reward_table`; the next `run` skips the merged runs, so a table fills up
 over several machines.  `status` lists what each table holds and still needs.
 """
 
@@ -188,7 +188,7 @@ def merge(archives: list[Path], root: Path = RESULTS) -> list[str]:
     """Unpacks each archive's runs into `root/runs/<table>/<run>/` (a run already there is
     kept), each with `provenance.json` (commit, machine), and regenerates the tables they
     belong to; returns the tables regenerated."""
-    from sarm_jax.evaluators import reward_table
+    from experiments.tables import reward_table
 
     tables = []
     for path in archives:

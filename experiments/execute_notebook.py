@@ -48,6 +48,10 @@ def execute(path, store: bool = False) -> dict:
     namespace = {"__name__": "__notebook__"}
     cwd = os.getcwd()
     os.chdir(REPO)
+    # Run as a script, this file puts experiments/ first on the path, not the root the notebooks
+    # import from (`experiments.tables`).
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
     try:
         count = 0
         for cell in nb["cells"]:

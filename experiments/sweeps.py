@@ -28,7 +28,7 @@ Sweeps:
                      hold-out, sparse-only on the dense one); SARM (VB) evaluates the SARM model
                      on copies whose frame brightness is perturbed by up to +-0.3 (left out when
                      the base's encoder reads simulator state, not pixels).  Default base:
-                     configs/synthetic_sarm.py.  `sarm_jax.evaluators.reward_table` tabulates it
+                     configs/synthetic_sarm.py.  `experiments.tables.reward_table` tabulates it
                      over seeds (notebooks/02_table1.ipynb).
   frame_gap          gap between observation steps: half, the base's, double (the recipe's 30:
                      15 / 30 / 60 frames; a base gap of 1, the simulated cube-lift's: 1 / 2 / 4).

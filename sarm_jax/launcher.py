@@ -47,12 +47,12 @@ USER_ERRORS = (
     "sarm_jax.data.video:VideoError",
     "sarm_jax.envs.generate:GeneratorError",
     "sarm_jax.envs.render:RenderError",
-    "sarm_jax.evaluators.policy_rollouts:PolicyRolloutError",
-    "sarm_jax.evaluators.rollouts:EvaluationError",
     "sarm_jax.models.clip:CLIPError",
     "sarm_jax.policy.data:PolicyDataError",
+    "sarm_jax.policy.rollouts:PolicyRolloutError",
     # A diverged policy loss: the message names the step and the settings to change.
     "sarm_jax.policy.train:PolicyTrainingError",
+    "sarm_jax.reward.evaluators.rollouts:EvaluationError",
     "sarm_jax.reward.train:TrainingError",
 )
 

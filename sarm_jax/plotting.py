@@ -64,7 +64,7 @@ def plot_window(path, progress: np.ndarray, indices: np.ndarray, mask: np.ndarra
 def plot_arm_curves(path, evals: Mapping[str, Sequence[Mapping]], title: str = "") -> Path:
     """Success rate (with its Wilson interval when given) and discounted return against the
     training step, one line per arm (RA-QL's "raql", "online", "bc"), from evaluation summaries
-    (`evaluators.policy_rollouts.summarize` plus "step").  An arm without return figures gets
+    (`policy.rollouts.summarize` plus "step").  An arm without return figures gets
     only the success panel's line."""
     fig, (ax_s, ax_r) = plt.subplots(1, 2, figsize=(9, 3.2))
     for name, rows in evals.items():

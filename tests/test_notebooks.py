@@ -14,7 +14,7 @@ RUN_ON_A_WORKDIR_BY = {
     "02_table1.ipynb": "tests/reward/test_table1.py",
     "03_table3.ipynb": "tests/policy/test_table3.py",
     "04_raql.ipynb": "tests/rl/test_raql_job.py",
-    "05_ablations.ipynb": "tests/reward/test_reward_table.py",
+    "05_ablations.ipynb": "tests/tables/test_reward_table.py",
 }
 
 

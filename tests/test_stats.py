@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sarm_jax import stats
-from sarm_jax.evaluators.demo_mse import demo_mse, demo_mse_report, linear_curve
-from sarm_jax.evaluators.rollouts import (
+from sarm_jax.reward.evaluators.demo_mse import demo_mse, demo_mse_report, linear_curve
+from sarm_jax.reward.evaluators.rollouts import (
     EvaluationError, classify_rollouts, labels_from_summaries, paired_comparison, rho_interval, rollout_report,
     rollout_score, rollout_summaries,
 )

@@ -103,7 +103,7 @@ def test_rabc_label_file_is_checked_before_the_data_is_generated(tmp_path):
 
 
 @pytest.mark.parametrize("spec", ["sarm_jax.policy.data:PolicyDataError", "sarm_jax.policy.train:PolicyTrainingError",
-                                  "sarm_jax.evaluators.policy_rollouts:PolicyRolloutError",
+                                  "sarm_jax.policy.rollouts:PolicyRolloutError",
                                   "sarm_jax.data.lerobot_progress:ProgressExportError"])
 def test_policy_and_export_errors_are_user_errors(spec):
     import importlib

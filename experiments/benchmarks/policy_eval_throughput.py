@@ -7,7 +7,7 @@ Commands (one GPU; the project installed with its GPU extra, `pip install -e '.[
     python experiments/benchmarks/policy_eval_throughput.py --policy=diffusion         # the UNet diffusion policy
     python experiments/benchmarks/policy_eval_throughput.py --small              # CPU smoke size
 
-The rollout is `sarm_jax.evaluators.policy_rollouts.make_policy_rollout` (one jitted
+The rollout is `sarm_jax.policy.rollouts.make_policy_rollout` (one jitted
 `lax.scan`, evaluation mode: no resets, so every world asks for a chunk at the same steps and
 the policy runs once per `--n_action_steps` steps).  It is compiled ahead of time
 (`jit(...).lower(...).compile()`, reported as `compile_s`), then called `--repeats` times;
@@ -22,7 +22,7 @@ Policies (`--policy`):
 * `diffusion`: the project's diffusion policy (`sarm_jax.policy.learner.PolicyLearner`, imported
   lazily, default config of `configs/policy_common.py` with random weights: inference cost
   does not depend on them), sampled by DDIM with `--denoise_steps` steps from the EMA weights
-  through `learner.act`, each world with its own key (`policy_rollouts.per_world_sampler`).
+  through `learner.act`, each world with its own key (`policy.rollouts.per_world_sampler`).
 
 Measured figures, with their machine, command and commit, go to
 experiments/benchmarks/RESULTS.md.
@@ -43,7 +43,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sarm_jax.envs import make_env  # noqa: E402
-from sarm_jax.evaluators import policy_rollouts as pr  # noqa: E402
+from sarm_jax.policy import rollouts as pr  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:

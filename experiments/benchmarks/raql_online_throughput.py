@@ -14,7 +14,7 @@ Target: SARM in the loop costs at most 20% of a collection step. Measured figure
 with their machine, command and commit, belong in experiments/benchmarks/RESULTS.md.
 
 What it measures: `sarm_jax.rl.online.make_collector` (one jitted call: `--collect_steps`
-control steps of the driver `evaluators.policy_rollouts.make_policy_rollout` with auto-reset,
+control steps of the driver `policy.rollouts.make_policy_rollout` with auto-reset,
 the in-loop reward scanned over the recorded frames, and the cut into chunk transitions) with a
 `DiffQLLearner` around the default diffusion policy of `configs/policy_common.py` (Chi's UNet,
 horizon 16, 2 observation steps, 8 executed actions, random weights: the cost does not depend

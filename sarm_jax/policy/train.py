@@ -144,7 +144,7 @@ def make_evaluator(config, n_worlds: int):
 @functools.lru_cache(maxsize=4)
 def _evaluator(task, env_overrides, max_steps, n_obs, n_action_steps, horizon, render, n_worlds):
     from sarm_jax.envs import make_env
-    from sarm_jax.evaluators.policy_rollouts import make_policy_rollout, per_world_sampler
+    from sarm_jax.policy.rollouts import make_policy_rollout, per_world_sampler
 
     env = make_env(task, **dict(env_overrides))
     max_steps = max_steps or int(env.config.max_steps)
@@ -161,7 +161,7 @@ def _evaluator(task, env_overrides, max_steps, n_obs, n_action_steps, horizon, r
 
 
 def _evaluate(config, evaluator, learner, step: int, workdir: Path) -> dict:
-    from sarm_jax.evaluators.policy_rollouts import eval_keys, summarize, write_frame_strip
+    from sarm_jax.policy.rollouts import eval_keys, summarize, write_frame_strip
 
     env, max_steps, run = evaluator
     t0 = time.perf_counter()

@@ -12,7 +12,7 @@ workdirs)` trains several that differ only in their seed as one computation (a s
      workdir's model is the one this run builds, `reward.compat`; `train.resume=False` deletes
      its checkpoints instead);
   3. evaluates on the hold-out periodically and, at the end, runs the evaluators of
-     `config.evals` (`sarm_jax.evaluators`) for each model, and writes the loss curves.
+     `config.evals` (`sarm_jax.reward.evaluators`) for each model, and writes the loss curves.
 
 Training stops with a clear message, keeping the last good checkpoint, if the loss becomes
 non-finite.  On CPU the run is deterministic for a seed, also across a kill and resume.
@@ -33,7 +33,7 @@ from sarm_jax import parallel, plotting
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
-from sarm_jax.evaluators import evaluate
+from sarm_jax.reward.evaluators import evaluate
 from sarm_jax.fileio import atomic_write_csv, atomic_write_json
 from sarm_jax.reward import compat
 from sarm_jax.configlib import ConfigError

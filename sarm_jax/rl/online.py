@@ -3,7 +3,7 @@ recorded steps are scored by an in-loop progress reward and cut into chunk trans
 as `sarm_jax.rl.transitions` cuts a dataset.
 
 `make_collector(env, act_fn, ...)` wraps one closed-loop driver
-(`evaluators.policy_rollouts.make_policy_rollout` with ``auto_reset`` and ``with_params``) into
+(`policy.rollouts.make_policy_rollout` with ``auto_reset`` and ``with_params``) into
 a jittable ``collect(state, params) -> (state, batch, mask, info)``: one call runs ``steps``
 control steps in every world with the policy weights ``params`` (a `DiffQLLearner`, sampled by
 `learner_policy`), continues the worlds, the reward state and the transition tail of the last
@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax.envs.base import JOINT_STATE_SIZE
-from sarm_jax.evaluators.policy_rollouts import make_policy_rollout, per_world_sampler
+from sarm_jax.policy.rollouts import make_policy_rollout, per_world_sampler
 from sarm_jax.rl import diffql
 
 KINDS = ("delta", "progress", "sim")
@@ -152,7 +152,7 @@ def learner_policy(selection: str = "ema", n_candidates: int = 50) -> Callable:
 
 def collect_keys(seed: int, n: int) -> jax.Array:
     """[n] reset keys of the collection worlds, ``fold_in(fold_in(key(seed), COLLECT_TAG), i)``:
-    a stream apart from training draws and from `policy_rollouts.eval_keys`."""
+    a stream apart from training draws and from `policy.rollouts.eval_keys`."""
     base = jax.random.fold_in(jax.random.key(int(seed)), COLLECT_TAG)
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(int(n)))
 

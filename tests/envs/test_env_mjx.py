@@ -1,5 +1,6 @@
 """The MJX cube-lift env: API, determinism, batched == per-world, auto-reset, no NaNs (the
-scripted expert on MJX physics is tested with the policy driver, tests/evaluators/).
+scripted expert on MJX physics is tested with the policy driver,
+tests/policy/test_policy_rollouts.py).
 
 MJX compiles slowly on CPU, so the module jits two functions once and reuses them.
 """

@@ -24,7 +24,7 @@ from sarm_jax.data.labels import build_labels
 from sarm_jax.data.sampling import WindowSpec
 from sarm_jax.envs import demonstrator as dl
 from sarm_jax.envs import make_env, rollouts, scene
-from sarm_jax.evaluators.rollouts import class_success, classify_rollouts, rollout_score
+from sarm_jax.reward.evaluators.rollouts import class_success, classify_rollouts, rollout_score
 
 PER_CLASS = 6
 # An operator whose every carry slips: the failed attempts of a demonstration.

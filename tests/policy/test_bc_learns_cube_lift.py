@@ -4,7 +4,7 @@ closed loop, where a random policy never does (a policy that learns).
 Demonstrations and evaluation run on the host physics backend (MuJoCo's C engine with the
 task's own JAX observation and termination code), which on this CPU machine is some 50x faster
 than MJX and needs no MJX compile; the MJX evaluation path is pinned by
-tests/evaluators/test_policy_rollouts.py with a replayed expert.  The closed loop here is the
+tests/policy/test_policy_rollouts.py with a replayed expert.  The closed loop here is the
 driver's: observation history t-1, t (the first frame twice after a reset), one DDIM chunk per
 8 executed steps from `executed_slice`.
 """

@@ -19,7 +19,7 @@ import pytest
 from rl_helpers import episodes_dataset, tiny_policy_config, tiny_rl_config
 
 from sarm_jax.envs import make_env
-from sarm_jax.evaluators.policy_rollouts import per_world_sampler
+from sarm_jax.policy.rollouts import per_world_sampler
 from sarm_jax.policy.learner import PolicyLearner
 from sarm_jax.rl import online, replay
 from sarm_jax.rl.learner import DiffQLLearner
@@ -310,7 +310,7 @@ def test_collected_transitions_equal_the_offline_cut_of_the_recorded_episodes(co
 
 def test_collection_acts_with_the_ema_actor(collected):
     """The recorded actions of a world's first chunk are the EMA actor's sample for its history."""
-    from sarm_jax.evaluators.policy_rollouts import POLICY_TAG
+    from sarm_jax.policy.rollouts import POLICY_TAG
 
     learner, call = collected["learner"], collected["calls"][0]
     obs = call[2]["trace"]["obs"][:, 0]

@@ -12,7 +12,7 @@ and did not undo, so a failed reach reads 0 throughout, where a model that sees 
 approach reads progress.  Its offsets say how far a variant credits what the rollout did
 against what it kept.
 
-    python -m sarm_jax.evaluators.rollout_errors WORKDIR OUT_STEM [--variants=SARM,ReWiND]
+    python -m experiments.tables.rollout_errors WORKDIR OUT_STEM [--variants=SARM,ReWiND]
 
 reads WORKDIR/data/rollouts and each run's rollout_eval.json, takes the priors and the mode
 from the first variant's first seed (its checkpoint: the run's own or its `eval.checkpoint`),
@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sarm_jax.evaluators.reward_table import collect, git_commit
-from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, classify_rollouts, rollout_score
+from experiments.tables.reward_table import collect, git_commit
+from sarm_jax.reward.evaluators.rollouts import CLASSES, EvaluationError, classify_rollouts, rollout_score
 from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 
 GROUP_TAGS = ("outcome", "operator_profile", "failure")

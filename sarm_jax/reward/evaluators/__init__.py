@@ -11,9 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from sarm_jax.configlib import ConfigError
-from sarm_jax.evaluators.base import EvalContext
-from sarm_jax.evaluators.demo_mse import evaluate_holdout
-from sarm_jax.evaluators.rollouts import evaluate_rollouts
+from sarm_jax.reward.evaluators.context import EvalContext
+from sarm_jax.reward.evaluators.demo_mse import evaluate_holdout
+from sarm_jax.reward.evaluators.rollouts import evaluate_rollouts
 
 EVALUATORS = {"demo_mse": evaluate_holdout, "rollouts": evaluate_rollouts}
 DEFAULT_EVALS = ("demo_mse", "rollouts")

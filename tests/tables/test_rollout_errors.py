@@ -1,4 +1,4 @@
-"""Rollout errors against the oracle (sarm_jax.evaluators.rollout_errors): the oracle curves a
+"""Rollout errors against the oracle (experiments.tables.rollout_errors): the oracle curves a
 rollout set's stored subtasks give, the per-group counts and offsets pooled over seeds, and the
 lines that name a bad set or run."""
 
@@ -8,8 +8,8 @@ import pytest
 from sarm_jax.data.annotations import Subtask
 from sarm_jax.data.episode import Episode
 from sarm_jax.data.rlds import write_dataset
-from sarm_jax.evaluators import rollout_errors
-from sarm_jax.evaluators.rollouts import EvaluationError
+from experiments.tables import rollout_errors
+from sarm_jax.reward.evaluators.rollouts import EvaluationError
 
 NAMES, PRIORS = ["reach", "lift"], [0.4, 0.6]
 # id: (outcome, operator, failure, frames, accomplished sparse subtasks)

@@ -15,7 +15,7 @@ import pytest
 
 from sarm_jax.envs import make_env, rollouts
 from sarm_jax.envs.base import discounted_returns
-from sarm_jax.evaluators import policy_rollouts as pr
+from sarm_jax.policy import rollouts as pr
 from sarm_jax.policy.observations import low_dim
 from sarm_jax.stats import wilson_interval
 

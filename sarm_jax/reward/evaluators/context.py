@@ -2,8 +2,8 @@
 copies of SARM (VB).
 
 An evaluator is a function `(EvalContext) -> dict` of flat metrics; `config.evals` names the
-ones a run uses, in order (`sarm_jax.evaluators.evaluate`).  With `eval.brightness` > 0 each
-evaluator runs on copies of its episodes whose frames' brightness is perturbed (`vb_copy`).
+ones a run uses, in order (`sarm_jax.reward.evaluators.evaluate`).  With `eval.brightness` > 0
+each evaluator runs on copies of its episodes whose frames' brightness is perturbed (`vb_copy`).
 """
 
 from __future__ import annotations

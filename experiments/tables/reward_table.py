@@ -7,7 +7,7 @@ on the same hold-out, and the comparison with the reference variant (SARM, or an
 base value with --reference) on the same rollouts: McNemar per seed and the seed-paired
 difference of rho with its t interval.
 
-    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1] [--short]
+    python -m experiments.tables.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1] [--short]
 
 writes OUT_STEM.csv and OUT_STEM.md (e.g. experiments/results/table1_cube_lift_state), with the
 workdir, the commit it was tabulated at, the device, the rollouts per class and the hold-out
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from sarm_jax import stats
-from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison, rho_difference
+from sarm_jax.reward.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison, rho_difference
 from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 
 SEEDED = re.compile(r"^(?P<variant>.+)_seed(?P<seed>\d+)$")

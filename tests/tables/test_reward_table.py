@@ -1,4 +1,4 @@
-"""Table 1 over seeds (sarm_jax.evaluators.reward_table) from hand-written evaluation files:
+"""Table 1 over seeds (experiments.tables.reward_table) from hand-written evaluation files:
 means, Student-t intervals, pooled counts, seed-paired differences and McNemar per seed."""
 
 import csv
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sarm_jax.evaluators import reward_table
+from experiments.tables import reward_table
 
 EPISODES = [f"r{i}" for i in range(6)]
 
@@ -127,7 +127,7 @@ def _report(truth, labels, means, rho):
 
 
 def test_rho_difference_pairs_the_rollouts_and_recomputes_xi():
-    from sarm_jax.evaluators.rollouts import rho_difference
+    from sarm_jax.reward.evaluators.rollouts import rho_difference
 
     truth = ["SE"] * 4 + ["PSE"] * 4 + ["FE"] * 4
     right = _report(truth, truth, [0.9] * 4 + [0.5] * 4 + [0.1] * 4, 1.0)

@@ -15,8 +15,8 @@ from typing import Sequence
 import numpy as np
 
 from sarm_jax import plotting, stats
-from sarm_jax.evaluators.base import EvalContext, vb_copy
-from sarm_jax.evaluators.rollouts import EvaluationError
+from sarm_jax.reward.evaluators.context import EvalContext, vb_copy
+from sarm_jax.reward.evaluators.rollouts import EvaluationError
 from sarm_jax.fileio import atomic_write_json
 from sarm_jax.reward.predict import curves, head_for
 

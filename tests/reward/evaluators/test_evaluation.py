@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from sarm_jax.evaluators.demo_mse import demo_mse
-from sarm_jax.evaluators.rollouts import EvaluationError, class_success, classify_rollouts, last_third_mean, rollout_report, rollout_score
+from sarm_jax.reward.evaluators.demo_mse import demo_mse
+from sarm_jax.reward.evaluators.rollouts import (EvaluationError, class_success, classify_rollouts, last_third_mean,
+                                                 rollout_report, rollout_score)
 
 
 def test_se_needs_final_and_last_third():

@@ -24,7 +24,7 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.fileio import atomic_write_json
 
 if TYPE_CHECKING:
-    from sarm_jax.evaluators.base import EvalContext
+    from sarm_jax.reward.evaluators.context import EvalContext
 
 CLASSES = ("SE", "PSE", "FE")
 
@@ -159,7 +159,7 @@ def evaluate_rollouts(ctx: EvalContext) -> dict:
     """rho and per-class counts over the SE/PSE/FE rollouts of `eval.rollouts.path` (an RLDS
     dataset whose episodes carry tags['outcome']); nothing without a path.  Writes
     rollout_eval.json and a few curves per class."""
-    from sarm_jax.evaluators.base import vb_copy
+    from sarm_jax.reward.evaluators.context import vb_copy
     from sarm_jax.reward.data import add_eval_dataset
     from sarm_jax.reward.predict import curves, head_for
 
