@@ -5,7 +5,7 @@ Command:
       --config.checkpoint=workdirs/synthetic_sarm --config.dataset=workdirs/synthetic_sarm/data/sparse
 
 Writes <dataset>/progress/<name>.npz (per-frame progress under each protocol head, with
-episode offsets) and <name>.json (settings and frames/s); see sarm_jax/reward/labelling.py.
+episode offsets) and <name>.json (settings and frames/s); see sarm_jax/data/progress.py.
 With --config.lerobot_root=auto (a dataset imported from LeRobot) or =<LeRobot root>, also
 LeRobot's RA-BC inputs: <LeRobot root>/sarm_progress.parquet (older releases) and the named
 scores <LeRobot root>/scores/<name>.parquet of `lerobot-score` (sarm_jax/data/lerobot_progress.py).

@@ -626,8 +626,8 @@ def bench_arrays(args, budget: Budget) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from sarm_jax.models.precision import compute_dtype
     from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
-    from sarm_jax.reward.model import compute_dtype
 
     dtype = compute_dtype(args.dtype)
     backbone = dict(d_model=args.d_model, num_layers=args.layers, num_heads=args.heads, mlp_dim=4 * args.d_model,

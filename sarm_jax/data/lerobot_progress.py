@@ -14,7 +14,7 @@ by its `compute_rabc_weights.py` with one row per frame, sorted by `index`:
 and schema metadata `reward_model_path` (utf-8).  It looks frames up by `index`, takes the
 column `progress_<head_mode>`, and gives a frame whose progress is NaN a fallback weight of 1.
 `write_sarm_progress` writes that file from a label file of ours (`<dataset>/progress/<name>.npz`,
-`sarm_jax.reward.labelling`) over a dataset imported from that LeRobot dataset
+`sarm_jax.data.progress`) over a dataset imported from that LeRobot dataset
 (`sarm_jax.data.lerobot.import_lerobot`), matching episodes by id (`lerobot.episode_id_of`).
 Every LeRobot episode must be labelled with one value per frame: a missing label would become
 LeRobot's silent weight 1, so it is an error here instead.
@@ -99,7 +99,7 @@ def progress_table(labels, lerobot_root, reward_model_path: str = ""):
     LeRobot dataset at `lerobot_root`."""
     import pyarrow as pa
 
-    from sarm_jax.reward.labelling import read_progress
+    from sarm_jax.data.progress import read_progress
 
     labels = pathlib.Path(labels).expanduser()
     if not labels.is_file():

@@ -2,7 +2,7 @@
 
 Several datasets in one run (`config.dataset` comma-separated, e.g. a sparse and a dense one)
 share the model and the loaded frozen encoder; with `output` set, each dataset's labels go to
-<output>/<dataset directory name>/.  The label files are described in `sarm_jax.reward.labelling`.
+<output>/<dataset directory name>/.  The label files are described in `sarm_jax.data.progress`.
 """
 
 from __future__ import annotations
@@ -10,8 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from sarm_jax.configlib import ConfigError
+from sarm_jax.data.progress import read_progress
 from sarm_jax.reward.data import load_frozen_encoder
-from sarm_jax.reward.labelling import label_dataset, read_progress
+from sarm_jax.reward.labelling import label_dataset
 from sarm_jax.reward.model import RewardModel, checkpoint_directory
 
 

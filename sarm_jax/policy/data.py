@@ -4,7 +4,7 @@
 subset named by `episode_ids` / `subset`) once and keeps its policy observation
 (`observations.low_dim_episode`: joint state + the `environment_state` extra) and actions as
 concatenated float32 arrays; images are never kept.  With `labels` (a whole-dataset label file,
-`<dataset>/progress/<name>.npz` from `sarm_jax.reward.labelling`) every frame's progress is
+`<dataset>/progress/<name>.npz`, `sarm_jax.data.progress`) every frame's progress is
 joined by episode id and the per-frame RA-BC delta over one executed chunk is precomputed.
 
 A sample for frame t of an episode of T frames (`observations` module, Chi et al.'s timing):
@@ -78,8 +78,8 @@ def _parse_subset(subset: str, where: str) -> float:
 
 def _read_labels(path: pathlib.Path, key: str, dataset) -> dict[str, np.ndarray]:
     """episode id -> per-frame progress [T] from a label file of `dataset` (checked against its
-    sidecar json by `labelling.read_progress`)."""
-    from sarm_jax.reward.labelling import read_progress
+    sidecar json by `data.progress.read_progress`)."""
+    from sarm_jax.data.progress import read_progress
 
     if not path.is_file():
         raise PolicyDataError(f"{path}: label file is missing")

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from sarm_jax.models.precision import compute_dtype
 from sarm_jax.policy import diffusion, ema, rabc
 from sarm_jax.policy.normalize import MinMaxNormalizer
 from sarm_jax.policy.transformer import TransformerDenoiser
@@ -152,8 +153,6 @@ class PolicyLearner(struct.PyTreeNode):
             kappa in "rabc" mode, missing global deltas, or stats whose sizes differ from
             ``obs_dim`` / ``action_dim``.
         """
-        from sarm_jax.reward.model import compute_dtype
-
         mode = config.mode
         if mode not in MODES:
             raise ValueError(f"policy mode must be one of {MODES}, got {mode!r}")

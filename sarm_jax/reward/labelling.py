@@ -13,12 +13,9 @@ unless `output` is given:
 
     <dataset>/progress/<name>.npz   episode_ids, offsets [E+1], progress_<protocol> [N] float32
                                     (and progress_<protocol>_smoothed when smoothing is on)
-    <dataset>/progress/<name>.json  the model, protocols, settings and throughput, the dataset's
-                                    fingerprint, and the npz's size and SHA-256 (written last)
+    <dataset>/progress/<name>.json  the model, protocols, settings and throughput
 
-Label files are written by `write_progress` and read back with `read_progress`, which refuses
-(one line naming the file) labels whose npz differs from what was written or that belong to
-another version of the dataset.
+written and read back by `sarm_jax.data.progress`.
 
 Smoothing (`smooth_progress`) is a separate, optional step: a centred moving average within
 each episode, off by default because RA-BC uses the raw progress deltas of the paper.
@@ -27,8 +24,6 @@ each episode, off by default because RA-BC uses the raw progress deltas of the p
 from __future__ import annotations
 
 import hashlib
-import io
-import json
 import queue
 import threading
 import time
@@ -40,70 +35,14 @@ import numpy as np
 from tqdm import tqdm
 
 from sarm_jax.configlib import ConfigError
-from sarm_jax.data import digests, store_lock
-from sarm_jax.data.frame_store import dataset_fingerprint
-from sarm_jax.data.rlds import DatasetError, EpisodeDataset
-from sarm_jax.fileio import atomic_write_bytes, atomic_write_json
+from sarm_jax.data.progress import write_progress
+from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.reward.compat import check_dataset
 from sarm_jax.reward.data import (EmbeddingStore, RewardData, WindowInputs, check_env_state, load_frozen_encoder,
                                   open_store, reads_images)
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.predict import predict_frames
 from sarm_jax.reward.sarm import ENV_STATE, env_state_dim
-
-
-class LabelFileError(DatasetError):
-    """A progress-label file is missing, damaged, or not of the dataset it is read for."""
-
-
-def write_progress(path, arrays, dataset, info) -> Path:
-    """Writes label arrays to `path` (<name>.npz), then <name>.json: `info` plus the npz's size
-    and digest and the fingerprint of `dataset` (what `read_progress` checks).  The json goes
-    last, so labels whose write was interrupted never match it."""
-    path = Path(path)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    data = buf.getvalue()
-    with store_lock.exclusive(path, "the progress labels"):  # the pair is replaced as one
-        atomic_write_bytes(path, data)
-        atomic_write_json(path.with_suffix(".json"), {
-            **info, "files": {path.name: digests.bytes_record(data)}, "dataset": str(dataset.path),
-            "dataset_fingerprint": dataset_fingerprint(dataset)})
-    return path
-
-
-def read_progress(path, dataset=None) -> dict[str, np.ndarray]:
-    """The arrays of a label file written by `label_dataset` (<name>.npz), after checking its
-    size and digest against <name>.json and, with `dataset`, that it labels this dataset as it
-    is now.  Labels cannot be rebuilt without the model, so a mismatch raises `LabelFileError`."""
-    path = Path(path)
-    meta_path = path.with_suffix(".json")
-    fix = "; label the dataset again (configs/label_progress.py)"
-    # Both files of one write: a labelling run replacing them waits, or is waited for.
-    with store_lock.shared(path, "the progress labels"):
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise LabelFileError(f"{meta_path}: unreadable ({e}), so the labels in {path.name} cannot be"
-                                 f" checked{fix}") from None
-        record = meta.get("files", {}).get(path.name)
-        if record is None:
-            raise LabelFileError(f"{meta_path}: no size and digest recorded for {path.name} (written by an older"
-                                 f" sarm_jax or for another file){fix}")
-        try:
-            data = path.read_bytes()  # checked and parsed from the same bytes
-        except OSError as e:
-            raise LabelFileError(f"{path}: unreadable ({e}){fix}") from None
-    if digests.bytes_record(data) != {k: record.get(k) for k in ("bytes", digests.ALGORITHM)}:
-        what = f"{len(data)} bytes, but {record.get('bytes')} were written" if len(data) != record.get("bytes") else \
-            f"contents differ from those written (the {digests.ALGORITHM} digest does not match)"
-        raise LabelFileError(f"{path}: {what}{fix}")
-    with np.load(io.BytesIO(data)) as z:
-        arrays = {k: z[k] for k in z.files}
-    if dataset is not None and meta.get("dataset_fingerprint") != dataset_fingerprint(dataset):
-        raise LabelFileError(f"{path}: labels of another version of {dataset.path} (its episodes or files"
-                             f" changed since labelling){fix}")
-    return arrays
 
 
 def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:

@@ -21,6 +21,7 @@ from sarm_jax.checkpoints import METADATA, Checkpointer, stored_metadata
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.sampling import WindowSpec
 from sarm_jax.models.param_storage import as_layout, as_tree_layout
+from sarm_jax.models.precision import compute_dtype
 from sarm_jax.reward.data import PROTOCOL_ORDER
 from sarm_jax.reward.sarm import ENV_STATE
 from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
@@ -29,15 +30,6 @@ from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
 # would load into a different function.  1: attention biases on q, k and v; 2: on q alone;
 # 3: slot-causal attention (`sarm_jax.models.transformer.slot_causal_mask`).
 CHECKPOINT_FORMAT = 3
-
-
-def compute_dtype(name: str):
-    """`model.dtype`: "auto" (bfloat16 on GPUs, float32 elsewhere), "float32" or "bfloat16"."""
-    if name == "auto":
-        return jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32
-    if name not in ("float32", "bfloat16"):
-        raise ConfigError(f"model.dtype must be 'auto', 'float32' or 'bfloat16', got {name!r}")
-    return jnp.dtype(name)
 
 
 def on_gpu() -> bool:

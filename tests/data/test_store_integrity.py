@@ -289,7 +289,7 @@ def test_dataset_metadata_edits_are_caught_at_open(tmp_path):
 
 
 def test_label_files_are_checked_when_read(tmp_path):
-    from sarm_jax.reward.labelling import LabelFileError, read_progress, write_progress
+    from sarm_jax.data.progress import LabelFileError, read_progress, write_progress
 
     ds = _rlds(tmp_path)
     rng = np.random.default_rng(0)

@@ -192,7 +192,8 @@ def test_smoothing_stays_inside_episodes():
 
 def test_compute_dtype_and_backbone_config():
     from sarm_jax.configlib import ConfigError
-    from sarm_jax.reward.model import backbone_config, compute_dtype
+    from sarm_jax.models.precision import compute_dtype
+    from sarm_jax.reward.model import backbone_config
     assert compute_dtype("auto") == (jax.numpy.bfloat16 if jax.default_backend() == "gpu" else jax.numpy.float32)
     assert compute_dtype("bfloat16") == jax.numpy.bfloat16
     with pytest.raises(ConfigError, match="model.dtype must be 'auto', 'float32' or 'bfloat16', got 'fp8'"):

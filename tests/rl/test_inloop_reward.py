@@ -19,12 +19,13 @@ from sarm_jax import configlib
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.episode import Episode
+from sarm_jax.data.progress import read_progress
 from sarm_jax.data.rlds import EpisodeDataset, write_dataset
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.jobs.train_reward import prepare_datasets
 from sarm_jax.policy.observations import low_dim_episode
 from sarm_jax.reward.data import WindowInputs, load_reward_data
-from sarm_jax.reward.labelling import label_dataset, read_progress
+from sarm_jax.reward.labelling import label_dataset
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.rl.inloop_reward import load_inloop_reward, make_inloop_reward
 

@@ -109,7 +109,7 @@ def test_sarm_reads_env_state_and_trains_on_the_annotated_episodes(smoke):
 def test_labels_cover_every_frame_of_the_expert_set(smoke):
     from sarm_jax.data.rlds import EpisodeDataset
     from sarm_jax.policy.data import PolicyDataset
-    from sarm_jax.reward.labelling import read_progress
+    from sarm_jax.data.progress import read_progress
 
     _, workdir, _ = smoke
     path = workdir / "data" / SET
