@@ -22,6 +22,9 @@ PROTOCOLS = ("sparse", "dense")
 # one of the fixed observation fields.
 EXTRA_NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 RESERVED_EXTRA_NAMES = ("joint_state", "action", "timestamp")
+# The extra holding each frame's environment state (object poses and the task's goal: the env's
+# `privileged` observation), which low-dimensional policies and state reward encoders read.
+ENV_STATE_EXTRA = "environment_state"
 
 
 class EpisodeError(ValueError):

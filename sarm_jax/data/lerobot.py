@@ -41,7 +41,7 @@ import numpy as np
 
 from sarm_jax.data import digests, rlds, store_lock, video
 from sarm_jax.data.annotations import Subtask
-from sarm_jax.data.episode import CAMERAS, PROTOCOLS, REQUIRED_CAMERA, Episode, EpisodeError
+from sarm_jax.data.episode import CAMERAS, ENV_STATE_EXTRA, PROTOCOLS, REQUIRED_CAMERA, Episode, EpisodeError
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
@@ -53,9 +53,8 @@ DEFAULT_VIDEO_PATH = "videos/{video_key}/" + CHUNK_FILE + ".mp4"
 EPISODES_PATH = "meta/episodes/" + CHUNK_FILE + ".parquet"
 ANNOTATION_CONVENTIONS = ("lerobot", "inclusive")
 # `observation.state` is the joint state; `observation.environment_state` (where a dataset has
-# it) becomes the episode's `environment_state` extra (`sarm_jax.policy.observations`).
+# it) becomes the episode's `ENV_STATE_EXTRA` extra (`sarm_jax.data.episode`).
 ENV_STATE_KEY = "observation.environment_state"
-ENV_STATE_EXTRA = "environment_state"
 _ANN_FIELDS = ("names", "start_frames", "end_frames")
 
 

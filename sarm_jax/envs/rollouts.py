@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sarm_jax.data.annotations import Subtask
+from sarm_jax.data.episode import ENV_STATE_EXTRA
 from sarm_jax.envs import demonstrator as demo_lib
 from sarm_jax.envs.host import HostBatch
 
@@ -51,12 +52,13 @@ class Rollouts:
     environment_state: np.ndarray | None = None  # [B, H, P]: the env's `privileged` observation
 
     # Per-frame arrays stored with a dataset episode as its extras (simulator state for
-    # low-dimensional policies and replays).
-    EXTRAS = ("qpos", "qvel", "environment_state")
+    # low-dimensional policies and replays), each under its field's name: `episode` reads
+    # them with getattr, so the field `environment_state` is named as `ENV_STATE_EXTRA`.
+    EXTRAS = ("qpos", "qvel", ENV_STATE_EXTRA)
 
     def episode(self, i: int) -> dict[str, np.ndarray]:
         n = int(self.length[i])
-        keys = ("joint_state", "action", "qpos", "qvel", "environment_state", "stage", "mistake", "reward")
+        keys = ("joint_state", "action", *self.EXTRAS, "stage", "mistake", "reward")
         return {k: getattr(self, k)[i, :n] for k in keys if getattr(self, k) is not None}
 
 

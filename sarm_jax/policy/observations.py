@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-ENV_STATE = "environment_state"
+from sarm_jax.data.episode import ENV_STATE_EXTRA
 
 
 def low_dim(obs: dict):
@@ -27,9 +27,11 @@ def low_dim(obs: dict):
 
 def low_dim_episode(joint_state: np.ndarray, extras: dict) -> np.ndarray:
     """[T, D] policy observation of a stored episode (joint state + environment state)."""
-    if ENV_STATE not in extras:
-        raise KeyError(f"episode has no {ENV_STATE!r} extra (got {sorted(extras)}); low-dimensional policies need it")
-    return np.concatenate([np.asarray(joint_state, np.float32), np.asarray(extras[ENV_STATE], np.float32)], axis=-1)
+    if ENV_STATE_EXTRA not in extras:
+        raise KeyError(f"episode has no {ENV_STATE_EXTRA!r} extra (got {sorted(extras)}); "
+                       "low-dimensional policies need it")
+    return np.concatenate([np.asarray(joint_state, np.float32), np.asarray(extras[ENV_STATE_EXTRA], np.float32)],
+                          axis=-1)
 
 
 def executed_slice(n_obs: int, n_action_steps: int) -> slice:

@@ -17,12 +17,12 @@ import numpy as np
 
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data import annotations as ann
+from sarm_jax.data.episode import ENV_STATE_EXTRA
 from sarm_jax.data.frame_store import FrameStore
 from sarm_jax.data.labels import EpisodeLabels, build_labels
 from sarm_jax.data.rlds import EpisodeDataset, format_summary
-from sarm_jax.policy.observations import ENV_STATE as ENV_STATE_EXTRA
 from sarm_jax.reward.device_data import DeviceTables, gather_rows
-from sarm_jax.reward.sarm import ENV_STATE
+from sarm_jax.reward.sarm import ENV_STATE_ENCODER
 
 # Protocols in a fixed order: the model's head index of a protocol is its position here.
 PROTOCOL_ORDER = ("sparse", "dense")
@@ -91,7 +91,7 @@ class EnvStateStore:
 
     def gather(self, rows, cameras=()):
         out = self.frames.gather(rows)
-        out[ENV_STATE] = self.env_state[rows.reshape(-1)].reshape(rows.shape + self.env_state.shape[1:])
+        out[ENV_STATE_ENCODER] = self.env_state[rows.reshape(-1)].reshape(rows.shape + self.env_state.shape[1:])
         return out
 
 
@@ -104,7 +104,7 @@ def check_env_state(ds, name: str, size: int | None = None) -> None:
     shape = ds.schema.extras.get(ENV_STATE_EXTRA)
     if shape is None:
         raise ConfigError(
-            f"{where}: no field 'extras/{ENV_STATE_EXTRA}', which encoder.kind {ENV_STATE!r} reads (its extras:"
+            f"{where}: no field 'extras/{ENV_STATE_EXTRA}', which encoder.kind {ENV_STATE_ENCODER!r} reads (its extras:"
             f" {sorted(ds.schema.extras) or 'none'}); the simulated generator (sarm_jax/envs/generate.py) writes it")
     if size is not None and tuple(shape) != (size,):
         raise ConfigError(f"{where}: field 'extras/{ENV_STATE_EXTRA}' has per-frame shape {list(shape)}, but the"
@@ -135,7 +135,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
     if missing:
         raise ConfigError(f"dataset {name!r} ({ds.path}) lacks cameras {missing}; it has {list(ds.schema.cameras)}")
     cache_dir = config.data.get("cache_dir", "") or ""
-    if kind == ENV_STATE:
+    if kind == ENV_STATE_ENCODER:
         check_env_state(ds, name)  # before any store is built
     if kind == "clip":
         from sarm_jax.data.embeddings import build_cache
@@ -147,7 +147,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
     conv = kind == "conv"
     store = FrameStore.build(ds, base / f"frame_store_{name}", keyed=True, cameras=cameras if conv else (),
                              image_size=config.encoder.get("image_size", None) if conv else None)
-    return EnvStateStore.open(ds, store, name) if kind == ENV_STATE else store
+    return EnvStateStore.open(ds, store, name) if kind == ENV_STATE_ENCODER else store
 
 
 @dataclasses.dataclass

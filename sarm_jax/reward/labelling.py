@@ -42,7 +42,7 @@ from sarm_jax.reward.data import (EmbeddingStore, RewardData, WindowInputs, chec
                                   open_store, reads_images)
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.predict import predict_frames
-from sarm_jax.reward.sarm import ENV_STATE, env_state_dim
+from sarm_jax.reward.sarm import ENV_STATE_ENCODER, env_state_dim
 
 
 def smooth_progress(progress: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:
@@ -156,7 +156,7 @@ def label_dataset(model: RewardModel, learner, dataset_path, *, name: str = "sar
                           " not a frozen CLIP")
     ds = EpisodeDataset.open(Path(dataset_path).expanduser(), quiet=True)
     check_dataset(model, learner, ds)
-    if cfg.encoder.kind == ENV_STATE:
+    if cfg.encoder.kind == ENV_STATE_ENCODER:
         check_env_state(ds, _store_name(cfg, Path(ds.path)), env_state_dim(learner.param_tree()))
     metas = [ds.metadata(i) for i in range(len(ds))]
     texts = model.texts_for(m["task"] for m in metas)

@@ -23,7 +23,7 @@ from sarm_jax.data.sampling import WindowSpec
 from sarm_jax.models.param_storage import as_layout, as_tree_layout
 from sarm_jax.models.precision import compute_dtype
 from sarm_jax.reward.data import PROTOCOL_ORDER
-from sarm_jax.reward.sarm import ENV_STATE
+from sarm_jax.reward.sarm import ENV_STATE_ENCODER
 from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
 
 # Written into every checkpoint's metadata; bumped when a checkpoint of the previous format
@@ -47,7 +47,7 @@ def backbone_config(config, text_vocab: int) -> dict:
         dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
         text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
     )
-    if config.encoder.kind == ENV_STATE:
+    if config.encoder.kind == ENV_STATE_ENCODER:
         out["env_hidden"] = int(config.encoder.get("hidden_dim", m.d_model))
     return out
 

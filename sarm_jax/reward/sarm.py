@@ -23,7 +23,7 @@ from sarm_jax.data.annotations import progress_from_stage_tau
 from sarm_jax.models.transformer import Backbone, MLPHead
 
 NEG_INF = -1e9
-ENV_STATE = "env_state"  # encoder kind, and the model-input key of its per-frame state [B, W, P]
+ENV_STATE_ENCODER = "env_state"  # encoder kind, and the model-input key of its per-frame state [B, W, P]
 
 
 class EnvStateEmbed(nn.Module):
@@ -59,7 +59,7 @@ class EnvStateBackbone(nn.Module):
         cfg = dict(self.backbone)
         hidden = cfg.pop("env_hidden")
         dtype = cfg.get("dtype", jnp.float32)
-        feature = EnvStateEmbed(hidden, dtype=dtype, name="env_embed")(inputs[ENV_STATE])  # [B, W, hidden]
+        feature = EnvStateEmbed(hidden, dtype=dtype, name="env_embed")(inputs[ENV_STATE_ENCODER])  # [B, W, hidden]
         # Backbone's "clip" path reads per-frame feature vectors [B, W, C, E]; here C = 1.
         frames = {**inputs, "frames": feature[:, :, None]}
         cfg["encoder"] = "clip"
@@ -69,7 +69,7 @@ class EnvStateBackbone(nn.Module):
 def backbone_module(backbone: dict, name: str = "backbone") -> nn.Module:
     """The backbone of a model config (`reward.model.backbone_config`): `EnvStateBackbone` for the
     env_state encoder, else `Backbone` itself."""
-    if backbone.get("encoder") == ENV_STATE:
+    if backbone.get("encoder") == ENV_STATE_ENCODER:
         return EnvStateBackbone(dict(backbone), name=name)
     return Backbone(**backbone, name=name)
 

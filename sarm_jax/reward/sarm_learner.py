@@ -27,9 +27,9 @@ import numpy as np
 import optax
 
 from sarm_jax.models.param_storage import PairedLayout, compute_copy, large_in, param_tree, store
-from sarm_jax.reward.sarm import StageModel, SubtaskModel, predict_progress
+from sarm_jax.reward.sarm import ENV_STATE_ENCODER, StageModel, SubtaskModel, predict_progress
 
-INPUT_KEYS = ("frames", "env_state", "text", "text_id", "state", "mask", "protocol")
+INPUT_KEYS = ("frames", ENV_STATE_ENCODER, "text", "text_id", "state", "mask", "protocol")
 TARGET_KEYS = ("stage", "tau", "progress")
 
 

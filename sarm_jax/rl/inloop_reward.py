@@ -39,10 +39,10 @@ from sarm_jax.data.sampling import full_window
 from sarm_jax.models.param_storage import as_tree_layout
 from sarm_jax.reward.compat import model_inputs
 from sarm_jax.reward.model import RewardModel
-from sarm_jax.reward.sarm import ENV_STATE, env_state_dim
+from sarm_jax.reward.sarm import ENV_STATE_ENCODER, env_state_dim
 
 # Encoder kinds that need no rendered frames.
-STATE_KINDS = (ENV_STATE, "state")
+STATE_KINDS = (ENV_STATE_ENCODER, "state")
 
 
 @struct.dataclass
@@ -107,7 +107,7 @@ def make_inloop_reward(reward_model, *, joint_dim: int, gap: int, task: str | No
     trained_joint = model_inputs(model, learner)["joint_state_dim"]
     if trained_joint is not None and trained_joint != joint_dim:
         raise ConfigError(f"joint_dim {joint_dim}, but the reward model reads {trained_joint} joint-state values")
-    env_dim = env_state_dim(learner.param_tree()) if kind == ENV_STATE else 0
+    env_dim = env_state_dim(learner.param_tree()) if kind == ENV_STATE_ENCODER else 0
     frame_dim = joint_dim + env_dim  # what the buffer keeps of each frame
     text = model.texts[0] if task is None else task
     if text not in model.texts:
@@ -127,8 +127,8 @@ def make_inloop_reward(reward_model, *, joint_dim: int, gap: int, task: str | No
     def reward_step(rstate: InloopRewardState, frame, first):
         frame = jnp.asarray(frame, jnp.float32)
         b, d = frame.shape
-        if (kind == ENV_STATE and d != frame_dim) or d < joint_dim:
-            need = f"{joint_dim} joint + {env_dim} environment-state values" if kind == ENV_STATE else \
+        if (kind == ENV_STATE_ENCODER and d != frame_dim) or d < joint_dim:
+            need = f"{joint_dim} joint + {env_dim} environment-state values" if kind == ENV_STATE_ENCODER else \
                 f"at least {joint_dim} joint-state values"
             raise ValueError(f"frames of {d} values, but the reward model reads {need}")
         kept = frame[:, :frame_dim]
@@ -143,8 +143,8 @@ def make_inloop_reward(reward_model, *, joint_dim: int, gap: int, task: str | No
         window = jnp.where(jnp.asarray(moving)[None, :, None], window, first_frame[:, None])
         inputs = {"state": window[..., :joint_dim], "mask": jnp.asarray(mask_table)[k],
                   "text_id": jnp.full((b,), text_id, jnp.int32), "protocol": jnp.full((b,), protocol, jnp.int32)}
-        if kind == ENV_STATE:
-            inputs[ENV_STATE] = window[..., joint_dim:]
+        if kind == ENV_STATE_ENCODER:
+            inputs[ENV_STATE_ENCODER] = window[..., joint_dim:]
         progress = rstate.learner.predict(inputs)["progress"][:, current]
         return rstate.replace(first_frame=first_frame, ring=ring, t=t), progress.astype(jnp.float32)
 
