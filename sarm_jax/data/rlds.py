@@ -54,6 +54,7 @@ import numpy as np
 from sarm_jax.data.annotations import AnnotationError, Subtask, check_protocol, temporal_proportions, validate_trajectories
 from sarm_jax.data import digests, example_wire, store_lock
 from sarm_jax.data.episode import PROTOCOLS, Episode, EpisodeError
+from sarm_jax.fileio import atomic_write_text
 
 FORMAT = "sarm_jax.rlds"
 FORMAT_VERSION = 1
@@ -495,15 +496,6 @@ def format_summary(summary: Mapping) -> str:
 # Writing.
 
 
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _staging_dir(directory: pathlib.Path) -> pathlib.Path:
     return directory.parent / f".{directory.name}.incomplete"
 
@@ -649,7 +641,7 @@ class DatasetWriter:
 
     def _write_settings(self) -> None:
         d = dict(self._settings, schema=None if self._schema is None else self._schema.to_json())
-        _atomic_write_text(self._staging / "writer.json", json.dumps(d, indent=1))
+        atomic_write_text(self._staging / "writer.json", json.dumps(d, indent=1))
 
     def _load_staging(self) -> None:
         settings_path = self._staging / "writer.json"
@@ -683,7 +675,7 @@ class DatasetWriter:
             self._entries.append(entry)
             self._ids.add(entry["meta"]["episode_id"])
         # Rewrite the manifest without a torn last line, and drop files of unfinished episodes.
-        _atomic_write_text(self._manifest, "".join(json.dumps(e) + "\n" for e in self._entries))
+        atomic_write_text(self._manifest, "".join(json.dumps(e) + "\n" for e in self._entries))
         known = {e["file"] for e in self._entries}
         for f in (self._staging / "episodes").iterdir():
             if f"episodes/{f.name}" not in known:
@@ -740,6 +732,7 @@ class DatasetWriter:
         seq = len(self._entries)
         rel = f"episodes/{seq:08d}.array_record"
         final = self._staging / rel
+        # ArrayRecord writes to a path of its own, so the rename is done here rather than by fileio.
         tmp = final.with_name(final.name + ".tmp")
         writer = array_record_module.ArrayRecordWriter(os.fspath(tmp), _WRITER_OPTIONS)
         writer.write(record)
@@ -793,13 +786,13 @@ class DatasetWriter:
             "protocols": {p: list(v) for p, v in protocols.items()},
             "episodes": [dict(m, split=s, split_index=j) for m, s, j in zip(metas, splits, positions)],
         }
-        _atomic_write_text(build / INDEX_FILE, json.dumps(index))
-        _atomic_write_text(build / SUMMARY_JSON, json.dumps(summary, indent=1))
-        _atomic_write_text(build / SUMMARY_TXT, format_summary(summary) + "\n")
+        atomic_write_text(build / INDEX_FILE, json.dumps(index))
+        atomic_write_text(build / SUMMARY_JSON, json.dumps(summary, indent=1))
+        atomic_write_text(build / SUMMARY_TXT, format_summary(summary) + "\n")
         # The manifest goes last: a build without it never counts as finished.
         files = dict(self._shard_files)
         files.update(digests.record_files(build, sorted(set(os.listdir(build)) - set(files))))
-        _atomic_write_text(build / FILES_MANIFEST, json.dumps({"algorithm": digests.ALGORITHM, "files": files}, indent=1))
+        atomic_write_text(build / FILES_MANIFEST, json.dumps({"algorithm": digests.ALGORITHM, "files": files}, indent=1))
         # Only now does anything appear at `directory`, in one rename.
         if self.directory.exists() and not self._overwrite:
             raise DatasetError(f"{self.directory} appeared while writing; pass overwrite=True to replace it")
