@@ -20,7 +20,7 @@ import ml_collections
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data import rlds, store_lock
 from sarm_jax.data.synthetic import synthetic_episodes, synthetic_records
-from sarm_jax.evaluators import DEFAULT_EVALS
+from sarm_jax.reward.evaluators import DEFAULT_EVALS
 from sarm_jax.reward.compat import check_workdir  # noqa: F401  (the launcher's resume check)
 from sarm_jax.reward.model import checkpoint_directory
 

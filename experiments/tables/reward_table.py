@@ -8,7 +8,7 @@ base value with --reference) on the same rollouts: McNemar per seed and the seed
 difference of rho with its t interval.  Where every seed of a variant scored `eval.paced`
 (paced_eval.json), its Demo MSE on demonstrations whose pace varies, beside that set's t/(T-1).
 
-    python -m sarm_jax.evaluators.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1] [--short]
+    python -m experiments.tables.reward_table WORKDIR OUT_STEM [--title=...] [--reference=gap1] [--short]
 
 writes OUT_STEM.csv and OUT_STEM.md (e.g. experiments/results/table1_cube_lift_state), with the
 workdir, the commit it was tabulated at, the device, the rollouts per class and the hold-out
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from sarm_jax import stats
-from sarm_jax.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison, rho_difference
+from sarm_jax.reward.evaluators.rollouts import CLASSES, EvaluationError, paired_comparison, rho_difference
 from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 
 SEEDED = re.compile(r"^(?P<variant>.+)_seed(?P<seed>\d+)$")
@@ -148,6 +148,16 @@ def table(runs: Mapping[str, Mapping[int, dict]], reference: str = REFERENCE) ->
     return out
 
 
+def _shown(path) -> str:
+    """`path` as a table's header names it: relative to the repository when inside it, so a
+    committed table names no directory of the machine that made it."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path(__file__).resolve().parents[2]))
+    except ValueError:
+        return str(path)
+
+
 def git_commit(repo: Path | None = None) -> str:
     repo = repo or Path(__file__).resolve().parents[2]
     try:
@@ -240,7 +250,7 @@ def main(argv=None) -> None:
     rows = table(runs, a.reference)
     per_class = rows[0]["rollouts_per_class"]
     header = [f"# {a.title}", "",
-              f"- workdir: `{a.workdir}`; tabulated at commit {git_commit()}; device: {a.device}",
+              f"- workdir: `{_shown(a.workdir)}`; tabulated at commit {git_commit()}; device: {a.device}",
               f"- rollouts per class (SE/PSE/FE) per seed: {per_class}; hold-out episodes: {rows[0]['holdout_episodes']}",
               f"- hold-out mode: {base['holdout'].get('mode', '?')}"]
     write(rows, a.out_stem, header, a.reference)
