@@ -30,8 +30,9 @@ def test_readme_commands_resolve_against_the_configs():
 
 def test_no_file_refers_outside_the_repository():
     files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
-    pattern = re.compile(r"DESIGN\.md|\bshared/|design card|\.tex\b")
-    exempt = {"tests/test_readme.py"}
-    found = [f"{f}:{i}" for f in files if f not in exempt and f.endswith((".py", ".md", ".ipynb", ".sh", ".toml"))
+    # Also this machine's directories, which a stored output or a merged table could carry.
+    pattern = re.compile(r"DESIGN\.md|\bshared/|design card|\.tex\b|(?<![\w.])/(work|root|home)/|/tmp/pytest")
+    exempt = {"tests/test_readme.py", "tests/test_notebooks.py"}  # the checks themselves
+    found = [f"{f}:{i}" for f in files if f not in exempt and f.endswith((".py", ".md", ".ipynb", ".sh", ".toml", ".json", ".csv"))
              for i, line in enumerate((REPO / f).read_text(errors="replace").splitlines(), 1) if pattern.search(line)]
     assert found == []
