@@ -87,7 +87,7 @@ def get_config(arg=None):
     if arg.demo:
         # Up to 64 rollouts are simulated as one batch (generate.batch_size), so more of them
         # cost mostly rendering: on 2 shared cores 12 took 127 s and 24 took 121 s.
-        n_sparse, n_dense, per_class, n_paced = 48, 24, 12, 8
+        n_sparse, n_dense, per_class = 48, 24, 12
     if arg.smoke:
         n_sparse, n_dense, per_class, n_paced = 4, 4, 1, 2
     resolution = 32 if arg.smoke else arg.resolution
@@ -119,6 +119,8 @@ def get_config(arg=None):
         "path": "", "generator": "sim",
         "generate": _sim(task, n_paced, PACED, ("sparse", "dense"), resolution=resolution, env=env, seed=3),
     })
+    if arg.demo:  # the main job's short table has no column for the paced set: not made
+        c.evals = tuple(e for e in c.evals if e != "paced_demo_mse")
     if arg.demo or arg.small:
         common.small_model(c, 128, 2, 4)
         c.encoder.image_size = 32
