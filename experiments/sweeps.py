@@ -65,12 +65,13 @@ SWEEPS = {
     # Training-recipe changes that may make a pixel SARM train the same way every seed, each
     # against the base recipe, and ReWiND given the same care.
     "recipe": [
+        # In the order a cut-off campaign should have them: the twice-as-long arms last.
         ("SARM", {}),
-        ("lr1e-4", {"train.learning_rate": 1e-4}),
-        ("epochs4", {"train.epochs": 4}),
         ("ema", {"model.ema_decay": 0.999}),
         ("shift4", {"train.random_shift": 4}),
+        ("lr1e-4", {"train.learning_rate": 1e-4}),
         ("ReWiND_lr1e-4", {"model.kind": "rewind", "train.learning_rate": 1e-4}),
+        ("epochs4", {"train.epochs": 4}),
         ("ReWiND_epochs4", {"model.kind": "rewind", "train.epochs": 4}),
     ],
     "layers": [(f"layers{n}", {"model.num_layers": n}) for n in (2, 4, 8, 12)],

@@ -153,7 +153,7 @@ def test_sweep_variant_with_unknown_field_is_rejected():
 @pytest.mark.parametrize("name,key,values", [
     ("frame_gap", "window.frame_gap", [15, 30, 60]),
     ("layers", "model.num_layers", [2, 4, 8, 12]),
-    ("recipe", "train.learning_rate", [5e-5, 1e-4, 5e-5, 5e-5, 5e-5, 1e-4, 5e-5]),
+    ("recipe", "train.learning_rate", [5e-5, 5e-5, 5e-5, 1e-4, 1e-4, 5e-5, 5e-5]),
     ("joint_state", "data.use_joint_state", [True, False]),
     ("wrist_cameras", "data.cameras", [("top",), ("top", "left_wrist", "right_wrist")]),
     ("observation_steps", "window.observation_steps", [4, 8, 12]),
