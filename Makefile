@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(PY) launch.py --config=experiments/sweeps.py:table1,base=configs/sim_sarm.py,base_arg=demo \
 	    --only=SARM,ReWiND --workdir=$(WORKDIR)
 	$(PY) launch.py --config=configs/label_progress.py --workdir=$(WORKDIR)/label_progress \
-	    --config.checkpoint=$(WORKDIR)/SARM --config.dataset=$(WORKDIR)/data/sparse
+	    --config.checkpoint=../SARM --config.dataset=../data/sparse
 	@$(PY) -m sarm_jax.evaluators.reward_table $(WORKDIR) $(WORKDIR)/table1 --short
 
 test: $(STAMP)

@@ -23,10 +23,13 @@ def window(observation_steps: int = 8, frame_gap: int = 30) -> ml_collections.Co
 def reward_config() -> ml_collections.ConfigDict:
     """The paper's SARM recipe with the CLIP encoder; `data.datasets` is for the task to fill."""
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.jobs.train_reward:run"
+    c.job = "sarm_jax.reward.train:train_and_evaluate"
     # Runs of this config that differ only in the seed (a sweep's seeds=N) train as one
     # vmapped computation through this job, each into its own workdir.
-    c.packed_job = "sarm_jax.jobs.train_reward:run_seeds"
+    c.packed_job = "sarm_jax.reward.train:train_and_evaluate_seeds"
+    # Refuses a workdir this config cannot resume, or a missing eval.checkpoint, before the
+    # launcher writes anything.
+    c.check_workdir = "sarm_jax.reward.train:check_workdir"
     c.seed = 0
 
     c.data = ml_collections.ConfigDict()

@@ -2,7 +2,9 @@ r"""Label every frame of a dataset with a trained reward model's progress (for R
 
 Command:
   python launch.py --config=configs/label_progress.py --workdir=workdirs/label \
-      --config.checkpoint=workdirs/synthetic_sarm --config.dataset=workdirs/synthetic_sarm/data/sparse
+      --config.checkpoint=../synthetic_sarm --config.dataset=../synthetic_sarm/data/sparse
+
+Relative paths are under the workdir (here workdirs/label).
 
 Writes <dataset>/progress/<name>.npz (per-frame progress under each protocol head, with
 episode offsets) and <name>.json (settings and frames/s); see sarm_jax/reward/labelling.py.
@@ -20,6 +22,8 @@ def get_config(arg=None):
     arg = parse_arg(arg, smoke=False)
     c = ml_collections.ConfigDict()
     c.job = "sarm_jax.jobs.label_progress:run"
+    c.check_workdir = "sarm_jax.jobs.label_progress:check_workdir"  # the model and datasets exist
+    c.output_dirs = "sarm_jax.jobs.label_progress:output_dirs"  # the labels, beside each dataset
     c.checkpoint = ""  # a training workdir (or its checkpoints/ directory)
     c.dataset = ""  # an RLDS dataset directory of this project; several: comma-separated
     c.output = ""  # default: <dataset>/progress/; several datasets: <output>/<dataset name>/

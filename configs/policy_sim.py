@@ -59,7 +59,10 @@ def get_config(arg=None):
         raise ConfigError(f"choose one task variant of {sorted(TASKS)}, got {chosen}")
     variant = chosen[0]
     c = policy_config()
-    c.job = "sarm_jax.jobs.train_policy:run"
+    c.job = "sarm_jax.policy.train:train_and_evaluate"
+    # RA-BC's label file, and a checkpoint in the workdir of other settings, are refused before
+    # the launcher writes anything.
+    c.check_workdir = "sarm_jax.policy.train:check_workdir"
     c.task = TASKS[variant][0]
     c.env = ml_collections.ConfigDict({"n_cubes": int(variant[-1])} if c.task == "unload" else {})
     c.data = data_entry(variant, a.smoke)

@@ -14,7 +14,7 @@ with `--config.online.reward_model=<workdir>/reward_sarm`).  Its stages, each sk
 metrics.json exists (a rerun continues where it stopped): data/ (only the `lift_rl_demos` set
 of configs/make_sim_dataset.py:cube_lift: 300 expert demonstrations, the first 100 annotated
 under the sparse and dense protocols), policy/ (BC pre-training of the diffusion transformer
-policy on all 300: configs/policy_sim.py with the `policy` overrides below), reward_sarm/ (SARM
+policy on all 300: configs/policy_sim.py as `_policy_stage` sets it), reward_sarm/ (SARM
 of configs/sim_sarm.py:state, encoder "env_state", on the annotated episodes: 90 trained on,
 the set's deterministic 10% hold-out of them for the Demo MSE; rollout evaluation on sim_sarm's
 own SE/PSE/FE set, generated into data/reward_rollouts), label_sarm/ (every frame of the expert
@@ -66,7 +66,8 @@ arm's logged losses and evaluations, and the online arm's collection rounds), <a
 (`policy.train`'s evaluation summary), metrics.json (written by the launcher).
 
 Variants (after ':'): offline (default; the paper's 10k steps) | online (offline's arms plus the
-online arm in 1,024 worlds) | pretrain (the pre-training job above; pretrain,smoke: its CPU size)
+online arm in 1,024 worlds) | pretrain (the pre-training job above; pretrain,smoke: its CPU size;
+pretrain,rewind: ReWiND as its reward model)
 | smoke (no checkpoint needed: the tiny UNet policy of configs/policy_sim.py:smoke BC-trained
 here for 20 steps on the smoke cube-lift set generated into the workdir, rewards "given" = 1 on
 the step that ends a successful episode (no label file), 20 updates per arm, no evaluation);
@@ -76,7 +77,7 @@ episodes and delta rewards of the cube-height progress.
 
 import ml_collections
 
-from configs import policy_sim
+from configs import label_progress, make_sim_dataset, policy_sim, sim_sarm
 from sarm_jax.configlib import ConfigError, parse_arg
 
 
@@ -116,38 +117,72 @@ def online_config() -> ml_collections.ConfigDict:
     return o
 
 
-def pretrain_config(smoke: bool = False) -> ml_collections.ConfigDict:
-    """`:pretrain`: the expert set, BC pre-training of the diffusion transformer policy, SARM
-    training and whole-dataset labelling (`sarm_jax.jobs.raql_pretrain`).  `policy`, `reward`
-    and `next.overrides` are nested override sections of configs/policy_sim.py,
-    configs/sim_sarm.py and the follow-up configs/raql.py:offline (any of their fields can be
-    overridden on the command line, e.g. --config.policy.train.num_steps=20000 or
-    --config.policy.eval.worlds=0)."""
+def _set_config(smoke: bool) -> ml_collections.ConfigDict:
+    """configs/make_sim_dataset.py:cube_lift reduced to its expert set `lift_rl_demos` ([paper]
+    300 expert demonstrations, the first 100 annotated under both protocols); smoke: 8 episodes
+    (6 annotated) at 32x32."""
+    sim = make_sim_dataset.get_config("cube_lift,resolution=32" if smoke else "cube_lift")
+    spec = next(s for s in sim.sets if s.name == "lift_rl_demos")
+    if smoke:
+        spec.update(name="lift_rl_demos_smoke", episodes=8, annotate=6)
+        sim.render_processes = 1
+    sim.sets = (spec,)
+    return sim
+
+
+def _policy_stage(entry, smoke: bool) -> ml_collections.ConfigDict:
+    """configs/policy_sim.py on the whole expert set: [paper] pure BC pre-training of a diffusion
+    transformer policy."""
+    c = policy_sim.get_config("smoke" if smoke else None)
+    c.data = entry
+    c.mode = "bc"
+    c.model.kind = "transformer"
+    # [Chi] the transformer workspace's optimizer (policy_common.py: betas (0.9, 0.95), wd 1e-3,
+    # 1,000 warm-up steps); lr 1e-4 as policy_sim; policy_sim's 40k steps (the paper gives none
+    # for pre-training).
+    c.train.update(betas=(0.9, 0.95), weight_decay=1e-3, warmup_steps=1000, num_steps=40_000)
+    c.eval.worlds = 256  # BC's success before fine-tuning (policy_sim's at_steps and end)
+    if smoke:
+        c.model.transformer.update(n_layer=1, n_emb=16, n_head=2, p_drop_attn=0.0)
+        c.train.update(warmup_steps=2, num_steps=6)  # policy_sim:smoke's
+        c.eval.worlds = 0  # no MJX evaluation
+    return c
+
+
+def _reward_stage(entry, rm: str, smoke: bool) -> ml_collections.ConfigDict:
+    """configs/sim_sarm.py:state (encoder "env_state", so that the same model also scores MJX
+    worlds in the loop) on the annotated episodes of the expert set: one dataset entry whose
+    `protocol` is empty, so both annotation protocols train the twin heads.  The SE/PSE/FE
+    rollouts (sim_sarm's own) are generated into ../data/reward_rollouts; smoke: no rollouts."""
+    c = sim_sarm.get_config(",".join(a for a in ("smoke" if smoke else "", "state",
+                                                 "rewind" if rm == "rewind" else "") if a))
+    c.data.datasets = ml_collections.ConfigDict({"expert": {
+        "path": entry.path, "protocol": "", "generator": entry.generator, "generate": entry.generate.to_dict()}})
+    if smoke:
+        c.evals = ("demo_mse",)
+        c.eval.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
+    else:
+        c.eval.rollouts.path = "../data/reward_rollouts"
+    return c
+
+
+def pretrain_config(smoke: bool = False, rm: str = "sarm") -> ml_collections.ConfigDict:
+    """`:pretrain`: the stages of `sarm_jax.jobs.raql_pretrain`, each run as given into
+    <workdir>/<stage>/ (relative paths under that directory): `data` (the expert set into
+    data/), `policy` (BC pre-training), `reward_<rm>` (SARM, or ReWiND with `rewind`) and
+    `label_<rm>` (whole-dataset labelling).  Any field of a stage can be overridden on the
+    command line, e.g. --config.stages.policy.train.num_steps=20000; `next.overrides` are
+    nested fields of the follow-up configs/raql.py:offline."""
     c = ml_collections.ConfigDict()
     c.job = "sarm_jax.jobs.raql_pretrain:run"
-    c.seed = 0
-    c.smoke = smoke  # smoke variants of configs/label_progress.py (and of the stages below)
-    c.data = ml_collections.ConfigDict({
-        "sim_arg": "cube_lift",  # configs/make_sim_dataset.py variant holding the set
-        "set": "lift_rl_demos",  # [paper] 300 expert demonstrations, the first 100 annotated
-        "name": "",  # the set's directory name under <workdir>/data/ ("": the set's own)
-        "episodes": 0,  # 0: the set's own count (300)
-        "annotate": 0,  # 0: the set's own (100)
-        "render_processes": 0,  # 0: the generator's
-    })
-    c.policy_arg = "smoke" if smoke else ""  # variant of configs/policy_sim.py
-    c.policy = ml_collections.ConfigDict({
-        "mode": "bc",  # [paper] pure BC pre-training
-        "model": {"kind": "transformer"},  # [paper] a diffusion transformer policy
-        # [Chi] the transformer workspace's optimizer (policy_common.py: betas (0.9, 0.95), wd 1e-3,
-        # 1,000 warm-up steps); lr 1e-4 as policy_sim.
-        "train": {"betas": (0.9, 0.95), "weight_decay": 1e-3, "warmup_steps": 1000,
-                  "num_steps": 40_000},  # policy_sim's 40k steps (the paper gives none for pre-training)
-        "eval": {"worlds": 256},  # BC's success before fine-tuning (policy_sim's at_steps and end)
-    })
-    c.reward_model = "sarm"  # or "rewind" (ReWiND's progress as the reward; label_key "progress")
-    c.reward_arg = "smoke,state" if smoke else "state"  # variant of configs/sim_sarm.py
-    c.reward = ml_collections.ConfigDict({"evals": ("demo_mse", "rollouts")})
+    sim = _set_config(smoke)
+    # The expert set as a dataset entry, seen from a stage directory beside data/.
+    entry = policy_sim.set_entry(sim, sim.sets[0], f"../data/{sim.sets[0].name}")
+    label = label_progress.get_config("smoke" if smoke else None)
+    label.update(checkpoint=f"../reward_{rm}", dataset=entry.path, name=rm)
+    c.stages = ml_collections.ConfigDict({
+        "data": sim, "policy": _policy_stage(entry, smoke), f"reward_{rm}": _reward_stage(entry, rm, smoke),
+        f"label_{rm}": label})
     c.next = ml_collections.ConfigDict({
         "config": "configs/raql.py",  # the follow-up: its :offline (and :online) variant
         "workdir": "raql_offline",  # under this job's workdir
@@ -155,13 +190,6 @@ def pretrain_config(smoke: bool = False) -> ml_collections.ConfigDict:
         "overrides": ml_collections.ConfigDict(),  # nested fields of the follow-up's config
     })
     if smoke:
-        c.data.update(name="lift_rl_demos_smoke", episodes=8, annotate=6, render_processes=1,
-                      sim_arg="cube_lift,resolution=32")
-        c.policy.model.transformer = ml_collections.ConfigDict(
-            {"n_layer": 1, "n_emb": 16, "n_head": 2, "p_drop_attn": 0.0})
-        c.policy.train.update(warmup_steps=2, num_steps=6)  # policy_sim:smoke's
-        c.policy.eval.worlds = 0  # no MJX evaluation
-        c.reward.evals = ("demo_mse",)  # no SE/PSE/FE rollouts to generate
         c.next.overrides = ml_collections.ConfigDict({
             "train": {"batch_size": 8, "num_steps": 20, "log_every_steps": 5, "checkpoint_every_steps": 10,
                       "progress": False},
@@ -172,17 +200,21 @@ def pretrain_config(smoke: bool = False) -> ml_collections.ConfigDict:
 
 
 def get_config(arg=None):
-    a = parse_arg(arg, offline=False, online=False, smoke=False, pretrain=False)
+    a = parse_arg(arg, offline=False, online=False, smoke=False, pretrain=False, rewind=False)
     if a.pretrain and (a.offline or a.online):
         raise ConfigError("choose one of 'pretrain', 'offline' or 'online'")
+    if a.rewind and not a.pretrain:
+        raise ConfigError("'rewind' selects the pretrain job's reward model: use it with 'pretrain'")
     if a.pretrain:
-        return pretrain_config(a.smoke)
+        return pretrain_config(a.smoke, "rewind" if a.rewind else "sarm")
     if a.offline and a.smoke:
         raise ConfigError("choose one of 'offline' or 'smoke'")
     if a.offline and a.online:
         raise ConfigError("choose one of 'offline' or 'online'")
     c = ml_collections.ConfigDict()
-    c.job = "sarm_jax.jobs.train_raql:run"
+    c.job = "sarm_jax.rl.train:train_and_evaluate"
+    # The reward settings and the pretrained checkpoint are checked before anything is written.
+    c.check_workdir = "sarm_jax.rl.train:check_workdir"
     c.seed = 0
     c.pretrained = ""  # workdir of a configs/policy_sim.py run (required unless smoke)
     c.gamma = 0.995  # [paper]

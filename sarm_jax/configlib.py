@@ -59,18 +59,18 @@ def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(out)
 
 
-def resolve_job(job: str) -> Callable:
-    """Imports `"package.module:function"`."""
+def resolve_job(job: str, field: str = "job") -> Callable:
+    """Imports `"package.module:function"`, the value of the config's `field`."""
     module_name, sep, fn_name = job.partition(":")
     if not sep or not module_name or not fn_name:
-        raise ConfigError(f"config.job must look like 'package.module:function', got {job!r}")
+        raise ConfigError(f"config.{field} must look like 'package.module:function', got {job!r}")
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
-        raise ConfigError(f"config.job {job!r}: cannot import module {module_name!r} ({e})") from None
+        raise ConfigError(f"config.{field} {job!r}: cannot import module {module_name!r} ({e})") from None
     fn = getattr(module, fn_name, None)
     if not callable(fn):
-        raise ConfigError(f"config.job {job!r}: module {module_name!r} has no function {fn_name!r}")
+        raise ConfigError(f"config.{field} {job!r}: module {module_name!r} has no function {fn_name!r}")
     return fn
 
 

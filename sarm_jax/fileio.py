@@ -70,3 +70,10 @@ def _jsonable(obj):
     if hasattr(obj, "tolist"):
         return obj.tolist()
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def under(workdir: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """`path` (`~` expanded) as an absolute path, a relative one taken under `workdir`: how a
+    config names its inputs, so that a config of stages can point at its siblings' outputs."""
+    path = Path(path).expanduser()
+    return path if path.is_absolute() else (Path(workdir) / path).resolve()

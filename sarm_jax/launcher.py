@@ -1,5 +1,10 @@
 """What `launch.py` does, importable: run a config's job, or every variant of its sweep.
 
+A config names its functions as "package.module:function": `job(config, workdir)`, and where
+it has them `packed_job(configs, workdirs)` (below), `check_workdir(config, workdir)` (run
+before the workdir is written: refuses a missing input or a workdir the job cannot resume) and
+`output_dirs(config, workdir)` (directories outside the workdir that the job writes to).
+
 A config may declare `sweep`: a list of `{"name": str, "overrides": {"dotted.key": value}}`,
 and `summary_columns`: the metrics that lead the summary table.
 Each variant runs into `workdir/<name>/` with the overrides applied; a variant whose
@@ -89,18 +94,11 @@ def _prepare(config: ml_collections.ConfigDict, workdir: Path, config_name: str)
     config_checks.check_config(config)
     configlib.check_data_paths(config, config_name)
     job = configlib.resolve_job(config.job)
-    module = sys.modules[job.__module__]
-    # A job that reads files the user names (checkpoints, label files) checks them in its
-    # module's `check_inputs(config, workdir)`, so a typo is reported before data generation
-    # or training, and before the workdir exists.
-    check_inputs = getattr(module, "check_inputs", None)
-    if check_inputs is not None:
-        check_inputs(config, workdir)
-    # A job that resumes from checkpoints names its check (`check_workdir(config, workdir)` in
-    # the job's module): a workdir it cannot resume is refused before anything is written.
-    check = getattr(module, "check_workdir", None)
-    if check is not None and (workdir / "checkpoints").is_dir():
-        check(config, workdir)
+    # A job that reads files the user names (checkpoints, label files) or resumes from
+    # checkpoints names its check: a typo, or a workdir it cannot resume, is reported before
+    # data generation or training, and before the workdir exists.
+    if config.get("check_workdir", ""):
+        configlib.resolve_job(config.check_workdir, "check_workdir")(config, workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     write_config(config, workdir)
     return job
@@ -117,6 +115,15 @@ def run_job(config: ml_collections.ConfigDict, workdir: str | Path, config_name:
     metrics = _plain_metrics(job(config, str(workdir)))
     atomic_write_json(workdir / METRICS_FILE, metrics)
     return metrics
+
+
+def run_stage(config: ml_collections.ConfigDict, workdir: Path) -> dict:
+    """One stage of a staged job (a config of `stages`, e.g. configs/table3.py): `run_job` into
+    `workdir`, unless its metrics.json says it is done; returns its final metrics."""
+    if (workdir / METRICS_FILE).exists():
+        return json.loads((workdir / METRICS_FILE).read_text())
+    print(f"== {workdir}")
+    return run_job(config, workdir)
 
 
 def run_jobs_together(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path],
@@ -251,13 +258,13 @@ def write_summary(rows: list[dict[str, Any]], workdir: Path, first: Sequence[str
 
 def output_dirs(config: ml_collections.ConfigDict, workdir: str | Path) -> list[Path]:
     """The directories a finished run's outputs are in: the workdir, and those a job writes
-    beside its inputs (its module's `output_dirs(config, workdir)`, e.g. labels beside a dataset)."""
+    beside its inputs (the function the config names as `output_dirs`, e.g. labels beside a
+    dataset)."""
     workdir = Path(workdir)
-    if config.get("sweep", None):
+    if config.get("sweep", None) or not config.get("output_dirs", ""):
         return [workdir]
-    job = configlib.resolve_job(config.job)
-    more = getattr(sys.modules[job.__module__], "output_dirs", None)
-    return [workdir, *(Path(p) for p in (more(config, workdir) if more else ()))]
+    more = configlib.resolve_job(config.output_dirs, "output_dirs")
+    return [workdir, *(Path(p) for p in more(config, workdir))]
 
 
 def _checkpoint_steps(directory: Path) -> list[int]:

@@ -75,7 +75,7 @@ def test_tshirt_recipe_numbers_from_the_paper():
     assert (c.model.head_layers, c.model.head_dim) == (2, 512)
     assert (c.train.learning_rate, c.train.weight_decay, c.train.batch_size, c.train.epochs) == (5e-5, 1e-3, 64, 2)
     assert c.encoder.kind == "clip" and c.encoder.checkpoint.endswith("clip-vit-base-patch32")
-    assert c.job == "sarm_jax.jobs.train_reward:run" and c.evals == ("demo_mse", "rollouts")
+    assert c.job == "sarm_jax.reward.train:train_and_evaluate" and c.evals == ("demo_mse", "rollouts")
     smoke = configlib.load_config(str(REPO / "configs/tshirt_sarm.py") + ":smoke")
     assert smoke.model.num_layers == 1 and set(smoke.keys()) == set(c.keys())
 

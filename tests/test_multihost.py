@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent('''
     parallel.maybe_initialize_distributed()  # before anything touches a device
     import jax
     from sarm_jax.configlib import load_config
-    from sarm_jax.jobs.train_reward import run
+    from sarm_jax.reward.train import train_and_evaluate
     c = load_config("configs/synthetic_sarm.py:smoke")
     c.evals = ()
     c.encoder.kind = "state"  # the conv encoder's compile would double the run, and sharding is the same
@@ -28,7 +28,7 @@ SCRIPT = textwrap.dedent('''
         for n in ("sparse", "dense"):
             c.data.datasets[n].path = f"{{data}}/{{n}}"
         c.eval.rollouts.path = f"{{data}}/rollouts"
-    m = run(c, sys.argv[1])
+    m = train_and_evaluate(c, sys.argv[1])
     print("RESULT", json.dumps({{"process": jax.process_index(), "processes": jax.process_count(),
                                  "devices": jax.device_count(), "loss": m["loss"], "steps": m["steps"]}}))
 ''')

@@ -2,7 +2,10 @@
 
 Several datasets in one run (`config.dataset` comma-separated, e.g. a sparse and a dense one)
 share the model and the loaded frozen encoder; with `output` set, each dataset's labels go to
-<output>/<dataset directory name>/.  The label files are described in `sarm_jax.reward.labelling`.
+<output>/<dataset directory name>/.  Relative paths (`checkpoint`, `dataset`, `output`,
+`lerobot_root`) are under the workdir, as the reward and policy trainers take theirs, so that a
+staged config (configs/table3.py) names a sibling stage's outputs.  The label files are
+described in `sarm_jax.reward.labelling`.
 """
 
 from __future__ import annotations
@@ -10,35 +13,35 @@ from __future__ import annotations
 from pathlib import Path
 
 from sarm_jax.configlib import ConfigError
+from sarm_jax.fileio import under
 from sarm_jax.reward.data import load_frozen_encoder
 from sarm_jax.reward.labelling import label_dataset, read_progress
 from sarm_jax.reward.model import RewardModel, checkpoint_directory
 
 
-def _datasets(config) -> list[str]:
-    return [d.strip() for d in str(config.dataset).split(",") if d.strip()]
+def _datasets(config, workdir) -> list[Path]:
+    return [under(workdir, d.strip()) for d in str(config.dataset).split(",") if d.strip()]
 
 
-def check_inputs(config, workdir) -> None:
+def check_workdir(config, workdir) -> None:
     """The launcher's input check: the settings, the checkpoint and every dataset directory,
     before the workdir is created."""
-    del workdir
-    _check_settings(config)
-    checkpoint_directory(config.checkpoint)
-    for d in _datasets(config):
-        if not Path(d).expanduser().is_dir():
+    _check_settings(config, workdir)
+    checkpoint_directory(under(workdir, config.checkpoint))
+    for d in _datasets(config, workdir):
+        if not d.is_dir():
             raise ConfigError(f"dataset {d}: no such directory; expected a dataset directory of this project "
                               "(configs/import_lerobot.py converts a LeRobot dataset)")
 
 
-def _check_settings(config) -> None:
-    datasets = _datasets(config)
+def _check_settings(config, workdir) -> None:
+    datasets = _datasets(config, workdir)
     if not config.checkpoint or not datasets:
         raise ConfigError("set --config.checkpoint=<training workdir> and --config.dataset=<dataset directory>"
                           " (several: comma-separated)")
-    names = [Path(d).expanduser().resolve().name for d in datasets]
+    names = [d.name for d in datasets]
     if config.output and len(datasets) > 1 and len(set(names)) < len(names):
-        raise ConfigError(f"datasets {datasets} share directory names, so their labels would collide under"
+        raise ConfigError(f"datasets {[str(d) for d in datasets]} share directory names, so their labels would collide under"
                           f" output={config.output!r}: leave output empty (labels go beside each dataset)")
     if config.get("lerobot_root") not in (None, "", "auto") and len(datasets) > 1:
         raise ConfigError("lerobot_root names one LeRobot dataset but several datasets are labelled; use"
@@ -48,20 +51,21 @@ def _check_settings(config) -> None:
 def output_dirs(config, workdir) -> list[Path]:
     """Where the labels go (the launcher prints it when the job ends)."""
     if config.output:
-        return [Path(config.output).expanduser()]
-    return [Path(d).expanduser() / "progress" for d in _datasets(config)]
+        return [under(workdir, config.output)]
+    return [d / "progress" for d in _datasets(config, workdir)]
 
 
 def run(config, workdir: str) -> dict[str, float]:
-    _check_settings(config)
-    datasets = _datasets(config)
-    names = [Path(d).expanduser().resolve().name for d in datasets]
-    model, learner = RewardModel.from_checkpoint(Path(config.checkpoint).expanduser())
+    _check_settings(config, workdir)
+    datasets = _datasets(config, workdir)
+    names = [d.name for d in datasets]
+    checkpoint = under(workdir, config.checkpoint)
+    model, learner = RewardModel.from_checkpoint(checkpoint)
     # One model and one loaded encoder for every dataset of the run.
     encoder = load_frozen_encoder(model.config) if model.config.encoder.kind == "clip" else None
     metrics: dict[str, float] = {}
     for d, base in zip(datasets, names):
-        output = config.output or None
+        output = str(under(workdir, config.output)) if config.output else None
         if output and len(datasets) > 1:
             output = str(Path(output) / base)
         path = label_dataset(model, learner, d, name=config.name, output=output, batch_size=config.batch_size,
@@ -75,7 +79,7 @@ def run(config, workdir: str) -> dict[str, float]:
             # LeRobot's own RA-BC reads this file (sarm_jax.data.lerobot_progress).
             from sarm_jax.data.lerobot_progress import source_root, write_lerobot_scores, write_sarm_progress
 
-            root = source_root(d) if config.lerobot_root == "auto" else Path(config.lerobot_root).expanduser()
+            root = source_root(d) if config.lerobot_root == "auto" else under(workdir, config.lerobot_root)
             out = write_sarm_progress(path, root, reward_model_path=str(config.checkpoint))
             print(f"LeRobot progress file -> {out}")
             out = write_lerobot_scores(path, root, name=config.name, reward_model_path=str(config.checkpoint))

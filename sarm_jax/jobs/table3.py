@@ -1,10 +1,13 @@
-"""Job: the paper's Table 3 analogue, every stage in order, each resumable and skipped when done.
+"""Job: the paper's Table 3 analogue: the stages of configs/table3.py, in order, each resumable
+and skipped when done (`launcher.run_stage`).
 
-Per task of `config.tasks` (cube_lift, unload2, unload3), under <workdir>/<task>/:
-  data/<set>/          the all-data set (configs/make_sim_dataset.py:rabc), generated if missing;
-  reward_<rm>/         the reward models of `config.reward_models` (SARM, ReWiND) trained on the
-                       task's own annotated mixed-quality demonstrations (configs/sim_sarm.py,
-                       data shared in data/), distinct from the policy's data;
+Per task of `config.stages` (cube_lift, unload2, unload3), each stage's config run as given into
+<workdir>/<task>/<stage>/ (its relative paths are under that directory):
+  data/                the all-data set (configs/make_sim_dataset.py:rabc, one set), generated
+                       first: labelling needs it, and every method reads it;
+  reward_<rm>/         the reward models (SARM, ReWiND) trained on the task's own annotated
+                       mixed-quality demonstrations (configs/sim_sarm.py, data shared in data/),
+                       distinct from the policy's data;
   label_<rm>/          whole-dataset labelling of the all-data set by that model (labels land in
                        data/<set>/progress/<rm>.npz);
   <method>/seed<k>/    the policy runs (configs/policy_sim.py): BC on all data, BC on the
@@ -26,62 +29,15 @@ from pathlib import Path
 
 import ml_collections
 
-from sarm_jax.configlib import load_config
 from sarm_jax.fileio import atomic_write_csv, atomic_write_text
 from sarm_jax.stats import wilson_interval
 
-REPO = Path(__file__).resolve().parents[2]
-METHODS = {
-    "BC_all": {"mode": "bc"},
-    "BC_filtered": {"mode": "bc", "filtered": True},
-    "RABC_ReWiND": {"mode": "rabc", "reward": "rewind", "label_key": "progress"},
-    "RABC_SARM": {"mode": "rabc", "reward": "sarm", "label_key": "progress_sparse"},
-}
+# The table's methods, in its order (configs/table3.py defines what each one trains).
+METHODS = ("BC_all", "BC_filtered", "RABC_ReWiND", "RABC_SARM")
+REWARD_MODELS = ("sarm", "rewind")
 
 
-def _stage(config: ml_collections.ConfigDict, workdir: Path) -> dict:
-    from sarm_jax.launcher import METRICS_FILE, run_job
-
-    if (workdir / METRICS_FILE).exists():
-        return json.loads((workdir / METRICS_FILE).read_text())
-    print(f"== {workdir}")
-    return run_job(config, workdir)
-
-
-def _apply(config: ml_collections.ConfigDict, overrides) -> ml_collections.ConfigDict:
-    from sarm_jax.configlib import apply_overrides
-
-    return apply_overrides(config, dict(overrides or {}))
-
-
-def reward_config(config, task: str, kind: str) -> ml_collections.ConfigDict:
-    """configs/sim_sarm.py for `task` (SARM or ReWiND), its generated data under ../data/."""
-    arg = [a for a in (("unload" if task.startswith("unload") else ""), config.reward_arg,
-                       "rewind" if kind == "rewind" else "") if a]
-    c = load_config(f"{REPO / 'configs/sim_sarm.py'}" + (f":{','.join(arg)}" if arg else ""))
-    entries = [c.data.datasets[n] for n in c.data.datasets.keys()] + [c.eval.rollouts]
-    names = list(c.data.datasets.keys()) + ["rollouts"]
-    for name, entry in zip(names, entries):
-        entry.path = f"../data/reward_{name}"
-        if task.startswith("unload"):
-            entry.generate.env = {"n_cubes": int(task[-1])}
-    return _apply(c, config.get("reward_overrides", {}))
-
-
-def policy_config(config, task: str, method: str, seed: int, labels: Path | None) -> ml_collections.ConfigDict:
-    m = METHODS[method]
-    arg = [task, "rabc" if m["mode"] == "rabc" else "", "filtered" if m.get("filtered") else "", config.policy_arg]
-    c = load_config(f"{REPO / 'configs/policy_sim.py'}:{','.join(a for a in arg if a)}")
-    c.seed = int(seed)
-    c.data.path = str(config.root / task / "data" / c.data.name)
-    c.packed_job = "sarm_jax.jobs.train_policy:run_many"
-    if labels is not None:
-        c.data.labels = str(labels)
-        c.data.label_key = m["label_key"]
-    return _apply(c, config.get("policy_overrides", {}))
-
-
-def _train_policies(runs: list[tuple[str, ml_collections.ConfigDict, Path]]) -> None:
+def train_policies(runs: list[tuple[str, ml_collections.ConfigDict, Path]]) -> None:
     """Trains the unfinished runs of (name, config, workdir), those over the same data and model
     together as one pack."""
     from sarm_jax.launcher import METRICS_FILE, run_jobs_together
@@ -97,33 +53,21 @@ def _train_policies(runs: list[tuple[str, ml_collections.ConfigDict, Path]]) -> 
         run_jobs_together(configs, workdirs, names)
 
 
-def label_config(config, checkpoint: Path, dataset: Path, name: str) -> ml_collections.ConfigDict:
-    c = load_config(f"{REPO / 'configs/label_progress.py'}" + (":smoke" if config.get("smoke", False) else ""))
-    c.checkpoint, c.dataset, c.name = str(checkpoint), str(dataset), name
-    return c
+def policy_runs(stages: ml_collections.ConfigDict, task: str, root: Path) -> list:
+    """(name, config, workdir) of every policy run of a task's stages, in method, seed order."""
+    return [(f"{task}/{method}/{seed}", stages[method][seed], root / method / seed)
+            for method in METHODS if method in stages for seed in sorted(stages[method].keys())]
 
 
-def run_task(config, task: str, root: Path) -> None:
-    from sarm_jax.jobs.train_reward import prepare_dataset
+def run_task(stages: ml_collections.ConfigDict, task: str, root: Path) -> None:
+    from sarm_jax.launcher import run_stage
 
-    root.mkdir(parents=True, exist_ok=True)
-    # The policy's all-data set first: labelling needs it, and every method reads it.
-    data = policy_config(config, task, "BC_all", 0, None).data
-    prepare_dataset(data, data.name, root, int(config.seed))
-    dataset = Path(data.path)
-    labels = {}
-    for kind in config.reward_models:
-        _stage(reward_config(config, task, kind), root / f"reward_{kind}")
-        _stage(label_config(config, root / f"reward_{kind}", dataset, kind), root / f"label_{kind}")
-        labels[kind] = dataset / "progress" / f"{kind}.npz"
-    runs = []
-    for method in config.methods:
-        m = METHODS[method]
-        if m["mode"] == "rabc" and m["reward"] not in labels:
-            continue
-        runs += [(f"{task}/{method}/seed{seed}", policy_config(config, task, method, seed, labels.get(m.get("reward"))),
-                  root / method / f"seed{seed}") for seed in config.seeds]
-    _train_policies(runs)
+    run_stage(stages.data, root / "data")
+    for kind in REWARD_MODELS:
+        if f"reward_{kind}" in stages:
+            run_stage(stages[f"reward_{kind}"], root / f"reward_{kind}")
+            run_stage(stages[f"label_{kind}"], root / f"label_{kind}")
+    train_policies(policy_runs(stages, task, root))
 
 
 def collect(root: Path) -> list[dict]:
@@ -145,7 +89,7 @@ def collect(root: Path) -> list[dict]:
 def table(rows: list[dict]) -> list[dict]:
     """One line per (task, method, evaluation step): pooled Wilson interval, seeds' mean/range."""
     out = []
-    keys = sorted({(r["task"], r["method"]) for r in rows}, key=lambda k: (k[0], list(METHODS).index(k[1])))
+    keys = sorted({(r["task"], r["method"]) for r in rows}, key=lambda k: (k[0], METHODS.index(k[1])))
     for task, method in keys:
         runs = [r for r in rows if (r["task"], r["method"]) == (task, method)]
         steps = sorted({e["step"] for r in runs for e in r["evals"]})
@@ -206,12 +150,10 @@ def plot_curves(lines: list[dict], path: Path) -> None:
 
 def run(config, workdir: str) -> dict[str, float]:
     root = Path(workdir).resolve()
-    config = ml_collections.ConfigDict(config.to_dict())
-    config.root = root
-    for task in config.tasks:
-        run_task(config, task, root / task)
-    lines = table([r for r in collect(root) if r["task"] in config.tasks and r["method"] in config.methods
-                   and r["seed"] in config.seeds])
+    for task in config.stages.keys():
+        run_task(config.stages[task], task, root / task)
+    lines = table([r for r in collect(root) if r["method"] in config.stages.get(r["task"], {})
+                   and f"seed{r['seed']}" in config.stages[r["task"]][r["method"]]])
     write_table(lines, root)
     if lines:
         plot_curves(lines, root / "table3_curves.png")

@@ -1,9 +1,11 @@
-"""Job body: train diffusion policies by BC or RA-BC on one dataset, and evaluate them in MJX.
+"""Train diffusion policies by BC or RA-BC on one dataset, and evaluate them in MJX.
 
 `train_and_evaluate(config, workdir)` trains one policy; `train_and_evaluate_many(configs,
 workdirs)` trains several that differ only in their seed and their per-sample weighting
-(`PACKABLE`: BC's weight 1, or RA-BC's progress weights from a label file) as one computation:
-  1. opens `config.data.path` (generated first when `config.data.generator` says so) once as a
+(`PACKABLE`: BC's weight 1, or RA-BC's progress weights from a label file) as one computation;
+`check_workdir(config, workdir)` is the launcher's check before anything is written:
+  1. opens `config.data.path` (generated first when `config.data.generator` says so,
+     `sarm_jax.envs.datasets`; relative paths under the workdir) once as a
      `PolicyDataset`, optionally a named subset (`data.subset`, e.g. the fastest successful
      episodes), and joins each RA-BC run's whole-dataset progress label file (`data.labels`);
   2. trains the runs' `PolicyLearner`s stacked along a leading axis and updated by one vmapped,
@@ -26,9 +28,9 @@ floating-point reassociation.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
-import math
 import shutil
 import time
 from pathlib import Path
@@ -37,10 +39,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sarm_jax import parallel
+from sarm_jax import loop, parallel
 from sarm_jax.checkpoints import Checkpointer, stored_metadata
-from sarm_jax.configlib import ConfigError
-from sarm_jax.fileio import atomic_write_csv, atomic_write_json
+from sarm_jax.configlib import ConfigError, apply_overrides
+from sarm_jax.envs.datasets import prepare_dataset
+from sarm_jax.fileio import atomic_write_csv, atomic_write_json, under
 from sarm_jax.policy import rabc
 from sarm_jax.policy.data import PolicyDataset
 from sarm_jax.policy.learner import PolicyLearner, train_step
@@ -67,16 +70,27 @@ def _get(config, dotted: str):
     return node.to_dict() if hasattr(node, "to_dict") else node
 
 
-def _identity(config) -> dict:
-    return json.loads(json.dumps({k: _get(config, k) for k in IDENTITY}, default=list))
+# Identity fields that name files: compared as the files they name (relative paths are under
+# the workdir), so a stage config's "../data/x" resumes a checkpoint that stored the absolute path.
+IDENTITY_PATHS = ("data.path", "data.labels")
+
+
+def _resolved(identity: dict, workdir: Path) -> dict:
+    return {k: str(under(workdir, v)) if k in IDENTITY_PATHS and v else v for k, v in identity.items()}
+
+
+def _identity(config, workdir: Path) -> dict:
+    return _resolved(json.loads(json.dumps({k: _get(config, k) for k in IDENTITY}, default=list)), workdir)
 
 
 def check_workdir(config, workdir: Path) -> None:
-    """Refuses to resume a workdir whose checkpoint was trained with other settings."""
+    """Refuses RA-BC without its label file (before the data is generated, so a typo costs no
+    minutes), and a workdir whose checkpoint was trained with other settings."""
+    label_path(config, workdir)
     meta = stored_metadata(Path(workdir) / "checkpoints")
     if meta is None or not config.train.get("resume", True):
         return
-    stored, now = meta.get("identity", {}), _identity(config)
+    stored, now = _resolved(meta.get("identity", {}), Path(workdir)), _identity(config, Path(workdir))
     differ = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
     if differ:
         raise ConfigError(f"{workdir}: its checkpoint was trained with other settings ({', '.join(differ)}); "
@@ -93,8 +107,7 @@ def label_path(config, workdir: Path) -> Path | None:
     if not d.get("labels", ""):
         raise ConfigError("mode='rabc' needs data.labels: a progress label file from whole-dataset labelling "
                           "(configs/label_progress.py)")
-    labels = Path(d.labels).expanduser()
-    labels = labels if labels.is_absolute() else (Path(workdir) / labels).resolve()
+    labels = under(workdir, d.labels)
     if not labels.is_file():
         raise ConfigError(f"data.labels: {labels} is not a file; expected the <name>.npz progress label file that "
                           "configs/label_progress.py writes (<dataset>/progress/sarm.npz)")
@@ -102,8 +115,7 @@ def label_path(config, workdir: Path) -> Path | None:
 
 
 def data_path(config, workdir: Path) -> Path:
-    path = Path(config.data.path).expanduser()
-    return path if path.is_absolute() else (Path(workdir) / path).resolve()
+    return under(workdir, config.data.path)
 
 
 def open_data(config, workdir: Path, with_labels: bool = True) -> PolicyDataset:
@@ -269,54 +281,85 @@ def train_and_evaluate_many(configs, workdirs) -> list[dict[str, float]]:
     workdirs = [Path(w) for w in workdirs]
     check_pack(configs, workdirs)
     parallel.maybe_initialize_distributed()
+    configs = [apply_overrides(c, {"data.path": prepare_dataset(c.data, "policy_data", w, int(c.seed) * 1000 + 7)})
+               for c, w in zip(configs, workdirs)]
     for c, w in zip(configs, workdirs):
         check_workdir(c, w)
+    pack = _Pack.create(configs, workdirs)
+    learner = _train(pack)
+    return _finish(pack, learner)
+
+
+@dataclasses.dataclass
+class _Pack:
+    """The runs trained together, and what their loop needs."""
+    configs: list
+    workdirs: list[Path]
+    base: PolicyDataset
+    datas: list[PolicyDataset]
+    kappas: list
+    learners: list[PolicyLearner]
+    ckpts: list[Checkpointer]
+    resume: int | None
+    mesh: object
+    log: loop.PackLog | None = None  # opened by the loop
+    evals: list | None = None
+
+    @classmethod
+    def create(cls, configs, workdirs) -> "_Pack":
+        """The runs' data (RA-BC's labels joined once per label file), learners and
+        checkpoints (deleted first with `train.resume=False`), restored where they exist."""
+        config, t = configs[0], configs[0].train
+        base = open_data(config, workdirs[0], with_labels=False)
+        joined: dict[tuple, PolicyDataset] = {}
+        datas = []
+        for c, w in zip(configs, workdirs):
+            labels = label_path(c, w)
+            key = (labels, c.data.get("label_key", "progress_sparse"))
+            if labels is not None and key not in joined:
+                joined[key] = base.with_labels(*key)
+            datas.append(base if labels is None else joined[key])
+        kappas = [resolve_kappa(c, d) for c, d in zip(configs, datas)]
+        mesh = parallel.make_mesh()
+        if int(t.batch_size) % mesh.devices.size:
+            raise ConfigError(f"train.batch_size={int(t.batch_size)} is not divisible by the {mesh.devices.size} devices")
+        stats = base.stats()
+        learners = [PolicyLearner.create(
+            jax.random.key(int(c.seed)), c, base.obs_dim, base.action_dim, stats, kappa=kappa,
+            global_deltas=d.global_deltas() if c.mode == "rabc" and c.rabc.statistics == "global" else None)
+            for c, d, kappa in zip(configs, datas, kappas)]
+        _describe(configs, base, learners[0], kappas, mesh)
+        ckpts = []
+        for c, w, kappa in zip(configs, workdirs, kappas):
+            if not t.get("resume", True) and (w / "checkpoints").exists():
+                print(f"train.resume=False: deleting {w / 'checkpoints'} and starting over")
+                shutil.rmtree(w / "checkpoints")
+            ckpts.append(Checkpointer(w / "checkpoints"))
+            ckpts[-1].save_metadata({"kind": "diffusion_policy", "identity": _identity(c, w), "config": c.to_dict(),
+                                     "obs_dim": base.obs_dim, "action_dim": base.action_dim, "kappa": kappa})
+        resume = parallel.common_resume_step(ckpts, workdirs, PolicyTrainingError)
+        if resume is not None:
+            learners = [ckpt.restore(lrn, resume) for ckpt, lrn in zip(ckpts, learners)]
+            print(f"resuming from step {resume}")
+        return cls(configs, workdirs, base, datas, kappas, learners, ckpts, resume, mesh)
+
+
+def _describe(configs, base: PolicyDataset, learner: PolicyLearner, kappas, mesh) -> None:
     config = configs[0]
-    base = open_data(config, workdirs[0], with_labels=False)
-    joined: dict[tuple, PolicyDataset] = {}
-    datas = []
-    for c, w in zip(configs, workdirs):
-        labels = label_path(c, w)
-        key = (labels, c.data.get("label_key", "progress_sparse"))
-        if labels is not None and key not in joined:
-            joined[key] = base.with_labels(*key)
-        datas.append(base if labels is None else joined[key])
-    kappas = [resolve_kappa(c, d) for c, d in zip(configs, datas)]
-    t = config.train
-    batch_size, total = int(t.batch_size), int(t.num_steps)
-    mesh = parallel.make_mesh()
-    if batch_size % mesh.devices.size:
-        raise ConfigError(f"train.batch_size={batch_size} is not divisible by the {mesh.devices.size} devices")
-    stats = base.stats()
-    learners = [PolicyLearner.create(
-        jax.random.key(int(c.seed)), c, base.obs_dim, base.action_dim, stats, kappa=kappa,
-        global_deltas=d.global_deltas() if c.mode == "rabc" and c.rabc.statistics == "global" else None)
-        for c, d, kappa in zip(configs, datas, kappas)]
-    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(learners[0].params))
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(learner.params))
     modes = "+".join(dict.fromkeys(c.mode for c in configs))
     print(f"diffusion policy ({config.model.kind}, {modes}): {n_params / 1e6:.2f}M parameters"
           + (f" x {len(configs)} runs trained together" if len(configs) > 1 else "")
           + f", {base.num_episodes} episodes / {base.num_frames} frames of {base.path}"
           + (f" ({config.data.subset})" if config.data.get("subset", "") else "")
           + "".join(f", kappa {k:.4g}" for k in dict.fromkeys(k for k in kappas if k is not None))
-          + f"; {total} steps of batch {batch_size} on {mesh.devices.size} device(s)")
+          + f"; {int(config.train.num_steps)} steps of batch {int(config.train.batch_size)} on "
+          f"{mesh.devices.size} device(s)")
 
-    ckpts = []
-    for c, w, kappa in zip(configs, workdirs, kappas):
-        if not t.get("resume", True) and (w / "checkpoints").exists():
-            print(f"train.resume=False: deleting {w / 'checkpoints'} and starting over")
-            shutil.rmtree(w / "checkpoints")
-        ckpts.append(Checkpointer(w / "checkpoints"))
-        ckpts[-1].save_metadata({"kind": "diffusion_policy", "identity": _identity(c), "config": c.to_dict(),
-                                 "obs_dim": base.obs_dim, "action_dim": base.action_dim, "kappa": kappa})
-    resume = parallel.common_resume_step(ckpts, workdirs, PolicyTrainingError)
-    if resume is not None:
-        learners = [ckpt.restore(lrn, resume) for ckpt, lrn in zip(ckpts, learners)]
-        print(f"resuming from step {resume}")
-    weighted = any(c.mode == "rabc" for c in configs)
-    learner = parallel.replicate(parallel.stack([_as_weighted(l) if weighted else l for l in learners]), mesh)
-    start = int(resume or 0)
 
+def _batches(pack: _Pack, weighted: bool):
+    """`next_batch(step)`: the stacked batch of every run at `step`."""
+    configs, base, batch_size = pack.configs, pack.base, int(pack.configs[0].train.batch_size)
     seeds = [int(c.seed) for c in configs]
     zeros = np.zeros((batch_size,), np.float32)
 
@@ -329,79 +372,85 @@ def train_and_evaluate_many(configs, workdirs) -> list[dict[str, float]]:
         batch = {k: np.stack([rows[s][k] for s in seeds]) for k in ("obs", "action")}
         if weighted:
             batch["progress_delta"] = np.stack([zeros if d.deltas is None or c.mode != "rabc" else d.deltas[frames[s]]
-                                                for c, d, s in zip(configs, datas, seeds)])
+                                                for c, d, s in zip(configs, pack.datas, seeds)])
         return batch
 
+    return next_batch
+
+
+def _evaluate_pack(pack: _Pack, evaluator, learner, done: int) -> None:
+    """Each run's MJX evaluation at step `done`: its summary file, scalars and printed line."""
+    for k, (c, w, writer) in enumerate(zip(pack.configs, pack.workdirs, pack.log.writers)):
+        summary = _evaluate(c, evaluator, _own(learner, k, pack.learners[k]), done, w)
+        pack.evals[k].append(summary)
+        for key in ("success_rate", "return_mean"):
+            if key in summary:
+                writer.add_scalar(f"eval/{key}", summary[key], done)
+        print(f"step {done}{f' ({w.name})' if len(pack.configs) > 1 else ''}: success "
+              f"{summary['success_rate']:.3f} [{summary['success_rate_lo']:.3f}, "
+              f"{summary['success_rate_hi']:.3f}] over {summary['n_worlds']} worlds")
+
+
+def _train(pack: _Pack):
+    """The training loop (its cadence: `sarm_jax.loop`); returns the stacked learner."""
+    config, t = pack.configs[0], pack.configs[0].train
+    total, mesh = int(t.num_steps), pack.mesh
+    weighted = any(c.mode == "rabc" for c in pack.configs)
+    learner = parallel.replicate(parallel.stack([_as_weighted(l) if weighted else l for l in pack.learners]), mesh)
+    start = int(pack.resume or 0)
+    next_batch = _batches(pack, weighted)
     worlds = int(config.eval.worlds)  # 0: train only
     evaluator = make_evaluator(config, worlds) if worlds > 0 else None
     at_steps = [] if evaluator is None else sorted(
         {int(s) for s in config.eval.get("at_steps", ()) if 0 < int(s) <= total} | {total})
-    history_paths = [w / "train_history.json" for w in workdirs]
-    histories = [[h for h in (json.loads(p.read_text()) if p.exists() else []) if h["step"] <= start]
-                 for p in history_paths]
-    evals = [[json.loads((w / f"eval_{s}.json").read_text()) for s in at_steps
-              if s <= start and (w / f"eval_{s}.json").exists()] for w in workdirs]
+    pack.evals = [[json.loads((w / f"eval_{s}.json").read_text()) for s in at_steps
+                   if s <= start and (w / f"eval_{s}.json").exists()] for w in pack.workdirs]
 
-    from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    writers = [SummaryWriter(str(w / "tensorboard")) for w in workdirs]
-    log_every = max(1, int(t.log_every_steps))
-    timed = None
+    pack.log = log = loop.PackLog(pack.workdirs, start)
+    chrono = loop.Chrono()
     bar = tqdm(total=total, initial=start, desc="policy", disable=not t.get("progress", True))
     for step in range(start, total):
         learner, info = _packed_update(learner, parallel.shard_batch(next_batch(step), mesh, 1))
         done = step + 1
         bar.update(1)
-        if timed is None:
-            jax.block_until_ready(info)
-            timed = (done, time.time())
-        save = done % int(t.checkpoint_every_steps) == 0 or done in at_steps
-        if done % log_every == 0 or save:
+        chrono.started(done, info)
+        save = loop.itstime(done, int(t.checkpoint_every_steps), at=at_steps)
+        if loop.itstime(done, max(1, int(t.log_every_steps))) or save:
+            rate = chrono.steps_per_s(done)
             per_run = jax.device_get(info)
-            for k, (w, writer, history) in enumerate(zip(workdirs, writers, histories)):
-                scalars = {key: float(v[k]) for key, v in per_run.items()}
-                if not all(math.isfinite(v) for v in scalars.values()):
-                    for wr in writers:
-                        wr.close()
-                    raise PolicyTrainingError(f"non-finite policy loss at step {done} in {w} ({scalars}); stopped. "
-                                              "Lower train.learning_rate or check the data.")
-                entry = {"step": done, **scalars}
-                if done > timed[0]:
-                    entry["steps_per_s"] = (done - timed[0]) / max(1e-9, time.time() - timed[1])
-                for key, v in entry.items():
-                    if key != "step":
-                        writer.add_scalar(key, v, done)
-                history.append(entry)
+            log.record(done, per_run, lambda k: {} if rate is None else {"steps_per_s": rate},
+                       lambda k, scalars: PolicyTrainingError(
+                           f"non-finite policy loss at step {done} in {pack.workdirs[k]} ({scalars}); stopped. "
+                           "Lower train.learning_rate or check the data."))
             bar.set_postfix(loss=f"{float(per_run['loss'][0]):.4f}")
             if save:
                 host = jax.device_get(learner)
-                for k, (ckpt, path, history) in enumerate(zip(ckpts, history_paths, histories)):
-                    ckpt.save(done, _own(host, k, learners[k]))
-                    atomic_write_json(path, history)
+                for k, ckpt in enumerate(pack.ckpts):
+                    ckpt.save(done, _own(host, k, pack.learners[k]))
+                    log.save(k)
             if done in at_steps:
-                for k, (c, w, writer) in enumerate(zip(configs, workdirs, writers)):
-                    summary = _evaluate(c, evaluator, _own(learner, k, learners[k]), done, w)
-                    evals[k].append(summary)
-                    for key in ("success_rate", "return_mean"):
-                        if key in summary:
-                            writer.add_scalar(f"eval/{key}", summary[key], done)
-                    print(f"step {done}{f' ({w.name})' if len(configs) > 1 else ''}: success "
-                          f"{summary['success_rate']:.3f} [{summary['success_rate_lo']:.3f}, "
-                          f"{summary['success_rate_hi']:.3f}] over {summary['n_worlds']} worlds")
-            timed = (done, time.time())
+                _evaluate_pack(pack, evaluator, learner, done)
+            chrono.restart(done)
     bar.close()
+    return learner
+
+
+def _finish(pack: _Pack, learner) -> list[dict[str, float]]:
+    """Each run's history, curves and final metrics."""
+    pack.log.close()
     results = []
-    for k, (w, kappa) in enumerate(zip(workdirs, kappas)):
-        writers[k].close()
-        ckpts[k].close()
-        atomic_write_json(history_paths[k], histories[k])
-        _write_logs(w, histories[k], evals[k])
+    for k, (w, kappa) in enumerate(zip(pack.workdirs, pack.kappas)):
+        pack.ckpts[k].close()
+        pack.log.save(k)
+        history, evals = pack.log.histories[k], pack.evals[k]
+        _write_logs(w, history, evals)
         metrics = {"steps": float(int(learner.step[k])), "kappa": float(kappa) if kappa is not None else float("nan")}
-        metrics.update({key: float(v) for key, v in (histories[k] or [{}])[-1].items() if key != "step"})
-        for e in evals[k]:
+        metrics.update({key: float(v) for key, v in (history or [{}])[-1].items() if key != "step"})
+        for e in evals:
             metrics[f"success_rate@{e['step']}"] = float(e["success_rate"])
-        last = evals[k][-1] if evals[k] else {}
+        last = evals[-1] if evals else {}
         metrics.update({f"eval_{key}": float(v) for key, v in last.items() if isinstance(v, (int, float))})
         results.append(metrics)
     return results

@@ -1,7 +1,10 @@
-"""Job body: train reward models (SARM or ReWiND) on one or more annotated datasets and evaluate them.
+"""Train reward models (SARM or ReWiND) on one or more annotated datasets and evaluate them.
 
 `train_and_evaluate(config, workdir)` trains one model; `train_and_evaluate_seeds(configs,
-workdirs)` trains several that differ only in their seed as one computation (a sweep's seeds):
+workdirs)` trains several that differ only in their seed as one computation (a sweep's seeds);
+`check_workdir(config, workdir)` is the launcher's check before anything is written:
+  0. generates the datasets of `config.data.datasets` (and `eval.rollouts`) that name a
+     generator and are missing (`sarm_jax.envs.datasets`), relative paths under the workdir;
   1. opens every dataset of `config.data.datasets`, labels the training splits (priors from
      them) and the hold-out splits (same priors), builds a frame store per dataset, and holds
      the stores on the accelerator when they fit (`reward.device_data`);
@@ -20,25 +23,24 @@ non-finite.  On CPU the run is deterministic for a seed, also across a kill and 
 
 from __future__ import annotations
 
-import json
-import math
+import dataclasses
 import shutil
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from sarm_jax import parallel, plotting
+from sarm_jax import loop, parallel, plotting
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.data.rlds import EpisodeDataset
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
 from sarm_jax.evaluators import evaluate
-from sarm_jax.fileio import atomic_write_csv, atomic_write_json
+from sarm_jax.configlib import ConfigError, apply_overrides
+from sarm_jax.envs.datasets import prepare_dataset
+from sarm_jax.fileio import atomic_write_csv, under
 from sarm_jax.reward import compat
-from sarm_jax.configlib import ConfigError
 from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
-from sarm_jax.reward.model import RewardModel
+from sarm_jax.reward.model import RewardModel, checkpoint_directory
 from sarm_jax.reward.sarm_learner import count_params
 
 
@@ -65,10 +67,31 @@ def _curve_plot(workdir: Path, history: list[dict]) -> None:
     atomic_write_csv(workdir / "train_log.csv", history, sorted({k for h in history for k in h}))
 
 
+def prepare_datasets(config, workdir: Path):
+    """A copy of `config` whose generated datasets (`data.datasets` and `eval.rollouts`) name
+    their absolute paths, each written first when missing; other entries keep their paths."""
+    names = list(config.data.datasets.keys())
+    paths = {f"data.datasets.{name}.path": prepare_dataset(config.data.datasets[name], name, workdir,
+                                                           config.seed * 1000 + i) for i, name in enumerate(names)}
+    paths["eval.rollouts.path"] = prepare_dataset(config.eval.rollouts, "rollouts", workdir, config.seed * 1000 + 999)
+    return apply_overrides(config, paths)
+
+
+def check_workdir(config, workdir) -> None:
+    """The launcher's check, before any dataset is generated or file written: a model to evaluate
+    (`eval.checkpoint`, relative to the workdir) holds a finished checkpoint, and checkpoints
+    in the workdir are of the model this config builds (`compat.check_workdir`)."""
+    if config.eval.checkpoint:
+        try:
+            checkpoint_directory(under(workdir, config.eval.checkpoint))
+        except ConfigError as e:
+            raise ConfigError(f"eval.checkpoint: {e}") from None
+    compat.check_workdir(config, workdir)
+
+
 def _evaluate_trained_elsewhere(config, data, workdir: Path) -> dict[str, float]:
     """Evaluation only, of the model trained in `eval.checkpoint` (relative to the workdir)."""
-    source = Path(config.eval.checkpoint)
-    source = source if source.is_absolute() else (workdir / source).resolve()
+    source = under(workdir, config.eval.checkpoint)
     model, learner = RewardModel.from_checkpoint(source)
     for name in data.stores:
         compat.check_dataset(model, learner, EpisodeDataset.open(Path(config.data.datasets[name].path).expanduser(),
@@ -87,16 +110,6 @@ def _holdout_batch(config, data, spec: WindowSpec, texts, batch_size: int):
     sampler = WindowSampler(own, plain, seed=config.seed + 1, protocols=data.protocol_names, wrong_instructions=())
     inputs = WindowInputs(data, own, texts, config.encoder.kind, batch_texts=sampler.texts)
     return jax.device_get(inputs(sampler.sample(0, batch_size)))
-
-
-def _resume_step(ckpts: list[Checkpointer], workdirs: list[Path]) -> int | None:
-    return parallel.common_resume_step(ckpts, workdirs, TrainingError)
-
-
-def _history_until(path: Path, step: int) -> list[dict]:
-    """The logged history of an earlier run of this workdir, up to the step it resumes from."""
-    history = json.loads(path.read_text()) if path.exists() and step else []
-    return [h for h in history if h["step"] <= step]
 
 
 def _stack_host(batches: list[dict]) -> dict:
@@ -138,13 +151,6 @@ def _check_pack(configs) -> None:
         raise ConfigError(f"models trained together need distinct seeds, got {seeds}")
 
 
-def _log_entry(scalars: dict, done: int, timed, batch_size: int) -> dict:
-    entry = {"step": done, **scalars}
-    if done > timed[0]:  # not when the first logged step is the first step run
-        entry["samples_per_s"] = batch_size * (done - timed[0]) / max(1e-9, time.time() - timed[1])
-    return entry
-
-
 def _non_finite(scalars: dict, done: int, last_good, ckpt: Checkpointer, workdir: Path) -> TrainingError:
     return TrainingError(
         f"non-finite training loss at step {done} in {workdir} ({scalars}); stopped. "
@@ -167,123 +173,142 @@ def train_and_evaluate_seeds(configs, workdirs) -> list[dict[str, float]]:
     results equal that run's up to floating-point reassociation.  Returns the metrics per model."""
     workdirs = [Path(w) for w in workdirs]
     _check_pack(configs)
-    config = configs[0]
     parallel.maybe_initialize_distributed()
-    elsewhere = bool(config.eval.get("checkpoint", ""))
+    elsewhere = bool(configs[0].eval.checkpoint)
     if elsewhere and len(configs) > 1:
         raise ConfigError("eval.checkpoint evaluates one trained model; it cannot be packed with others")
     if not elsewhere:
         for c, w in zip(configs, workdirs):
             compat.check_workdir(c, w)  # before the data work: the config alone
-    data = load_reward_data(config)
+    configs = [prepare_datasets(c, w) for c, w in zip(configs, workdirs)]
+    data = load_reward_data(configs[0])
     for text in data.summaries.values():
         print(text)
     mesh = parallel.make_mesh()
-    hold_on_device(config, data, sharding=parallel.replicated(mesh))
+    hold_on_device(configs[0], data, sharding=parallel.replicated(mesh))
     if elsewhere:
-        return [_evaluate_trained_elsewhere(config, data, workdirs[0])]
-    spec = WindowSpec.from_config(config.window)
-    samplers = [WindowSampler(data.train, spec, seed=c.seed, protocols=data.protocol_names) for c in configs]
-    texts = samplers[0].texts
-    models = [RewardModel(c, data.protocols, data.proportions, texts, spec) for c in configs]
-    inputs_fn = WindowInputs(data, data.train, texts, config.encoder.kind)
+        return [_evaluate_trained_elsewhere(configs[0], data, workdirs[0])]
+    pack = _Pack.create(configs, workdirs, data, mesh)
+    learner = _train(pack, data, mesh)
+    return _finish(pack, data, learner)
 
-    t = config.train
-    batch_size = int(t.batch_size)
-    log_every = int(t.log_every_steps)
-    total_steps = int(t.max_steps) if t.max_steps > 0 else int(t.epochs * samplers[0].steps_per_epoch(batch_size))
+
+@dataclasses.dataclass
+class _Pack:
+    """The models trained together, and what their loop needs."""
+    configs: list
+    workdirs: list[Path]
+    models: list[RewardModel]
+    samplers: list[WindowSampler]
+    spec: WindowSpec
+    inputs_fn: WindowInputs
+    learners: list
+    ckpts: list[Checkpointer]
+    resume: int | None
+    total_steps: int
+    log: loop.PackLog | None = None  # opened by the loop
+
+    @classmethod
+    def create(cls, configs, workdirs, data, mesh) -> "_Pack":
+        """The models, samplers and learners of `configs`, their workdirs checked and their
+        checkpoints opened (deleted first with `train.resume=False`), restored where they exist."""
+        config, t = configs[0], configs[0].train
+        spec = WindowSpec.from_config(config.window)
+        samplers = [WindowSampler(data.train, spec, seed=c.seed, protocols=data.protocol_names) for c in configs]
+        texts = samplers[0].texts
+        models = [RewardModel(c, data.protocols, data.proportions, texts, spec) for c in configs]
+        inputs_fn = WindowInputs(data, data.train, texts, config.encoder.kind)
+        batch_size = int(t.batch_size)
+        total_steps = int(t.max_steps) if t.max_steps > 0 else int(t.epochs * samplers[0].steps_per_epoch(batch_size))
+        example = jax.device_get(inputs_fn(samplers[0].sample(0, batch_size)))
+        learners = [m.create_learner(example, total_steps) for m in models]
+        print(f"reward model ({models[0].kind}): {count_params(learners[0].params) / 1e6:.2f}M parameters"
+              f"{f' x {len(configs)} seeds trained together' if len(configs) > 1 else ''}, "
+              f"{len(data.train)} train / {len(data.holdout)} hold-out episodes, {samplers[0].num_frames} train "
+              f"frames, {total_steps} steps of batch {batch_size} on {mesh.devices.size} device(s)"
+              f"{', windows gathered on the device' if inputs_fn.on_device else ''}")
+        ckpts = []
+        for c, w, m in zip(configs, workdirs, models):
+            metadata = m.metadata(example, total_steps)
+            compat.check_workdir(c, w, metadata)  # nothing is written into the workdir before this
+            if not t.resume and (w / "checkpoints").exists():
+                print(f"train.resume=False: deleting {w / 'checkpoints'} and starting over")
+                shutil.rmtree(w / "checkpoints")
+            ckpts.append(Checkpointer(w / "checkpoints"))
+            ckpts[-1].save_metadata(metadata)
+        resume = parallel.common_resume_step(ckpts, workdirs, TrainingError)
+        if resume is not None:
+            learners = [ckpt.restore(lrn, resume) for ckpt, lrn in zip(ckpts, learners)]
+            print(f"resumed from the checkpoint{'s' if len(ckpts) > 1 else ''} at step {resume}")
+        return cls(configs, workdirs, models, samplers, spec, inputs_fn, learners, ckpts, resume, total_steps)
+
+
+def _train(pack: _Pack, data, mesh):
+    """The training loop (its cadence: `sarm_jax.loop`); returns the stacked learner."""
+    configs, t = pack.configs, pack.configs[0].train
+    batch_size, total_steps = int(t.batch_size), pack.total_steps
     local = batch_size // jax.process_count()
-    offset = jax.process_index() * local
-
-    example = jax.device_get(inputs_fn(samplers[0].sample(0, batch_size)))
-    learners = [m.create_learner(example, total_steps) for m in models]
-    print(f"reward model ({models[0].kind}): {count_params(learners[0].params) / 1e6:.2f}M parameters"
-          f"{f' x {len(configs)} seeds trained together' if len(configs) > 1 else ''}, "
-          f"{len(data.train)} train / {len(data.holdout)} hold-out episodes, {samplers[0].num_frames} train frames, "
-          f"{total_steps} steps of batch {batch_size} on {mesh.devices.size} device(s)"
-          f"{', windows gathered on the device' if inputs_fn.on_device else ''}")
-    ckpts = []
-    for c, w, m in zip(configs, workdirs, models):
-        metadata = m.metadata(example, total_steps)
-        compat.check_workdir(c, w, metadata)  # nothing is written into the workdir before this
-        if not t.resume and (w / "checkpoints").exists():
-            print(f"train.resume=False: deleting {w / 'checkpoints'} and starting over")
-            shutil.rmtree(w / "checkpoints")
-        ckpts.append(Checkpointer(w / "checkpoints"))
-        ckpts[-1].save_metadata(metadata)
-    resume = _resume_step(ckpts, workdirs)
-    if resume is not None:
-        learners = [ckpt.restore(lrn, resume) for ckpt, lrn in zip(ckpts, learners)]
-        print(f"resumed from the checkpoint{'s' if len(ckpts) > 1 else ''} at step {resume}")
-    learner = parallel.replicate(parallel.stack(learners), mesh)
-    start = int(resume or 0)
-    update, tables, next_batch = training_step(inputs_fn, samplers, local, offset)
+    learner = parallel.replicate(parallel.stack(pack.learners), mesh)
+    start = int(pack.resume or 0)
+    update, tables, next_batch = training_step(pack.inputs_fn, pack.samplers, local, jax.process_index() * local)
     eval_step = jax.jit(jax.vmap(lambda l, b: l.evaluate(b)))
-
-    eval_batch = [_holdout_batch(c, data, spec, texts, batch_size) for c in configs]
+    eval_batch = [_holdout_batch(c, data, pack.spec, pack.samplers[0].texts, batch_size) for c in configs]
     eval_batch = None if eval_batch[0] is None else parallel.shard_batch(_stack_host(eval_batch), mesh, 1)
 
-    from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    writers = [SummaryWriter(str(w / "tensorboard")) for w in workdirs]
-    history_paths = [w / "train_history.json" for w in workdirs]
-    histories = [_history_until(p, start) for p in history_paths]
-    last_good = resume
+    pack.log = log = loop.PackLog(pack.workdirs, start)
+    chrono, last_good = loop.Chrono(), pack.resume
     halt = int(t.halt_after_steps)
-    # Where the logged throughput counts from: (step, time) once the first dispatch has run, so
-    # no interval includes compilation, and reset after each log (with its evaluation and save).
-    timed, info = None, None
-    stop = min(total_steps, halt) if halt > 0 else total_steps
     bar = tqdm(total=total_steps, initial=start, desc="train", disable=not t.progress)
-    for step in range(start, stop):
+    for step in range(start, loop.last_step(total_steps, halt)):
         learner, info = update(learner, tables, parallel.shard_batch(next_batch(step), mesh, 1))
         done = step + 1
         bar.update(1)
-        if timed is None:
-            jax.block_until_ready(info)
-            timed = (done, time.time())
-        save = done % t.checkpoint_every_steps == 0 or done == total_steps
-        if done % log_every == 0 or save:
-            per_model = jax.device_get(info)
+        chrono.started(done, info)
+        save = loop.itstime(done, t.checkpoint_every_steps, total_steps)
+        if loop.itstime(done, t.log_every_steps) or save:
             evals = None
-            if eval_batch is not None and (done % t.eval_every_steps == 0 or done == total_steps):
+            if eval_batch is not None and loop.itstime(done, t.eval_every_steps, total_steps):
                 evals = jax.device_get(eval_step(learner, eval_batch))
-            for k, (w, writer, history) in enumerate(zip(workdirs, writers, histories)):
-                scalars = {key: float(v[k]) for key, v in per_model.items()}
-                if not all(math.isfinite(v) for v in scalars.values()):
-                    for wr in writers:
-                        wr.close()
-                    raise _non_finite(scalars, done, last_good, ckpts[k], w)
-                entry = _log_entry(scalars, done, timed, batch_size)
-                if evals is not None:
-                    entry.update({f"eval_{key}": float(v[k]) for key, v in evals.items()})
-                for key, v in entry.items():
-                    if key != "step":
-                        writer.add_scalar(key, v, done)
-                history.append(entry)
+            rate = chrono.steps_per_s(done)
+
+            def extra(k):
+                return ({} if rate is None else {"samples_per_s": batch_size * rate}) | (
+                    {} if evals is None else {f"eval_{key}": float(v[k]) for key, v in evals.items()})
+
+            per_model = jax.device_get(info)
+            log.record(done, per_model, extra, lambda k, scalars: _non_finite(
+                scalars, done, last_good, pack.ckpts[k], pack.workdirs[k]))
             bar.set_postfix(loss=f"{float(per_model['loss'][0]):.4f}")
             if save:
                 host = jax.device_get(learner)
-                for k, (ckpt, path, history) in enumerate(zip(ckpts, history_paths, histories)):
+                for k, ckpt in enumerate(pack.ckpts):
                     ckpt.save(done, parallel.unstack(host, k))
-                    atomic_write_json(path, history)
+                    log.save(k)
                 last_good = done
-            timed = (done, time.time())
-        if halt > 0 and done >= halt:  # the loop ends here (`stop`)
+            chrono.restart(done)
+        if halt > 0 and done >= halt:  # the loop ends here (`loop.last_step`)
             print(f"halting after step {done} as configured (train.halt_after_steps)")
     bar.close()
+    return learner
+
+
+def _finish(pack: _Pack, data, learner) -> list[dict[str, float]]:
+    """Each model's history, curves and final metrics, with the evaluators' once its training
+    is complete."""
+    pack.log.close()
     results = []
-    for k, (c, w, m) in enumerate(zip(configs, workdirs, models)):
-        writers[k].close()
-        atomic_write_json(history_paths[k], histories[k])
-        _curve_plot(w, histories[k])
+    for k, (c, w, m) in enumerate(zip(pack.configs, pack.workdirs, pack.models)):
+        pack.log.save(k)
+        history = pack.log.histories[k]
+        _curve_plot(w, history)
         own = parallel.unstack(learner, k)
         # The last logged metrics, and the evaluators' once training is complete.
-        metrics = {"steps": float(int(own.step)), **{key: v for key, v in (histories[k] or [{}])[-1].items()
+        metrics = {"steps": float(int(own.step)), **{key: v for key, v in (history or [{}])[-1].items()
                                                       if key != "step"}}
-        if int(own.step) >= total_steps:
+        if int(own.step) >= pack.total_steps:
             metrics.update(evaluate(c, m, data, own, w))
-        ckpts[k].close()
+        pack.ckpts[k].close()
         results.append(metrics)
     return results

@@ -139,25 +139,23 @@ def test_a_pack_refuses_runs_that_differ_beyond_seed_and_weighting(data, tmp_pat
 def test_table3_packs_all_data_runs_apart_from_the_filtered_subset(tmp_path, monkeypatch):
     """Table 3's policy runs of one task form two packs: BC on all data and both RA-BC methods
     x seeds over the all-data stream, and the filtered subset's seeds, which are other data."""
+    from configs.table3 import task_stages
     from sarm_jax import launcher
-    from sarm_jax.configlib import load_config
     from sarm_jax.jobs import table3
     from sarm_jax.policy.train import check_pack
 
-    config = load_config(f"{table3.REPO}/configs/table3.py:smoke")
-    config.root = tmp_path
-    labels = {"rewind": tmp_path / "rewind.npz", "sarm": tmp_path / "sarm.npz"}
-    for p in labels.values():
-        p.write_bytes(b"")
-    runs = [(f"{m}/seed{s}", table3.policy_config(config, "cube_lift", m, s, labels.get(table3.METHODS[m].get("reward"))),
-             tmp_path / m / f"seed{s}") for m in table3.METHODS for s in (0, 1)]
+    stages = task_stages("cube_lift", (0, 1), smoke=True)
+    progress = tmp_path / "data" / stages.data.sets[0].name / "progress"
+    progress.mkdir(parents=True)
+    for kind in ("rewind", "sarm"):
+        (progress / f"{kind}.npz").write_bytes(b"")
     calls = []
     monkeypatch.setattr(launcher, "run_jobs_together", lambda cs, ws, ns: calls.append((list(ns), cs, ws)))
-    table3._train_policies(runs)
-    assert [names for names, _, _ in calls] == [
+    table3.train_policies(table3.policy_runs(stages, "cube_lift", tmp_path))
+    assert [names for names, _, _ in calls] == [[f"cube_lift/{n}" for n in names] for names in (
         ["BC_all/seed0", "BC_all/seed1", "RABC_ReWiND/seed0", "RABC_ReWiND/seed1", "RABC_SARM/seed0",
          "RABC_SARM/seed1"],
-        ["BC_filtered/seed0", "BC_filtered/seed1"]]
+        ["BC_filtered/seed0", "BC_filtered/seed1"])]
     for _, configs, workdirs in calls:
         check_pack(configs, workdirs)
-        assert {c.packed_job for c in configs} == {"sarm_jax.jobs.train_policy:run_many"}
+        assert {c.packed_job for c in configs} == {"sarm_jax.policy.train:train_and_evaluate_many"}

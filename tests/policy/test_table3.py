@@ -11,26 +11,18 @@ import numpy as np
 import pytest
 from scripts import run_notebook
 
-from sarm_jax.configlib import load_config
-from sarm_jax.jobs import table3
+from configs import table3
+from sarm_jax.configlib import apply_overrides
+from sarm_jax.fileio import under
 from sarm_jax.launcher import run_job
 
-REPO = Path(__file__).resolve().parents[2]
 METHODS = ["BC_all", "BC_filtered", "RABC_ReWiND", "RABC_SARM"]
-
-
-def _rooted(config, workdir):
-    import ml_collections
-
-    c = ml_collections.ConfigDict(config.to_dict())
-    c.root = workdir
-    return c
 
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("table3")
-    config = load_config(f"{REPO}/configs/table3.py:smoke")
+    config = table3.get_config("smoke")
     metrics = run_job(config, workdir)
     return config, workdir, metrics
 
@@ -47,7 +39,7 @@ def test_every_stage_ran_on_the_shared_data(smoke):
             assert progress.shape == (int(z["offsets"][-1]),) and np.isfinite(progress).all()
     for method in METHODS:
         cfg = json.loads((task / method / "seed0" / "config.json").read_text())
-        assert cfg["data"]["path"] == str(data)  # every method reads the same all-data set
+        assert under(task / method / "seed0", cfg["data"]["path"]) == data  # every method reads the same all-data set
         assert cfg["mode"] == ("rabc" if method.startswith("RABC") else "bc")
     filtered = json.loads((task / "BC_filtered" / "seed0" / "config.json").read_text())["data"]
     assert filtered["subset"] == "fastest_successful:0.1"
@@ -97,8 +89,7 @@ def test_a_changed_policy_is_refused_before_anything_is_written(smoke):
     config, workdir, _ = smoke
     run_dir = workdir / "cube_lift" / "BC_all" / "seed0"
     c = json.loads((run_dir / "config.json").read_text())
-    policy = table3.policy_config(_rooted(config, workdir), "cube_lift", "BC_all", 0, None)
-    policy.model.unet.down_dims = (8, 16)
+    policy = apply_overrides(config.stages.cube_lift.BC_all.seed0, {"model.unet.down_dims": (8, 16)})
     before = (run_dir / "config.json").read_text()
     with pytest.raises(ConfigError, match=r"other settings \(model\).*resume=False"):
         run_job(policy, run_dir)
@@ -109,6 +100,6 @@ def test_rabc_without_labels_names_the_field(smoke, tmp_path):
     from sarm_jax.configlib import ConfigError
 
     config, workdir, _ = smoke
-    policy = table3.policy_config(_rooted(config, workdir), "cube_lift", "RABC_SARM", 0, None)
+    policy = apply_overrides(config.stages.cube_lift.RABC_SARM.seed0, {"data.labels": ""})
     with pytest.raises(ConfigError, match="mode='rabc' needs data.labels"):
         run_job(policy, tmp_path / "run")

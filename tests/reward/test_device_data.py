@@ -9,7 +9,7 @@ import pytest
 
 from sarm_jax.configlib import ConfigError
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
-from sarm_jax.jobs.train_reward import prepare_datasets
+from sarm_jax.reward.train import prepare_datasets
 from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.train import TrainingError, train_and_evaluate, train_and_evaluate_seeds
 from test_train import params_of, tiny_config

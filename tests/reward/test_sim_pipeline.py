@@ -7,7 +7,7 @@ import numpy as np
 
 from sarm_jax import configlib
 from sarm_jax.reward.labelling import label_dataset
-from sarm_jax.jobs.train_reward import run
+from sarm_jax.reward.train import train_and_evaluate
 from sarm_jax.reward.model import RewardModel
 
 REPO = Path(__file__).resolve().parents[2]
@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def test_sim_pipeline_smoke(tmp_path):
     c = configlib.load_config(str(REPO / "configs/sim_sarm.py") + ":smoke")
-    metrics = run(c, str(tmp_path))
+    metrics = train_and_evaluate(c, str(tmp_path))
     assert metrics["steps"] == 4 and np.isfinite(metrics["demo_mse"])
     ev = json.loads((tmp_path / "rollout_eval.json").read_text())
     assert sorted(ev["truth"]) == ["FE", "PSE", "SE"]  # one rollout of each class, by simulator truth

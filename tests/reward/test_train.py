@@ -11,8 +11,7 @@ import pytest
 
 from sarm_jax import configlib
 from sarm_jax.checkpoints import Checkpointer
-from sarm_jax.jobs.train_reward import prepare_datasets
-from sarm_jax.reward.train import TrainingError, train_and_evaluate
+from sarm_jax.reward.train import TrainingError, prepare_datasets, train_and_evaluate
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -257,8 +256,7 @@ def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path,
     """samples_per_s: the samples of the steps since the last log or save over their time, from
     the end of the first dispatch on (its compilation is in no interval).  A fake clock advances
     1 s per batch placement; intervals of 1, 2 and 1 steps."""
-    from sarm_jax import parallel
-    from sarm_jax.reward import train as train_module
+    from sarm_jax import loop, parallel
 
     clock = [0.0]
     place = parallel.shard_batch
@@ -267,7 +265,7 @@ def test_logged_throughput_counts_the_steps_of_each_interval(data_dir, tmp_path,
         clock[0] += 1.0
         return place(batch, mesh, *axis)
     monkeypatch.setattr(parallel, "shard_batch", placed)
-    monkeypatch.setattr(train_module, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    monkeypatch.setattr(loop, "time", types.SimpleNamespace(time=lambda: clock[0]))
     c = tiny_config(data_dir, max_steps=5, checkpoint_every_steps=4, log_every_steps=2, eval_every_steps=2)
     train_and_evaluate(c, str(tmp_path))
     history = json.loads((tmp_path / "train_history.json").read_text())

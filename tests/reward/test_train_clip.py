@@ -10,7 +10,7 @@ pytest.importorskip("torch")
 
 from sarm_jax import configlib  # noqa: E402
 from sarm_jax.reward.data import WindowInputs, load_reward_data  # noqa: E402
-from sarm_jax.jobs.train_reward import prepare_datasets  # noqa: E402
+from sarm_jax.reward.train import prepare_datasets  # noqa: E402
 from sarm_jax.reward.model import RewardModel  # noqa: E402
 from sarm_jax.reward.train import train_and_evaluate  # noqa: E402
 from tiny_clip import write_tiny_clip  # noqa: E402

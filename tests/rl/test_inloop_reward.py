@@ -21,7 +21,7 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.data.episode import Episode
 from sarm_jax.data.rlds import EpisodeDataset, write_dataset
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
-from sarm_jax.jobs.train_reward import prepare_datasets
+from sarm_jax.reward.train import prepare_datasets
 from sarm_jax.policy.observations import low_dim_episode
 from sarm_jax.reward.data import WindowInputs, load_reward_data
 from sarm_jax.reward.labelling import label_dataset, read_progress

@@ -18,7 +18,7 @@ from scripts import run_notebook
 from configs import raql
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.configlib import ConfigError
-from sarm_jax.jobs import train_raql
+from sarm_jax.rl import train as rl_train
 from sarm_jax.policy.learner import PolicyLearner
 
 
@@ -34,13 +34,13 @@ def test_load_pretrained_restores_the_checkpoint(tmp_path, actor):
                         "action_dim": ACTION_DIM, "kappa": None})
     ckpt.save(7, jax.device_get(moved))
     ckpt.close()
-    got, pconf, meta = train_raql.load_pretrained(tmp_path)
+    got, pconf, meta = rl_train.load_pretrained(tmp_path)
     assert int(got.step) == 7 and pconf.policy.horizon == 8
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(moved.params)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(got.normalizer.maxs["action"], STATS["action"][1])
     with pytest.raises(ConfigError) as e:
-        train_raql.load_pretrained(tmp_path / "elsewhere")
+        rl_train.load_pretrained(tmp_path / "elsewhere")
     assert str(e.value) == (f"{tmp_path / 'elsewhere'}: no finished checkpoint in {tmp_path / 'elsewhere/checkpoints'};"
                             " expected the workdir of a configs/policy_sim.py run")
     assert not (tmp_path / "elsewhere").exists()
@@ -60,7 +60,7 @@ def test_finetune_runs_both_arms_and_eta_zero_is_exactly_bc(tmp_path, actor):
         assert isinstance(learner, PolicyLearner) and learner.num_inference_steps == 2
         return {"success_rate": 0.5}
 
-    metrics, learners = train_raql.finetune(c, tmp_path, actor, train_raql.make_transitions(c, data), evaluate)
+    metrics, learners = rl_train.finetune(c, tmp_path, actor, rl_train.make_transitions(c, data), evaluate)
     # eta = 0: RA-QL's actor steps are exactly continued BC's (same batches, optimizer and draws).
     assert int(learners["raql"].actor.step) == int(learners["bc"].step) == 4
     for a, b in zip(jax.tree.leaves((learners["raql"].actor.params, learners["raql"].actor.opt_state)),
@@ -76,7 +76,7 @@ def test_finetune_runs_both_arms_and_eta_zero_is_exactly_bc(tmp_path, actor):
 
 def test_success_rewards_mark_the_step_into_a_successful_end():
     data = memory_dataset([4, 3], [True, False])
-    np.testing.assert_array_equal(train_raql.success_rewards(data), [0, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(rl_train.success_rewards(data), [0, 0, 1, 0, 0, 0, 0])
 
 
 def test_config_variants_and_refusals(tmp_path):
@@ -86,20 +86,20 @@ def test_config_variants_and_refusals(tmp_path):
     with pytest.raises(ConfigError, match="choose one of"):
         raql.get_config("offline,smoke")
     with pytest.raises(ConfigError, match="needs pretrained="):
-        train_raql.run(raql.get_config("offline"), str(tmp_path))
+        rl_train.train_and_evaluate(raql.get_config("offline"), str(tmp_path))
     c = raql.get_config("offline")
     c.pretrain.steps = 1
     c.policy_config = ml_collections.ConfigDict(tiny_policy_config().to_dict())
     c.data.path = str(tmp_path)
     with pytest.raises(ConfigError, match="needs data.labels"):
-        train_raql.run(c, str(tmp_path))
+        rl_train.train_and_evaluate(c, str(tmp_path))
 
 
 def test_finetune_refuses_a_schedule(tmp_path):
     c = raql.get_config("offline")
     c.train.lr_schedule = "cosine"
     with pytest.raises(ConfigError, match="train.lr_schedule must be 'constant' for fine-tuning"):
-        train_raql.finetune(c, tmp_path, None, None)
+        rl_train.finetune(c, tmp_path, None, None)
 
 
 # ---- the online arm -------------------------------------------------------------------------
@@ -149,7 +149,7 @@ def test_online_arm_rounds_buffer_and_evaluations(tmp_path, actor, monkeypatch):
         return {"success_rate": 0.25}
 
     data = memory_dataset([12, 10], [True, False])
-    metrics, learners = train_raql.finetune(c, tmp_path, actor, train_raql.make_transitions(c, data), evaluate,
+    metrics, learners = rl_train.finetune(c, tmp_path, actor, rl_train.make_transitions(c, data), evaluate,
                                             fake_collector(5))
     rounds = json.loads((tmp_path / "train_log.json").read_text())["collection"]
     # Round 0 completes no start (6 steps of lookahead): a second round comes before any update.
@@ -176,7 +176,7 @@ def test_online_arm_rounds_buffer_and_evaluations(tmp_path, actor, monkeypatch):
     assert sorted(ns["final"]) == ["online", "raql"] and ns["final"]["raql"]["step"] == 7
     assert ns["interval"](ns["final"]["raql"], "success_rate", "success_rate_lo", "success_rate_hi") == "0.250"
     with pytest.raises(ValueError, match="needs a collector"):
-        train_raql.finetune(c, tmp_path, actor, None)
+        rl_train.finetune(c, tmp_path, actor, None)
 
 
 def test_sim_and_height_rewards_of_stored_frames():
@@ -191,11 +191,11 @@ def test_sim_and_height_rewards_of_stored_frames():
     c = raql.get_config("offline")
     c.gamma = 0.5
     c.data.reward = "sim"  # r_j = 1 where frame j+1 has the cube at or above the lift height
-    tr = train_raql.make_transitions(c, data, env)
+    tr = rl_train.make_transitions(c, data, env)
     assert tr.reward[0] == pytest.approx(1 + 0.5 * 0 + 0.25 * 1) and list(tr.not_done) == [0, 0, 0]
     c.gamma = 1.0
     c.data.update(reward="delta", progress_source="height")  # telescopes: phi[3] - phi[t], phi = [0, 1, 0, 1]
-    tr = train_raql.make_transitions(c, data, env)
+    tr = rl_train.make_transitions(c, data, env)
     np.testing.assert_array_equal(tr.next_frames, [3, 3, 3])
     np.testing.assert_allclose(tr.reward, [1.0, 0.0, 1.0], atol=1e-6)
 
@@ -204,23 +204,23 @@ def test_reward_settings_refused():
     c = raql.get_config("online")
     c.data.labels = "labels.npz"
     with pytest.raises(ConfigError, match="set online.reward_model"):
-        train_raql.check_rewards(c)
+        rl_train.check_rewards(c)
     c.online.reward_model = "sarm_workdir"
-    train_raql.check_rewards(c)
+    rl_train.check_rewards(c)
     c.data.reward = "given"
     with pytest.raises(ConfigError, match="the online arm needs data.reward 'delta', 'progress' or 'sim'"):
-        train_raql.check_rewards(c)
+        rl_train.check_rewards(c)
     c.data.update(reward="delta", progress_source="height")
     with pytest.raises(ConfigError, match="leave data.labels empty"):
-        train_raql.check_rewards(c)
+        rl_train.check_rewards(c)
     c.data.update(labels="", reward="sim")
-    train_raql.check_rewards(c)
+    rl_train.check_rewards(c)
     c.arms = ("raql", "offline")
     with pytest.raises(ConfigError, match="arms must be distinct names of"):
-        train_raql.check_rewards(c)
+        rl_train.check_rewards(c)
     s = raql.get_config("online,smoke")
     assert s.arms == ("raql", "bc", "online") and s.online.worlds == 4 and s.data.progress_source == "height"
-    train_raql.check_rewards(s)
+    rl_train.check_rewards(s)
     assert raql.get_config("online").online.worlds >= 1024
     with pytest.raises(ConfigError, match="choose one of 'offline' or 'online'"):
         raql.get_config("offline,online")

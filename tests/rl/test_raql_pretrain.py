@@ -13,6 +13,7 @@ import pytest
 
 from configs import raql
 from sarm_jax.configlib import ConfigError, load_config
+from sarm_jax.fileio import under
 from sarm_jax.jobs import raql_pretrain
 from sarm_jax.launcher import run_job
 
@@ -79,13 +80,13 @@ def test_every_stage_wrote_its_outputs(smoke):
 
 
 def test_policy_is_a_transformer_trained_by_bc_on_the_expert_set(smoke):
-    from sarm_jax.jobs.train_raql import load_pretrained
+    from sarm_jax.rl.train import load_pretrained
     from sarm_jax.policy.transformer import TransformerDenoiser
 
     _, workdir, _ = smoke
     cfg = json.loads((workdir / "policy" / "config.json").read_text())
     assert cfg["model"]["kind"] == "transformer" and cfg["mode"] == "bc"
-    assert cfg["data"]["path"] == str(workdir / "data" / SET) and cfg["data"]["subset"] == ""
+    assert under(workdir / "policy", cfg["data"]["path"]) == workdir / "data" / SET and cfg["data"]["subset"] == ""
     assert cfg["eval"]["worlds"] == 0  # no MJX evaluation at smoke size
     actor, pconf, meta = load_pretrained(workdir / "policy")  # what configs/raql.py:offline restores
     assert isinstance(actor.model, TransformerDenoiser) and actor.mode == "bc" and int(actor.step) == 6
@@ -99,7 +100,7 @@ def test_sarm_reads_env_state_and_trains_on_the_annotated_episodes(smoke):
     cfg = json.loads((workdir / "reward_sarm" / "config.json").read_text())
     assert cfg["encoder"]["kind"] == "env_state" and cfg["model"]["kind"] == "sarm"
     assert list(cfg["data"]["datasets"]) == ["expert"]
-    assert cfg["data"]["datasets"]["expert"]["path"] == str(workdir / "data" / SET)
+    assert under(workdir / "reward_sarm", cfg["data"]["datasets"]["expert"]["path"]) == workdir / "data" / SET
     model, _ = RewardModel.from_checkpoint(workdir / "reward_sarm")
     assert model.protocols == ("sparse", "dense")  # both annotation protocols of the set
     holdout = json.loads((workdir / "reward_sarm" / "holdout_eval.json").read_text())["episodes"]
@@ -140,7 +141,7 @@ def test_rerun_is_a_no_op(smoke, capsys):
 
 @pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarning")  # config_flags' own import
 def test_follow_up_command_is_raql_offline_on_these_paths(smoke, monkeypatch):
-    from sarm_jax.jobs import train_raql
+    from sarm_jax.rl import train as rl_train
 
     _, workdir, _ = smoke
     monkeypatch.chdir(REPO)
@@ -148,13 +149,13 @@ def test_follow_up_command_is_raql_offline_on_these_paths(smoke, monkeypatch):
     cfg, run_dir, name = parse_launch(command)
     assert name == "configs/raql.py:offline"
     offline = load_config(f"{REPO}/configs/raql.py:offline")
-    assert cfg.job == offline.job == "sarm_jax.jobs.train_raql:run" and tuple(cfg.arms) == tuple(offline.arms)
+    assert cfg.job == offline.job == "sarm_jax.rl.train:train_and_evaluate" and tuple(cfg.arms) == tuple(offline.arms)
     data = workdir / "data" / SET
     assert cfg.pretrained == str(workdir / "policy") and run_dir == str(workdir / "raql_offline")
     assert cfg.data.path == str(data) and cfg.data.labels == str(data / "progress" / "sarm.npz")
     assert cfg.data.label_key == "progress_sparse" and cfg.data.reward == "delta"
     assert cfg.train.num_steps == 20 and cfg.eval.worlds == 0  # sized like :smoke
-    train_raql.check_rewards(cfg)
+    rl_train.check_rewards(cfg)
     online, online_dir, _ = parse_launch((workdir / "next_command_online.txt").read_text().strip())
     assert tuple(online.arms) == ("raql", "bc", "online") and online.online.reward_model == str(workdir / "reward_sarm")
     assert online.data.labels == cfg.data.labels and online_dir == str(workdir / "raql_online")
@@ -165,18 +166,21 @@ def test_full_config_selects_the_papers_set_and_models(tmp_path):
 
     c = load_config(f"{REPO}/configs/raql.py:pretrain")
     assert c.job == "sarm_jax.jobs.raql_pretrain:run"
-    sim = raql_pretrain.data_config(c, tmp_path)
+    sim = c.stages.data
     assert [(s.name, s.episodes, s.annotate, dict(s.profiles)) for s in sim.sets] == [
         ("lift_rl_demos", 300, 100, {"expert": 1})]
-    entry = raql_pretrain.expert_entry(sim, tmp_path)
-    policy = raql_pretrain.policy_config(c, entry)
+    policy = c.stages.policy
     assert policy.model.kind == "transformer" and policy.mode == "bc"
-    assert policy.data.path == str(tmp_path / "data" / "lift_rl_demos") and policy.eval.worlds == 256
+    assert under(tmp_path / "policy", policy.data.path) == tmp_path / "data" / "lift_rl_demos"
+    assert policy.eval.worlds == 256
     assert policy.train.num_steps == 40_000 and tuple(policy.train.betas) == (0.9, 0.95)
-    reward = raql_pretrain.reward_config(c, entry, tmp_path)
+    reward = c.stages.reward_sarm
     assert reward.encoder.kind == "env_state" and tuple(reward.evals) == ("demo_mse", "rollouts")
-    assert reward.eval.rollouts.path == str(tmp_path / "data" / "reward_rollouts")
-    for stage in (sim, policy, reward):
+    assert under(tmp_path / "reward_sarm", reward.data.datasets.expert.path) == tmp_path / "data" / "lift_rl_demos"
+    assert under(tmp_path / "reward_sarm", reward.eval.rollouts.path) == tmp_path / "data" / "reward_rollouts"
+    assert raql_pretrain.reward_model(c.stages) == "sarm"
+    assert raql_pretrain.reward_model(load_config(f"{REPO}/configs/raql.py:pretrain,rewind").stages) == "rewind"
+    for stage in (sim, policy, reward, c.stages.label_sarm):
         config_checks.check_config(stage)
     with pytest.raises(ConfigError, match="choose one"):
         raql.get_config("pretrain,offline")
