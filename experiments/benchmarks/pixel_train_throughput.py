@@ -34,7 +34,7 @@ from experiments.benchmarks.args import int_list
 from sarm_jax import parallel, profiling
 from sarm_jax.configlib import load_config
 from sarm_jax.data.sampling import WindowSampler, WindowSpec
-from sarm_jax.jobs.train_reward import prepare_dataset
+from sarm_jax.envs.datasets import generate_if_missing, generated_path
 from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.reward.train import training_step
@@ -53,7 +53,7 @@ def _timed(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def main(argv=None) -> dict:
+def _args(argv):
     ap = argparse.ArgumentParser()
     ap.add_argument("--workdir", required=True)
     ap.add_argument("--config_arg", default="", help="configs/sim_sarm.py variant, e.g. 'unload'")
@@ -65,19 +65,64 @@ def main(argv=None) -> dict:
     ap.add_argument("--sim_threads", type=int, default=2)
     ap.add_argument("--seeds", type=int_list, default=(5,), help="models trained together, e.g. 1,5")
     ap.add_argument("--profile", default="", help="directory for a jax.profiler trace of the 1-model device step")
-    args = ap.parse_args(argv)
-    name = f"{REPO / 'configs/sim_sarm.py'}" + (f":{args.config_arg}" if args.config_arg else "")
-    config = load_config(name)
-    workdir = Path(args.workdir).resolve()
+    return ap.parse_args(argv)
+
+
+def _generate(config, args, workdir: Path) -> None:
+    """The benchmark's datasets, resized, generated if missing; `config` names their paths."""
     for ds, n in (("sparse", args.sparse), ("dense", args.dense)):
         entry = config.data.datasets[ds]
         entry.generate.episodes = entry.generate.annotate = n
         entry.generate.render_processes = args.render_processes
         entry.generate.sim_threads = args.sim_threads
         t0 = time.perf_counter()
-        stats = prepare_dataset(entry, ds, workdir, 0) or {}
+        path = generated_path(entry, ds, workdir)
+        stats = generate_if_missing(entry, ds, path, 0) or {}
+        entry.path = str(path)  # what load_reward_data reads
         print(f"dataset {ds}: {n} episodes ready in {time.perf_counter() - t0:.1f} s"
               + "".join(f", {k.split('/')[-1]} {v:.1f}" for k, v in stats.items()), flush=True)
+
+
+def _device_loops(args, config, data, samplers, learners, mesh, batch_size: int, res: dict) -> None:
+    """The device-gather step and loop of 1 and `args.seeds` models, timed into `res`."""
+    t0 = time.perf_counter()
+    config.data.device_memory_fraction = 0.5
+    assert hold_on_device(config, data, sharding=parallel.replicated(mesh))
+    print(f"stores on the device in {time.perf_counter() - t0:.1f} s", flush=True)
+    inputs = WindowInputs(data, data.train, samplers[0].texts, config.encoder.kind)
+    state, n = {}, args.steps
+    for m in sorted({1, *args.seeds}):
+        step, tables, next_batch = training_step(inputs, samplers[:m], batch_size, 0)
+        state["l"] = parallel.replicate(parallel.stack(learners[:m]), mesh)
+        fixed = parallel.shard_batch(next_batch(0), mesh, 1)
+
+        def device_loop(i, step=step, tables=tables, next_batch=next_batch):
+            state["l"], info = step(state["l"], tables, parallel.shard_batch(next_batch(i), mesh, 1))
+            return info
+
+        def device_step(i, step=step, tables=tables, fixed=fixed):
+            state["l"], info = step(state["l"], tables, fixed)
+            return info
+
+        t0 = time.perf_counter()
+        jax.block_until_ready(device_loop(0))
+        print(f"compiled the device-gather update of {m} model(s) in {time.perf_counter() - t0:.1f} s", flush=True)
+        res[f"step_device_x{m}"] = _timed(device_step, n)
+        res[f"loop_device_x{m}"] = _timed(device_loop, n)
+        if args.profile and m == 1:
+            with jax.profiler.trace(args.profile, create_perfetto_trace=True):
+                jax.block_until_ready([device_step(i) for i in range(5)])
+            hlo = step.lower(state["l"], tables, fixed).compile().as_text()
+            for summary in profiling.summarize_trace(args.profile, hlo_text=hlo):
+                print(summary.report(steps=5, ops=30), flush=True)
+        del state["l"]
+
+
+def main(argv=None) -> dict:
+    args = _args(argv)
+    name = f"{REPO / 'configs/sim_sarm.py'}" + (f":{args.config_arg}" if args.config_arg else "")
+    config = load_config(name)
+    _generate(config, args, Path(args.workdir).resolve())
     t0 = time.perf_counter()
     config.data.device_memory_fraction = 0.0  # the host path first; held below
     data = load_reward_data(config)
@@ -121,36 +166,7 @@ def main(argv=None) -> dict:
     print(f"compiled the host-gather update in {time.perf_counter() - t0:.1f} s", flush=True)
     res["loop_host_gather"] = _timed(host_loop, n)
     del state["l"]
-    t0 = time.perf_counter()
-    config.data.device_memory_fraction = 0.5
-    assert hold_on_device(config, data, sharding=parallel.replicated(mesh))
-    print(f"stores on the device in {time.perf_counter() - t0:.1f} s", flush=True)
-    inputs = WindowInputs(data, data.train, texts, config.encoder.kind)
-    for m in sorted({1, *args.seeds}):
-        step, tables, next_batch = training_step(inputs, samplers[:m], batch_size, 0)
-        state["l"] = parallel.replicate(parallel.stack(learners[:m]), mesh)
-        fixed = parallel.shard_batch(next_batch(0), mesh, 1)
-
-        def device_loop(i, step=step, tables=tables, next_batch=next_batch):
-            state["l"], info = step(state["l"], tables, parallel.shard_batch(next_batch(i), mesh, 1))
-            return info
-
-        def device_step(i, step=step, tables=tables, fixed=fixed):
-            state["l"], info = step(state["l"], tables, fixed)
-            return info
-
-        t0 = time.perf_counter()
-        jax.block_until_ready(device_loop(0))
-        print(f"compiled the device-gather update of {m} model(s) in {time.perf_counter() - t0:.1f} s", flush=True)
-        res[f"step_device_x{m}"] = _timed(device_step, n)
-        res[f"loop_device_x{m}"] = _timed(device_loop, n)
-        if args.profile and m == 1:
-            with jax.profiler.trace(args.profile, create_perfetto_trace=True):
-                jax.block_until_ready([device_step(i) for i in range(5)])
-            hlo = step.lower(state["l"], tables, fixed).compile().as_text()
-            for summary in profiling.summarize_trace(args.profile, hlo_text=hlo):
-                print(summary.report(steps=5, ops=30), flush=True)
-        del state["l"]
+    _device_loops(args, config, data, samplers, learners, mesh, batch_size, res)
     print(f"{jax.devices()[0].device_kind}: batch {batch_size}, {nbytes / 1e6:.1f} MB per gathered batch, "
           f"{samplers[0].num_frames} train frames, {data.device.nbytes / 1e9:.2f} GB on the device")
     for k, v in res.items():
