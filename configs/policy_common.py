@@ -67,6 +67,8 @@ def policy_config() -> ml_collections.ConfigDict:
     c.train.grad_clip_norm = 0.0  # [Chi] no clipping; > 0 clips the global norm
     c.train.log_every_steps = 100  # [ours]
     c.train.checkpoint_every_steps = 5000  # [ours]
+    c.train.progress = True  # a progress bar
+    c.train.resume = True  # False: start over, deleting the workdir's checkpoints
 
     c.rabc = ml_collections.ConfigDict()
     c.rabc.statistics = "online"  # [paper] Welford running stats; "global": once over all frames [LeRobot]

@@ -41,8 +41,9 @@ def _check_settings(config, workdir) -> None:
                           " (several: comma-separated)")
     names = [d.name for d in datasets]
     if config.output and len(datasets) > 1 and len(set(names)) < len(names):
-        raise ConfigError(f"datasets {[str(d) for d in datasets]} share directory names, so their labels would collide under"
-                          f" output={config.output!r}: leave output empty (labels go beside each dataset)")
+        raise ConfigError(f"datasets {[str(d) for d in datasets]} share directory names, so their labels would "
+                          f"collide under output={config.output!r}: leave output empty (labels go beside each "
+                          "dataset)")
     if config.get("lerobot_root") not in (None, "", "auto") and len(datasets) > 1:
         raise ConfigError("lerobot_root names one LeRobot dataset but several datasets are labelled; use"
                           " lerobot_root=auto (each dataset's recorded import source)")

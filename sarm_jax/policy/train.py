@@ -88,7 +88,7 @@ def check_workdir(config, workdir: Path) -> None:
     minutes), and a workdir whose checkpoint was trained with other settings."""
     label_path(config, workdir)
     meta = stored_metadata(Path(workdir) / "checkpoints")
-    if meta is None or not config.train.get("resume", True):
+    if meta is None or not config.train.resume:
         return
     stored, now = _resolved(meta.get("identity", {}), Path(workdir)), _identity(config, Path(workdir))
     differ = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
@@ -104,7 +104,7 @@ def label_path(config, workdir: Path) -> Path | None:
     if config.mode != "rabc":
         return None
     d = config.data
-    if not d.get("labels", ""):
+    if not d.labels:
         raise ConfigError("mode='rabc' needs data.labels: a progress label file from whole-dataset labelling "
                           "(configs/label_progress.py)")
     labels = under(workdir, d.labels)
@@ -123,8 +123,8 @@ def open_data(config, workdir: Path, with_labels: bool = True) -> PolicyDataset:
     d = config.data
     labels = label_path(config, workdir) if with_labels else None
     p = config.policy
-    return PolicyDataset.open(data_path(config, workdir), subset=d.get("subset", "") or None, labels=labels,
-                              label_key=d.get("label_key", "progress_sparse"), n_obs_steps=int(p.n_obs_steps),
+    return PolicyDataset.open(data_path(config, workdir), subset=d.subset or None, labels=labels,
+                              label_key=d.label_key, n_obs_steps=int(p.n_obs_steps),
                               horizon=int(p.horizon), n_action_steps=int(p.n_action_steps))
 
 
@@ -149,8 +149,8 @@ def make_evaluator(config, n_worlds: int):
     every run of this process with the same task and rollout shape (a sweep compiles it once)."""
     p = config.policy
     env_overrides = tuple(sorted(dict(config.get("env", {}) or {}).items()))
-    return _evaluator(config.task, env_overrides, int(config.eval.get("max_steps", 0) or 0), int(p.n_obs_steps),
-                      int(p.n_action_steps), int(p.horizon), bool(config.eval.get("render", False)), int(n_worlds))
+    return _evaluator(config.task, env_overrides, int(config.eval.max_steps), int(p.n_obs_steps),
+                      int(p.n_action_steps), int(p.horizon), bool(config.eval.render), int(n_worlds))
 
 
 @functools.lru_cache(maxsize=4)
@@ -182,11 +182,11 @@ def _evaluate(config, evaluator, learner, step: int, workdir: Path) -> dict:
     policy = learner.replace(mode="bc")
     results, trace = jax.device_get(run(policy, eval_keys(int(config.eval.seed), int(config.eval.worlds))))
     seconds = time.perf_counter() - t0
-    summary = summarize(results, max_steps=max_steps, step_limits=tuple(config.eval.get("step_limits", ())) or None,
+    summary = summarize(results, max_steps=max_steps, step_limits=tuple(config.eval.step_limits) or None,
                         dt=float(env.dt))
     summary.update(step=step, eval_seconds=seconds)
     atomic_write_json(workdir / f"eval_{step}.json", summary)
-    if config.eval.get("render", False) and "qpos" in trace:
+    if config.eval.render and "qpos" in trace:
         write_frame_strip(workdir / f"rollouts_{step}.png", env, np.asarray(trace["qpos"]),
                           np.asarray(results["length"])[: trace["qpos"].shape[0]])
     return summary
@@ -242,7 +242,7 @@ def check_pack(configs, workdirs) -> None:
     paths = sorted({str(data_path(c, w)) for c, w in zip(configs, workdirs)})
     if len(paths) > 1:
         raise ConfigError(f"policy runs trained together must read one dataset; data.path resolves to {', '.join(paths)}")
-    runs = [(int(c.seed), c.mode) + ((str(label_path(c, w)), c.data.get("label_key", "progress_sparse"))
+    runs = [(int(c.seed), c.mode) + ((str(label_path(c, w)), c.data.label_key)
                                      if c.mode == "rabc" else ()) for c, w in zip(configs, workdirs)]
     if len(set(runs)) < len(runs) or len({str(Path(w).resolve()) for w in workdirs}) < len(workdirs):
         raise ConfigError(f"policy runs trained together must be distinct runs in distinct workdirs, got {runs}")
@@ -315,7 +315,7 @@ class _Pack:
         datas = []
         for c, w in zip(configs, workdirs):
             labels = label_path(c, w)
-            key = (labels, c.data.get("label_key", "progress_sparse"))
+            key = (labels, c.data.label_key)
             if labels is not None and key not in joined:
                 joined[key] = base.with_labels(*key)
             datas.append(base if labels is None else joined[key])
@@ -331,7 +331,7 @@ class _Pack:
         _describe(configs, base, learners[0], kappas, mesh)
         ckpts = []
         for c, w, kappa in zip(configs, workdirs, kappas):
-            if not t.get("resume", True) and (w / "checkpoints").exists():
+            if not t.resume and (w / "checkpoints").exists():
                 print(f"train.resume=False: deleting {w / 'checkpoints'} and starting over")
                 shutil.rmtree(w / "checkpoints")
             ckpts.append(Checkpointer(w / "checkpoints"))
@@ -351,7 +351,7 @@ def _describe(configs, base: PolicyDataset, learner: PolicyLearner, kappas, mesh
     print(f"diffusion policy ({config.model.kind}, {modes}): {n_params / 1e6:.2f}M parameters"
           + (f" x {len(configs)} runs trained together" if len(configs) > 1 else "")
           + f", {base.num_episodes} episodes / {base.num_frames} frames of {base.path}"
-          + (f" ({config.data.subset})" if config.data.get("subset", "") else "")
+          + (f" ({config.data.subset})" if config.data.subset else "")
           + "".join(f", kappa {k:.4g}" for k in dict.fromkeys(k for k in kappas if k is not None))
           + f"; {int(config.train.num_steps)} steps of batch {int(config.train.batch_size)} on "
           f"{mesh.devices.size} device(s)")
@@ -402,7 +402,7 @@ def _train(pack: _Pack):
     worlds = int(config.eval.worlds)  # 0: train only
     evaluator = make_evaluator(config, worlds) if worlds > 0 else None
     at_steps = [] if evaluator is None else sorted(
-        {int(s) for s in config.eval.get("at_steps", ()) if 0 < int(s) <= total} | {total})
+        {int(s) for s in config.eval.at_steps if 0 < int(s) <= total} | {total})
     pack.evals = [[json.loads((w / f"eval_{s}.json").read_text()) for s in at_steps
                    if s <= start and (w / f"eval_{s}.json").exists()] for w in pack.workdirs]
 
@@ -410,7 +410,7 @@ def _train(pack: _Pack):
 
     pack.log = log = loop.PackLog(pack.workdirs, start)
     chrono = loop.Chrono()
-    bar = tqdm(total=total, initial=start, desc="policy", disable=not t.get("progress", True))
+    bar = tqdm(total=total, initial=start, desc="policy", disable=not t.progress)
     for step in range(start, total):
         learner, info = _packed_update(learner, parallel.shard_batch(next_batch(step), mesh, 1))
         done = step + 1
