@@ -11,8 +11,8 @@ PACKAGE = REPO / "sarm_jax"
 # Lowest first.  A room may import from its own floor and the floors below it.
 FLOORS = (
     # Foundations: atomic writes, configs and their range checks, statistics, device sharding,
-    # plots and profiling.
-    ("fileio", "configlib", "config_checks", "stats", "parallel", "plotting", "profiling"),
+    # plots, profiling and the training loops' cadence (`loop`).
+    ("fileio", "configlib", "config_checks", "stats", "parallel", "plotting", "profiling", "loop"),
     # Runs the job a config names by a string (`config.job`), so it imports no job; jobs that run
     # stages of their own run them through it.
     ("launcher",),

@@ -99,7 +99,7 @@ def plot_episode(checkpoint, dataset, episode: str, head: str = "", output=None,
     from sarm_jax.reward.labelling import _label_inputs, _store_name
     from sarm_jax.reward.model import RewardModel, checkpoint_directory
     from sarm_jax.reward.predict import predict_frames
-    from sarm_jax.reward.sarm import ENV_STATE, env_state_dim
+    from sarm_jax.reward.sarm import ENV_STATE_ENCODER, env_state_dim
 
     checkpoint_directory(checkpoint)  # one line for a path that holds no checkpoint
     path = Path(dataset).expanduser()
@@ -113,7 +113,7 @@ def plot_episode(checkpoint, dataset, episode: str, head: str = "", output=None,
         raise ConfigError(f"head {head!r}: the model's heads are {list(model.protocols)}")
     check_dataset(model, learner, ds)
     cfg = model.config
-    if cfg.encoder.kind == ENV_STATE:
+    if cfg.encoder.kind == ENV_STATE_ENCODER:
         check_env_state(ds, _store_name(cfg, Path(ds.path)), env_state_dim(learner.param_tree()))
     meta = ds.metadata(index)
     texts = model.texts_for([meta["task"]])

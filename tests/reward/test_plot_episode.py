@@ -27,7 +27,8 @@ def trained(data_dir, tmp_path_factory):  # noqa: F811
 
 
 def test_plot_shows_each_stage_probability_and_the_progress_beside_the_label(data_dir, trained, tmp_path):  # noqa: F811
-    from sarm_jax.reward.labelling import label_dataset, read_progress
+    from sarm_jax.data.progress import read_progress
+    from sarm_jax.reward.labelling import label_dataset
 
     labels = {e.episode_id: e for e in load_reward_data(tiny_config(data_dir)).train}
     episode = next(k.partition("/")[2] for k, e in labels.items() if e.protocol == "sparse")

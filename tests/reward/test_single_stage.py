@@ -123,7 +123,8 @@ def test_launch_trains_the_synthetic_smoke_config_single_stage_and_labels_annota
     history = json.loads((wd / "train_history.json").read_text())
     assert history[-1]["eval_stage_loss"] == 0.0  # the periodic loss reads single-stage targets
 
-    from sarm_jax.reward.labelling import label_dataset, read_progress
+    from sarm_jax.data.progress import read_progress
+    from sarm_jax.reward.labelling import label_dataset
     from sarm_jax.reward.model import RewardModel
 
     model, learner = RewardModel.from_checkpoint(wd)
