@@ -93,6 +93,7 @@ def reward_config() -> ml_collections.ConfigDict:
     c.eval.holdout_from = ()  # dataset names whose hold-out is evaluated; empty: every trained one
     c.eval.batch_size = 1024
     c.eval.num_plots = 8
+    c.eval.bootstrap_resamples = 2000  # resamples of every bootstrap interval (Demo MSE, rho)
     c.eval.brightness = 0.0  # > 0: evaluate on frames with brightness perturbed by up to this (VB)
     c.eval.checkpoint = ""  # evaluate a model trained elsewhere instead of training
     # SE/PSE/FE rollouts: an RLDS dataset whose episodes carry tags['outcome'], or a generator.

@@ -153,7 +153,8 @@ def _reward_stage(entry, rm: str, smoke: bool) -> ml_collections.ConfigDict:
     """configs/sim_sarm.py:state (encoder "env_state", so that the same model also scores MJX
     worlds in the loop) on the annotated episodes of the expert set: one dataset entry whose
     `protocol` is empty, so both annotation protocols train the twin heads.  The SE/PSE/FE
-    rollouts (sim_sarm's own) are generated into ../data/reward_rollouts; smoke: no rollouts."""
+    rollouts and the paced demonstrations (sim_sarm's own) are generated into
+    ../data/reward_rollouts and ../data/reward_paced; smoke: neither."""
     c = sim_sarm.get_config(",".join(a for a in ("smoke" if smoke else "", "state",
                                                  "rewind" if rm == "rewind" else "") if a))
     c.data.datasets = ml_collections.ConfigDict({"expert": {
@@ -163,6 +164,7 @@ def _reward_stage(entry, rm: str, smoke: bool) -> ml_collections.ConfigDict:
         c.eval.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
     else:
         c.eval.rollouts.path = "../data/reward_rollouts"
+        c.eval.paced.path = "../data/reward_paced"
     return c
 
 

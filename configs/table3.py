@@ -58,7 +58,8 @@ def reward_stage(task: str, kind: str, smoke: bool) -> ml_collections.ConfigDict
     """configs/sim_sarm.py for `task` (SARM or ReWiND), its generated data under ../data/."""
     c = sim_sarm.get_config(_variant("unload" if task.startswith("unload") else "", "smoke" if smoke else "",
                                      "rewind" if kind == "rewind" else "") or None)
-    entries = [(n, c.data.datasets[n]) for n in c.data.datasets.keys()] + [("rollouts", c.eval.rollouts)]
+    entries = [(n, c.data.datasets[n]) for n in c.data.datasets.keys()] + [("rollouts", c.eval.rollouts),
+                                                                           ("paced", c.eval.paced)]
     for name, entry in entries:
         entry.path = f"../data/reward_{name}"
         if task.startswith("unload"):

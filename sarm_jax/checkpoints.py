@@ -5,7 +5,7 @@ PRNG key, priors) is saved; the static part (model definitions, optimizer) comes
 config, so restoring needs a freshly created learner as the template.  JSON metadata that
 people and the labelling job read (protocols, priors, texts, config) is saved beside it.
 
-Learners that store their parameters as one flat vector (`models/flat_params.py`) are saved
+Learners that store their parameters as one flat vector (`models/param_storage.py`) are saved
 per tensor, so a checkpoint written on a GPU (flat) restores on the CPU (per tensor) and back.
 """
 

@@ -90,5 +90,5 @@ def curves(config, model, learner, data, episodes, heads) -> list[np.ndarray]:
     frames = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     protocol = np.repeat(np.asarray(heads, np.int64), lengths)
     y = predict_frames(model, learner, inputs_fn, episode, frames, protocol, _predict_progress,
-                       int(config.eval.get("batch_size", 256)))
+                       int(config.eval.batch_size))
     return np.split(y, np.cumsum(lengths)[:-1])

@@ -103,3 +103,12 @@ def test_rabc_without_labels_names_the_field(smoke, tmp_path):
     policy = apply_overrides(config.stages.cube_lift.RABC_SARM.seed0, {"data.labels": ""})
     with pytest.raises(ConfigError, match="mode='rabc' needs data.labels"):
         run_job(policy, tmp_path / "run")
+
+
+def test_reward_stages_share_their_evaluation_sets_and_give_them_the_task_cubes():
+    for task, cubes in (("cube_lift", None), ("unload_2", 2)):
+        c = table3.reward_stage(task, "sarm", smoke=False)
+        assert c.evals == ("demo_mse", "paced_demo_mse", "rollouts")
+        for name, entry in (("rollouts", c.eval.rollouts), ("paced", c.eval.paced)):
+            assert entry.path == f"../data/reward_{name}"
+            assert dict(entry.generate.env).get("n_cubes") == cubes

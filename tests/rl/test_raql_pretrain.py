@@ -175,9 +175,10 @@ def test_full_config_selects_the_papers_set_and_models(tmp_path):
     assert policy.eval.worlds == 256
     assert policy.train.num_steps == 40_000 and tuple(policy.train.betas) == (0.9, 0.95)
     reward = c.stages.reward_sarm
-    assert reward.encoder.kind == "env_state" and tuple(reward.evals) == ("demo_mse", "rollouts")
+    assert reward.encoder.kind == "env_state" and tuple(reward.evals) == ("demo_mse", "paced_demo_mse", "rollouts")
     assert under(tmp_path / "reward_sarm", reward.data.datasets.expert.path) == tmp_path / "data" / "lift_rl_demos"
     assert under(tmp_path / "reward_sarm", reward.eval.rollouts.path) == tmp_path / "data" / "reward_rollouts"
+    assert under(tmp_path / "reward_sarm", reward.eval.paced.path) == tmp_path / "data" / "reward_paced"
     assert raql_pretrain.reward_model(c.stages) == "sarm"
     assert raql_pretrain.reward_model(load_config(f"{REPO}/configs/raql.py:pretrain,rewind").stages) == "rewind"
     for stage in (sim, policy, reward, c.stages.label_sarm):

@@ -17,12 +17,11 @@ from sarm_jax.reward.evaluators.demo_mse import evaluate_holdout, evaluate_paced
 from sarm_jax.reward.evaluators.rollouts import evaluate_rollouts
 
 EVALUATORS = {"demo_mse": evaluate_holdout, "paced_demo_mse": evaluate_paced, "rollouts": evaluate_rollouts}
-DEFAULT_EVALS = ("demo_mse", "paced_demo_mse", "rollouts")
 
 
 def evaluate(config, model, data, learner, workdir) -> dict:
-    """The metrics of every evaluator that `config.evals` names (default: all of them)."""
-    names = tuple(config.get("evals", DEFAULT_EVALS))
+    """The metrics of every evaluator that `config.evals` names, in its order."""
+    names = tuple(config.evals)
     unknown = [n for n in names if n not in EVALUATORS]
     if unknown:
         raise ConfigError(f"config.evals names unknown evaluators {unknown}; known: {sorted(EVALUATORS)}")

@@ -27,15 +27,15 @@ class EvalContext:
     @property
     def mode(self) -> str:
         """The head two-scheme models are evaluated through ("sparse", as in the paper)."""
-        return self.config.eval.get("mode", "sparse")
+        return self.config.eval.mode
 
     @property
     def vb(self) -> bool:
-        return float(self.config.eval.get("brightness", 0.0) or 0.0) > 0
+        return float(self.config.eval.brightness) > 0
 
     @property
     def num_plots(self) -> int:
-        return int(self.config.eval.get("num_plots", 4))
+        return int(self.config.eval.num_plots)
 
 
 def vb_copy(config, data: RewardData, name: str, source_name: str, episode_ids, workdir: Path) -> str:

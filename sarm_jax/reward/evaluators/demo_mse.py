@@ -86,8 +86,8 @@ def evaluate_paced(ctx: EvalContext) -> dict:
     from sarm_jax.reward.data import add_eval_dataset, label_annotated
 
     config, model, data, learner, workdir = ctx.config, ctx.model, ctx.data, ctx.learner, ctx.workdir
-    paced = config.eval.get("paced", None)
-    if paced is None or not paced.get("path", ""):
+    paced = config.eval.paced
+    if not paced.path:
         return {}
     metas = add_eval_dataset(config, data, "paced", paced.path)
     labelled = label_annotated(metas, data.label_protocols, data.label_proportions)
@@ -100,7 +100,7 @@ def evaluate_paced(ctx: EvalContext) -> dict:
         episodes = [dataclasses.replace(e, episode_id="vb_" + e.episode_id) for e in episodes]
     preds = curves(config, model, learner, data, episodes, [head_for(model, ctx.mode, e.protocol) for e in episodes])
     truths = [e.progress for e in episodes]
-    report = demo_mse_report(preds, truths, n_resamples=int(config.eval.get("bootstrap_resamples", 2000)),
+    report = demo_mse_report(preds, truths, n_resamples=int(config.eval.bootstrap_resamples),
                              seed=int(config.seed))
     out = {f"paced_{k}": v for k, v in report.items()}
     out["paced_episodes"] = float(len(episodes))
@@ -131,7 +131,7 @@ def evaluate_holdout(ctx: EvalContext) -> dict:
         heads = [head_for(model, mode, e.protocol) for e in holdout]
         preds = curves(config, model, learner, data, holdout, heads)
         truths = [e.progress for e in holdout]
-        report = demo_mse_report(preds, truths, n_resamples=int(config.eval.get("bootstrap_resamples", 2000)),
+        report = demo_mse_report(preds, truths, n_resamples=int(config.eval.bootstrap_resamples),
                                  seed=int(config.seed))
         out.update(report)
         out["holdout_episodes"] = float(len(holdout))
@@ -141,7 +141,7 @@ def evaluate_holdout(ctx: EvalContext) -> dict:
                                        {"ground truth": e.progress, model.kind: y},
                                        f"{e.episode_id} ({e.protocol}; {mode} mode{', VB' if vb else ''})")
         atomic_write_json(workdir / "holdout_eval.json", {
-            **report, "mode": mode, "brightness": config.eval.get("brightness", 0.0),
+            **report, "mode": mode, "brightness": config.eval.brightness,
             "episodes": [e.episode_id for e in holdout],
             "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
         })

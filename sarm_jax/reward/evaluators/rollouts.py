@@ -166,8 +166,8 @@ def evaluate_rollouts(ctx: EvalContext) -> dict:
     config, model, data, learner, workdir = ctx.config, ctx.model, ctx.data, ctx.learner, ctx.workdir
     mode, vb = ctx.mode, ctx.vb
     out: dict = {}
-    rollouts_cfg = config.eval.get("rollouts", None)
-    if rollouts_cfg is None or not rollouts_cfg.get("path", ""):
+    rollouts_cfg = config.eval.rollouts
+    if not rollouts_cfg.path:
         return out
     metas = add_eval_dataset(config, data, "rollouts", rollouts_cfg.path)
     missing = [m["episode_id"] for m in metas if m["tags"].get("outcome") not in CLASSES]
@@ -181,7 +181,7 @@ def evaluate_rollouts(ctx: EvalContext) -> dict:
            for m in metas]
     predicted = curves(config, model, learner, data, eps, [head_for(model, mode, None)] * len(eps))
     truth = [m["tags"]["outcome"] for m in metas]
-    report = rollout_report(predicted, truth, n_resamples=int(config.eval.get("bootstrap_resamples", 2000)),
+    report = rollout_report(predicted, truth, n_resamples=int(config.eval.bootstrap_resamples),
                             seed=int(config.seed))
     out["rollout_rho"] = report["rho"]
     out["rollout_rho_lo"], out["rollout_rho_hi"] = report["rho_lo"], report["rho_hi"]
