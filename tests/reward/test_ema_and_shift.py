@@ -54,14 +54,18 @@ def test_random_shift_crops_one_offset_per_window_and_camera_from_the_edge_padde
 
 def test_shift_changes_the_training_step_only():
     batch = pixel_batch()
+    # Jitted: the conv encoder's step run op by op takes minutes on the CPU.
+    step, evaluate = jax.jit(lambda l, b: l.update(b)), jax.jit(lambda l, b: l.evaluate(b))
     plain, shifted = sarm(), sarm(random_shift=2)
-    (_, i1), (_, i2) = plain.update(batch), shifted.update(batch)
+    (_, i1), (_, i2) = step(plain, batch), step(shifted, batch)
     assert float(i1["loss"]) != pytest.approx(float(i2["loss"]), rel=1e-6)
     # Evaluation and prediction see the frames as they are.
-    assert float(plain.evaluate(batch)["loss"]) == pytest.approx(float(shifted.evaluate(batch)["loss"]), rel=1e-6)
-    # No shift is the step without augmentation, draw for draw.
-    again, i3 = sarm(random_shift=0).update(batch)
-    assert float(i3["loss"]) == float(i1["loss"])
+    assert float(evaluate(plain, batch)["loss"]) == pytest.approx(float(evaluate(shifted, batch)["loss"]), rel=1e-6)
+    # The step draws the same dropout and conditioning with or without the shift: on frames that
+    # shifting cannot change (one colour), the two steps are equal.
+    flat = {**batch, "frames": np.full_like(batch["frames"], 77)}
+    (_, f1), (_, f2) = step(plain, flat), step(shifted, flat)
+    assert float(f1["loss"]) == pytest.approx(float(f2["loss"]), rel=1e-6)
 
 
 def _steps(learner, n):
@@ -109,8 +113,9 @@ def test_rewind_keeps_an_ema_too_and_bad_decays_are_refused():
     batch = pixel_batch()
     r = ReWiNDLearner.create(jax.random.PRNGKey(0), batch, BACKBONE, make_optimizer(1e-2, 0.0, 50, 1, 0.0),
                              head_dim=8, ema_decay=0.5, random_shift=1)
-    r2, _ = r.update(batch)
-    r2, _ = r2.update(batch)  # the first step's learning rate is 0 (warmup)
+    step = jax.jit(lambda l, b: l.update(b))
+    r2, _ = step(r, batch)
+    r2, _ = step(r2, batch)  # the first step's learning rate is 0 (warmup)
     assert r2.ema_params is not None and r2.random_shift == 1
     differ = jax.tree.map(lambda e, p: not np.array_equal(e, p), r2.ema_params, r2.params)
     assert any(jax.tree.leaves(differ))
