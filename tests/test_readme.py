@@ -29,10 +29,18 @@ def test_readme_commands_resolve_against_the_configs():
 
 
 def test_no_file_refers_outside_the_repository():
+    """A document cited by name is one of the repository's (README.md, RESULTS.md, ...); the paper
+    is cited by title and arXiv id, never by a source file; and no file carries a directory of
+    the machine that wrote it (a stored output, a merged table's header)."""
     files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
-    # Also this machine's directories, which a stored output or a merged table could carry.
-    pattern = re.compile(r"DESIGN\.md|\bshared/|design card|\.tex\b|(?<![\w.])/(work|root|home)/|/tmp/pytest")
+    tracked = {Path(f).name for f in files}
+    document = re.compile(r"\b[A-Z][A-Z0-9]*\.md\b")
+    elsewhere = re.compile(r"\.tex\b|(?<![\w.])/(work|root|home)/|/tmp/pytest")
     exempt = {"tests/test_readme.py", "tests/test_notebooks.py"}  # the checks themselves
+
+    def outside(line: str) -> bool:
+        return bool(elsewhere.search(line)) or any(m not in tracked for m in document.findall(line))
+
     found = [f"{f}:{i}" for f in files if f not in exempt and f.endswith((".py", ".md", ".ipynb", ".sh", ".toml", ".json", ".csv"))
-             for i, line in enumerate((REPO / f).read_text(errors="replace").splitlines(), 1) if pattern.search(line)]
+             for i, line in enumerate((REPO / f).read_text(errors="replace").splitlines(), 1) if outside(line)]
     assert found == []
