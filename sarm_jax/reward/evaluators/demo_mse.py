@@ -79,13 +79,37 @@ def _report_line(label: str, out: dict, prefix: str, count: int) -> str:
             f"over {count} episodes; t/(T-1): {g('linear_demo_mse'):.5f}, constant 0.5: {g('const_demo_mse'):.5f}")
 
 
+def _perturbed(ctx: EvalContext, episodes: list) -> list:
+    """The same episodes and labels on brightness-perturbed copies of their datasets (VB)."""
+    by_dataset: dict[str, list[str]] = {}
+    for e in episodes:
+        d, _, local = e.episode_id.partition("/")
+        by_dataset.setdefault(d, []).append(local)
+    for d, ids in by_dataset.items():
+        vb_copy(ctx.config, ctx.data, f"vb_{d}", d, ids, ctx.workdir)
+    return [dataclasses.replace(e, episode_id="vb_" + e.episode_id) for e in episodes]
+
+
+def _score(ctx: EvalContext, episodes: list) -> tuple[list[np.ndarray], dict, dict]:
+    """(predicted curves, `demo_mse_report`, the JSON record) of labelled episodes through the
+    `eval.mode` head."""
+    config = ctx.config
+    preds = curves(config, ctx.model, ctx.learner, ctx.data, episodes,
+                   [head_for(ctx.model, ctx.mode, e.protocol) for e in episodes])
+    truths = [e.progress for e in episodes]
+    report = demo_mse_report(preds, truths, n_resamples=int(config.eval.bootstrap_resamples), seed=int(config.seed))
+    record = {**report, "mode": ctx.mode, "episodes": [e.episode_id for e in episodes],
+              "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)]}
+    return preds, report, record
+
+
 def evaluate_paced(ctx: EvalContext) -> dict:
     """Demo MSE over the demonstrations of `eval.paced` (nothing without a path), labelled with
     the training priors, through the `eval.mode` head, beside the t/(T-1) and constant
     baselines: metrics prefixed `paced_`, and paced_eval.json."""
     from sarm_jax.reward.data import add_eval_dataset, label_annotated
 
-    config, model, data, learner, workdir = ctx.config, ctx.model, ctx.data, ctx.learner, ctx.workdir
+    config, data = ctx.config, ctx.data
     paced = config.eval.paced
     if not paced.path:
         return {}
@@ -96,18 +120,11 @@ def evaluate_paced(ctx: EvalContext) -> dict:
         raise EvaluationError(f"eval.paced ({paced.path}): no episode is annotated under the model's protocols "
                               f"{sorted(data.label_proportions)} and passes the trajectory check")
     if ctx.vb:
-        vb_copy(config, data, "vb_paced", "paced", [e.episode_id.partition("/")[2] for e in episodes], workdir)
-        episodes = [dataclasses.replace(e, episode_id="vb_" + e.episode_id) for e in episodes]
-    preds = curves(config, model, learner, data, episodes, [head_for(model, ctx.mode, e.protocol) for e in episodes])
-    truths = [e.progress for e in episodes]
-    report = demo_mse_report(preds, truths, n_resamples=int(config.eval.bootstrap_resamples),
-                             seed=int(config.seed))
+        episodes = _perturbed(ctx, episodes)
+    _, report, record = _score(ctx, episodes)
     out = {f"paced_{k}": v for k, v in report.items()}
     out["paced_episodes"] = float(len(episodes))
-    atomic_write_json(workdir / "paced_eval.json", {
-        **report, "mode": ctx.mode, "episodes": [e.episode_id for e in episodes],
-        "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
-    })
+    atomic_write_json(ctx.workdir / "paced_eval.json", record)
     print(_report_line(f"paced demo MSE ({ctx.mode} mode)", out, "paced_", len(episodes)))
     return out
 
@@ -115,24 +132,13 @@ def evaluate_paced(ctx: EvalContext) -> dict:
 def evaluate_holdout(ctx: EvalContext) -> dict:
     """Demo MSE over the hold-out episodes through the `eval.mode` head; writes
     holdout_eval.json and the first `eval.num_plots` curves."""
-    config, model, data, learner, workdir = ctx.config, ctx.model, ctx.data, ctx.learner, ctx.workdir
-    mode, vb = ctx.mode, ctx.vb
+    model, workdir, mode, vb = ctx.model, ctx.workdir, ctx.mode, ctx.vb
     out: dict = {}
-    holdout = list(data.holdout)
+    holdout = list(ctx.data.holdout)
     if vb and holdout:  # same episodes and labels, perturbed frames
-        by_dataset: dict[str, list[str]] = {}
-        for e in holdout:
-            d, _, local = e.episode_id.partition("/")
-            by_dataset.setdefault(d, []).append(local)
-        for d, ids in by_dataset.items():
-            vb_copy(config, data, f"vb_{d}", d, ids, workdir)
-        holdout = [dataclasses.replace(e, episode_id="vb_" + e.episode_id) for e in holdout]
+        holdout = _perturbed(ctx, holdout)
     if holdout:
-        heads = [head_for(model, mode, e.protocol) for e in holdout]
-        preds = curves(config, model, learner, data, holdout, heads)
-        truths = [e.progress for e in holdout]
-        report = demo_mse_report(preds, truths, n_resamples=int(config.eval.bootstrap_resamples),
-                                 seed=int(config.seed))
+        preds, report, record = _score(ctx, holdout)
         out.update(report)
         out["holdout_episodes"] = float(len(holdout))
         for i, (e, y) in enumerate(zip(holdout, preds)):
@@ -140,10 +146,6 @@ def evaluate_holdout(ctx: EvalContext) -> dict:
                 plotting.plot_progress(workdir / "holdout_progress" / f"{e.episode_id.replace('/', '__')}.png",
                                        {"ground truth": e.progress, model.kind: y},
                                        f"{e.episode_id} ({e.protocol}; {mode} mode{', VB' if vb else ''})")
-        atomic_write_json(workdir / "holdout_eval.json", {
-            **report, "mode": mode, "brightness": config.eval.brightness,
-            "episodes": [e.episode_id for e in holdout],
-            "per_episode_mse": [float(np.mean((p - t) ** 2)) for p, t in zip(preds, truths)],
-        })
+        atomic_write_json(workdir / "holdout_eval.json", {**record, "brightness": ctx.config.eval.brightness})
         print(_report_line(f"hold-out demo MSE ({mode} mode{', VB' if vb else ''})", out, "", len(holdout)))
     return out
