@@ -55,13 +55,6 @@ def predict_frames(model: RewardModel, learner, inputs_fn: WindowInputs, episode
     return np.concatenate(parts, axis=-1).astype(np.float32) if parts else np.zeros(0, np.float32)
 
 
-def predict_episode(model: RewardModel, learner, inputs_fn: WindowInputs, episode: int, num_frames: int,
-                    protocol: int, predict_fn, batch_size: int) -> np.ndarray:
-    """Progress of every frame of one episode (the prediction at each window's current slot)."""
-    return predict_frames(model, learner, inputs_fn, np.full(num_frames, episode), np.arange(num_frames),
-                          np.full(num_frames, protocol), predict_fn, batch_size)
-
-
 def head_for(model: RewardModel, mode: str, protocol: str | None) -> int:
     """The head an evaluated episode goes through: the `mode` head when the model has it, the
     episode's own protocol's for mode "own", else the model's first (a single-scheme model)."""

@@ -144,9 +144,9 @@ def test_missing_protocol_in_dataset_is_a_clear_error(data_dir, tmp_path):
 
 def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     from sarm_jax.reward.labelling import label_dataset, smooth_progress
-    from sarm_jax.reward.data import WindowInputs, load_reward_data
+    from sarm_jax.reward.data import load_reward_data
     from sarm_jax.reward.model import RewardModel
-    from sarm_jax.reward.predict import predict_episode
+    from sarm_jax.reward.predict import curves
 
     # The other tests' 6-step schedule (one compiled update for all), halted at the checkpoint.
     c = tiny_config(data_dir, max_steps=6, checkpoint_every_steps=4, halt_after_steps=4)
@@ -166,28 +166,20 @@ def test_label_every_frame_matches_the_evaluation_path(data_dir, tmp_path):
     ep = next(e for e in data.holdout if e.episode_id.startswith("dense/"))
     local = ep.episode_id.split("/", 1)[1]
     i = list(z["episode_ids"]).index(local)
-    inputs_fn = WindowInputs(data, data.holdout, model.texts, "state")
-    y = predict_episode(model, learner, inputs_fn, data.holdout.index(ep), ep.num_frames, 1,
-                        jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
+    c.eval.batch_size = 16
+    y, y_sparse = curves(c, model, learner, data, [ep, ep], [1, 0])
     np.testing.assert_allclose(z["progress_dense"][z["offsets"][i]:z["offsets"][i + 1]], y, atol=1e-5)
-    y_sparse = predict_episode(model, learner, inputs_fn, data.holdout.index(ep), ep.num_frames, 0,
-                               jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
     np.testing.assert_allclose(z["progress_sparse"][z["offsets"][i]:z["offsets"][i + 1]], y_sparse, atol=1e-5)
     assert not np.allclose(y, y_sparse)
     np.testing.assert_allclose(z["progress_dense_smoothed"], smooth_progress(z["progress_dense"], z["offsets"], 5),
                                atol=1e-6)
     assert json.loads((tmp_path / "labels/sarm.json").read_text())["frames"] == n
-    # The evaluators' curves (all episodes' frames in one stream of batches) are each episode's own.
-    from sarm_jax.reward.predict import curves
-
+    # All episodes' frames in one stream of batches give each episode's curve alone.
     eps, heads = data.holdout[:3], [1, 0, 1][: len(data.holdout[:3])]
-    c.eval.batch_size = 16
     got = curves(c, model, learner, data, eps, heads)
     assert [len(g) for g in got] == [e.num_frames for e in eps]
-    for j, (e, h) in enumerate(zip(eps, heads)):
-        own = predict_episode(model, learner, WindowInputs(data, eps, model.texts, "state"), j, e.num_frames, h,
-                              jax.jit(lambda l, x: l.predict(x)["progress"]), 16)
-        np.testing.assert_allclose(got[j], own, atol=1e-6)
+    for e, h, g in zip(eps, heads, got):
+        np.testing.assert_allclose(g, curves(c, model, learner, data, [e], [h])[0], atol=1e-6)
 
 
 def test_smoothing_stays_inside_episodes():
