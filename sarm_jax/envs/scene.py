@@ -75,17 +75,11 @@ def _mat(rgba) -> str:
     return " ".join(f"{v:g}" for v in rgba)
 
 
-def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
-    """MJCF of the scene with `cfg.n_cubes` free cubes named cube0, cube1, ..."""
-    if cfg.n_cubes < 1:
-        raise ValueError(f"scene needs at least one cube, got n_cubes={cfg.n_cubes}")
-    if cfg.n_cubes > len(CUBE_COLORS):
-        raise ValueError(f"scene supports at most {len(CUBE_COLORS)} cubes, got n_cubes={cfg.n_cubes}")
+def _cube_bodies(n_cubes: int) -> list[str]:
+    """The free cubes' bodies, cube0 to cube{n_cubes - 1}."""
     h = CUBE_HALF
-    lo, hi = FINGER_RANGE
-    arm_range = {n: f"{a:g} {b:g}" for n, (a, b) in zip(ARM_JOINTS, ARM_RANGES)}
     cubes = []
-    for i in range(cfg.n_cubes):
+    for i in range(n_cubes):
         r, g, b = CUBE_COLORS[i]
         # Initial positions are overwritten by reset(); spread them so the model is valid as is.
         cubes.append(f"""
@@ -94,6 +88,12 @@ def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
       <geom name="cube{i}" type="box" size="{h:g} {h:g} {h:g}" mass="{CUBE_MASS:g}" rgba="{r:g} {g:g} {b:g} 1"
             contype="0" conaffinity="0"/>
     </body>""")
+    return cubes
+
+
+def _contact_pairs(cfg: SceneConfig) -> list[str]:
+    """Every collision the scene has: each cube with the table, the pads and the other cubes, and
+    the fingertips with the table."""
     pairs = []
     fr = f"{cfg.friction:g} {cfg.friction:g} 0.005 0.0001 0.0001"
     pad_imp = " ".join(f"{v:g}" for v in cfg.pad_solimp)
@@ -105,6 +105,11 @@ def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
             pairs.append(f'<pair geom1="cube{i}" geom2="cube{j}" condim="3" friction="{fr}"/>')
     for tip in ("pad_l1", "pad_r1"):
         pairs.append(f'<pair geom1="table" geom2="{tip}" condim="3" friction="{fr}"/>')
+    return pairs
+
+
+def _region_sites(cfg: SceneConfig) -> list[str]:
+    """The visual marks on the table: the cube-lift goal region, the unload source/target areas."""
     sites = []
     if cfg.goal_region:
         gc, gh = GOAL_CENTER, GOAL_HALF
@@ -118,43 +123,12 @@ def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
                 f'<site name="{name}" type="box" pos="{cx:g} {cy:g} 0.0005" '
                 f'size="{AREA_HALF[0]:g} {AREA_HALF[1]:g} 0.0005" rgba="{rgba}"/>'
             )
-    return f"""
-<mujoco model="sarm_manipulation">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{cfg.timestep!r}" iterations="{cfg.iterations}" ls_iterations="{cfg.ls_iterations}"
-          solver="Newton" cone="pyramidal" impratio="{cfg.impratio:g}" jacobian="dense" integrator="Euler">
-    <flag eulerdamp="enable"/>
-  </option>
-  <visual>
-    <global offwidth="{cfg.offscreen_size}" offheight="{cfg.offscreen_size}"/>
-    <!-- no shadow maps and no multisampling: on the CPU software GL they cost 7x and 2x the frame
-         (16 ms with shadows, 4.6 ms with 4x MSAA, 2.1 ms with neither at 224 px) -->
-    <quality shadowsize="0" offsamples="0"/>
-    <headlight ambient="0.45 0.45 0.45" diffuse="0.6 0.6 0.6"/>
-  </visual>
-  <default>
-    <geom contype="0" conaffinity="0" solref="0.01 1" solimp="0.95 0.99 0.001"/>
-    <joint armature="0.05" damping="2.0"/>
-    <default class="finger">
-      <!-- overdamped like a real parallel gripper: a fast, underdamped jaw slams the pads into
-           the cube and squeezes it out like a seed -->
-      <joint type="slide" axis="0 1 0" armature="0.01" damping="15" range="{lo:g} {hi:g}"/>
-    </default>
-  </default>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.62 0.52 0.40" rgb2="0.58 0.48 0.36" width="64" height="64"/>
-    <material name="wood" texture="grid" texrepeat="6 6"/>
-    <material name="metal" rgba="0.7 0.72 0.75 1" specular="0.4"/>
-    <material name="dark" rgba="0.15 0.15 0.17 1"/>
-  </asset>
-  <worldbody>
-    <light pos="0.4 0 1.5" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
-    <!-- the table top is z = 0: a collision plane and a visual slab with legs -->
-    <geom name="table" type="plane" size="0.8 0.6 0.01" pos="0.35 0 0" rgba="0 0 0 0"/>
-    <geom name="table_top" type="box" size="0.8 0.6 0.02" pos="0.35 0 -0.02" material="wood" mass="0"/>
-    <geom name="table_leg" type="box" size="0.05 0.05 0.35" pos="0.35 0 -0.39" material="dark" mass="0"/>
-    <camera name="top" pos="0.42 0 0.95" xyaxes="0 -1 0 1 0 0" fovy="45"/>
-    {''.join(sites)}
+    return sites
+
+
+def _arm_body(arm_range: dict[str, str]) -> str:
+    """The arm's body tree, from the base to the gripper's fingers (`arm_range`: joint -> "lo hi")."""
+    return f"""\
     <body name="base" pos="0 0 0">
       <geom type="cylinder" size="0.08 0.02" pos="0 0 0.02" material="dark" mass="4"/>
       <body name="link1" pos="0 0 0.04" gravcomp="1">
@@ -195,12 +169,13 @@ def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
           </body>
         </body>
       </body>
-    </body>
-    {''.join(cubes)}
-  </worldbody>
-  <contact>
-    {chr(10).join('    ' + p for p in pairs)}
-  </contact>
+    </body>"""
+
+
+def _actuators(arm_range: dict[str, str]) -> str:
+    """One position actuator per arm joint and finger."""
+    lo, hi = FINGER_RANGE
+    return f"""\
   <actuator>
     <position name="shoulder_yaw" joint="shoulder_yaw" kp="400" ctrlrange="{arm_range['shoulder_yaw']}" forcerange="-80 80"/>
     <position name="shoulder_pitch" joint="shoulder_pitch" kp="600" ctrlrange="{arm_range['shoulder_pitch']}" forcerange="-120 120"/>
@@ -210,7 +185,62 @@ def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
     <position name="hand_roll" joint="hand_roll" kp="30" ctrlrange="{arm_range['hand_roll']}" forcerange="-8 8"/>
     <position name="finger_left" joint="finger_left" kp="300" ctrlrange="{lo:g} {hi:g}" forcerange="-12 12"/>
     <position name="finger_right" joint="finger_right" kp="300" ctrlrange="{lo:g} {hi:g}" forcerange="-12 12"/>
-  </actuator>
+  </actuator>"""
+
+
+def scene_xml(cfg: SceneConfig = SceneConfig()) -> str:
+    """MJCF of the scene with `cfg.n_cubes` free cubes named cube0, cube1, ..."""
+    if cfg.n_cubes < 1:
+        raise ValueError(f"scene needs at least one cube, got n_cubes={cfg.n_cubes}")
+    if cfg.n_cubes > len(CUBE_COLORS):
+        raise ValueError(f"scene supports at most {len(CUBE_COLORS)} cubes, got n_cubes={cfg.n_cubes}")
+    lo, hi = FINGER_RANGE
+    arm_range = {n: f"{a:g} {b:g}" for n, (a, b) in zip(ARM_JOINTS, ARM_RANGES)}
+    cubes, pairs, sites = _cube_bodies(cfg.n_cubes), _contact_pairs(cfg), _region_sites(cfg)
+    return f"""
+<mujoco model="sarm_manipulation">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep!r}" iterations="{cfg.iterations}" ls_iterations="{cfg.ls_iterations}"
+          solver="Newton" cone="pyramidal" impratio="{cfg.impratio:g}" jacobian="dense" integrator="Euler">
+    <flag eulerdamp="enable"/>
+  </option>
+  <visual>
+    <global offwidth="{cfg.offscreen_size}" offheight="{cfg.offscreen_size}"/>
+    <!-- no shadow maps and no multisampling: on the CPU software GL they cost 7x and 2x the frame
+         (16 ms with shadows, 4.6 ms with 4x MSAA, 2.1 ms with neither at 224 px) -->
+    <quality shadowsize="0" offsamples="0"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.6 0.6 0.6"/>
+  </visual>
+  <default>
+    <geom contype="0" conaffinity="0" solref="0.01 1" solimp="0.95 0.99 0.001"/>
+    <joint armature="0.05" damping="2.0"/>
+    <default class="finger">
+      <!-- overdamped like a real parallel gripper: a fast, underdamped jaw slams the pads into
+           the cube and squeezes it out like a seed -->
+      <joint type="slide" axis="0 1 0" armature="0.01" damping="15" range="{lo:g} {hi:g}"/>
+    </default>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.62 0.52 0.40" rgb2="0.58 0.48 0.36" width="64" height="64"/>
+    <material name="wood" texture="grid" texrepeat="6 6"/>
+    <material name="metal" rgba="0.7 0.72 0.75 1" specular="0.4"/>
+    <material name="dark" rgba="0.15 0.15 0.17 1"/>
+  </asset>
+  <worldbody>
+    <light pos="0.4 0 1.5" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
+    <!-- the table top is z = 0: a collision plane and a visual slab with legs -->
+    <geom name="table" type="plane" size="0.8 0.6 0.01" pos="0.35 0 0" rgba="0 0 0 0"/>
+    <geom name="table_top" type="box" size="0.8 0.6 0.02" pos="0.35 0 -0.02" material="wood" mass="0"/>
+    <geom name="table_leg" type="box" size="0.05 0.05 0.35" pos="0.35 0 -0.39" material="dark" mass="0"/>
+    <camera name="top" pos="0.42 0 0.95" xyaxes="0 -1 0 1 0 0" fovy="45"/>
+    {''.join(sites)}
+{_arm_body(arm_range)}
+    {''.join(cubes)}
+  </worldbody>
+  <contact>
+    {chr(10).join('    ' + p for p in pairs)}
+  </contact>
+{_actuators(arm_range)}
 </mujoco>
 """
 
