@@ -20,6 +20,64 @@ def window(observation_steps: int = 8, frame_gap: int = 30) -> ml_collections.Co
     ))
 
 
+def _model() -> ml_collections.ConfigDict:
+    """The reward model: the SARM transformer and its twin heads."""
+    d = ml_collections.ConfigDict()
+    d.kind = "sarm"  # or "rewind": the ReWiND baseline with the same backbone
+    d.dtype = "auto"  # compute dtype: bfloat16 on GPUs, float32 on the CPU
+    d.num_layers = 8  # [paper]
+    d.num_heads = 12  # [paper]
+    d.d_model = 768  # [paper]
+    d.mlp_dim = 4 * 768
+    d.head_layers = 2  # [paper] twin MLP heads of 2 layers x 512
+    d.head_dim = 512  # [paper]
+    d.dropout = 0.1
+    d.stage_conditioning_gt_prob = 0.75  # the subtask model sees the true stage this often
+    # [ours] Evaluate, label and checkpoint-serve an EMA of the parameters with this decay
+    # (warmed up over the first steps, see reward/sarm_learner.py:update_ema); 0: the raw ones.
+    d.ema_decay = 0.0
+    return d
+
+
+def _train() -> ml_collections.ConfigDict:
+    """The optimiser, its schedule and the training loop's cadence."""
+    d = ml_collections.ConfigDict()
+    d.learning_rate = 5e-5  # [paper] AdamW
+    d.weight_decay = 1e-3  # [paper]
+    d.batch_size = 64  # [paper]
+    d.epochs = 2  # [paper]
+    d.max_steps = -1  # > 0: overrides epochs
+    d.warmup_fraction = 0.05  # [ours] linear warmup, then cosine decay to 1% (the paper names neither)
+    d.grad_clip_norm = 1.0  # [ours] global-norm clipping (not in the paper); 0: none
+    # [ours] Pixel encoders: each training window's frames are shifted by up to this many
+    # pixels (pad-and-crop, one offset per window and camera, as DrQ); 0: none.
+    d.random_shift = 0
+    d.log_every_steps = 50
+    d.eval_every_steps = 500
+    d.checkpoint_every_steps = 1000
+    d.halt_after_steps = -1  # > 0: stop after this step (the run resumes later)
+    d.progress = True
+    d.resume = True  # False: start over, deleting the workdir's checkpoints
+    return d
+
+
+def _evaluation() -> ml_collections.ConfigDict:
+    """The evaluation of a trained (or `checkpoint`-named) model."""
+    d = ml_collections.ConfigDict()
+    d.mode = "sparse"  # [paper] two-scheme models are evaluated through the sparse head
+    d.holdout_from = ()  # dataset names whose hold-out is evaluated; empty: every trained one
+    d.batch_size = 1024
+    d.num_plots = 8
+    d.bootstrap_resamples = 2000  # resamples of every bootstrap interval (Demo MSE, rho)
+    d.brightness = 0.0  # > 0: evaluate on frames with brightness perturbed by up to this (VB)
+    d.checkpoint = ""  # evaluate a model trained elsewhere instead of training
+    # SE/PSE/FE rollouts: an RLDS dataset whose episodes carry tags['outcome'], or a generator.
+    d.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
+    # [ours] Demonstrations whose pace varies (pauses), scored like the hold-out; empty: none.
+    d.paced = ml_collections.ConfigDict({"path": "", "generator": ""})
+    return d
+
+
 def reward_config() -> ml_collections.ConfigDict:
     """The paper's SARM recipe with the CLIP encoder; `data.datasets` is for the task to fill."""
     c = ml_collections.ConfigDict()
@@ -54,52 +112,11 @@ def reward_config() -> ml_collections.ConfigDict:
     c.encoder.checkpoint = "~/models/clip-vit-base-patch32"  # [paper] ViT-B/32, a local HF directory
     c.encoder.image_size = 224
 
-    c.model = ml_collections.ConfigDict()
-    c.model.kind = "sarm"  # or "rewind": the ReWiND baseline with the same backbone
-    c.model.dtype = "auto"  # compute dtype: bfloat16 on GPUs, float32 on the CPU
-    c.model.num_layers = 8  # [paper]
-    c.model.num_heads = 12  # [paper]
-    c.model.d_model = 768  # [paper]
-    c.model.mlp_dim = 4 * 768
-    c.model.head_layers = 2  # [paper] twin MLP heads of 2 layers x 512
-    c.model.head_dim = 512  # [paper]
-    c.model.dropout = 0.1
-    c.model.stage_conditioning_gt_prob = 0.75  # the subtask model sees the true stage this often
-    # [ours] Evaluate, label and checkpoint-serve an EMA of the parameters with this decay
-    # (warmed up over the first steps, see reward/sarm_learner.py:update_ema); 0: the raw ones.
-    c.model.ema_decay = 0.0
-
-    c.train = ml_collections.ConfigDict()
-    c.train.learning_rate = 5e-5  # [paper] AdamW
-    c.train.weight_decay = 1e-3  # [paper]
-    c.train.batch_size = 64  # [paper]
-    c.train.epochs = 2  # [paper]
-    c.train.max_steps = -1  # > 0: overrides epochs
-    c.train.warmup_fraction = 0.05  # [ours] linear warmup, then cosine decay to 1% (the paper names neither)
-    c.train.grad_clip_norm = 1.0  # [ours] global-norm clipping (not in the paper); 0: none
-    # [ours] Pixel encoders: each training window's frames are shifted by up to this many
-    # pixels (pad-and-crop, one offset per window and camera, as DrQ); 0: none.
-    c.train.random_shift = 0
-    c.train.log_every_steps = 50
-    c.train.eval_every_steps = 500
-    c.train.checkpoint_every_steps = 1000
-    c.train.halt_after_steps = -1  # > 0: stop after this step (the run resumes later)
-    c.train.progress = True
-    c.train.resume = True  # False: start over, deleting the workdir's checkpoints
+    c.model = _model()
+    c.train = _train()
 
     c.evals = ("demo_mse", "paced_demo_mse", "rollouts")  # sarm_jax.reward.evaluators, run in this order
-    c.eval = ml_collections.ConfigDict()
-    c.eval.mode = "sparse"  # [paper] two-scheme models are evaluated through the sparse head
-    c.eval.holdout_from = ()  # dataset names whose hold-out is evaluated; empty: every trained one
-    c.eval.batch_size = 1024
-    c.eval.num_plots = 8
-    c.eval.bootstrap_resamples = 2000  # resamples of every bootstrap interval (Demo MSE, rho)
-    c.eval.brightness = 0.0  # > 0: evaluate on frames with brightness perturbed by up to this (VB)
-    c.eval.checkpoint = ""  # evaluate a model trained elsewhere instead of training
-    # SE/PSE/FE rollouts: an RLDS dataset whose episodes carry tags['outcome'], or a generator.
-    c.eval.rollouts = ml_collections.ConfigDict({"path": "", "generator": ""})
-    # [ours] Demonstrations whose pace varies (pauses), scored like the hold-out; empty: none.
-    c.eval.paced = ml_collections.ConfigDict({"path": "", "generator": ""})
+    c.eval = _evaluation()
     return c
 
 
