@@ -187,18 +187,8 @@ def _default_camera_map(keys: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def read_lerobot_meta(
-    root,
-    *,
-    camera_map: Mapping[str, str] | None = None,
-    state_key: str = "observation.state",
-    action_key: str = "action",
-    annotation_frames: str = "lerobot",
-) -> LeRobotMeta:
-    """Reads and checks everything but frames: files present, indices consistent, annotations in range."""
-    root = pathlib.Path(root).absolute()
-    if not root.is_dir():
-        raise LeRobotError(f"{root}: LeRobot dataset directory does not exist")
+def _read_info(root: pathlib.Path) -> tuple[dict, float, dict]:
+    """meta/info.json, checked: (info, fps, features)."""
     info_path = root / INFO_PATH
     info = _read_json(info_path, "the LeRobot dataset info")
     version = str(info.get("codebase_version", ""))
@@ -210,9 +200,12 @@ def read_lerobot_meta(
         features = dict(info["features"])
     except (KeyError, TypeError, ValueError):
         raise LeRobotError(f"{info_path}: needs 'fps' and 'features'") from None
-    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
-    image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
-    visual = video_keys + image_keys
+    return info, fps, features
+
+
+def _checked_camera_map(info_path: pathlib.Path, camera_map: Mapping[str, str] | None,
+                        visual: Sequence[str]) -> dict[str, str]:
+    """`camera_map` (default: from the key names) checked against the video/image features `visual`."""
     if camera_map is None:
         camera_map = _default_camera_map(visual)
     camera_map = dict(camera_map)
@@ -229,18 +222,24 @@ def read_lerobot_meta(
             f"{info_path}: no image key maps to the required {REQUIRED_CAMERA!r} camera; pass camera_map, e.g. "
             f"{{{visual[0] if visual else 'observation.images.top'!r}: 'top'}} (image features: {visual})"
         )
-    for key, what in ((state_key, "state_key"), (action_key, "action_key")):
-        if key not in features:
-            raise LeRobotError(f"{info_path}: {what} {key!r} is not a feature (features: {sorted(features)})")
+    return camera_map
 
+
+def _read_tasks(root: pathlib.Path) -> dict[int, str]:
+    """meta/tasks.parquet: task_index -> task."""
     tasks_path = root / TASKS_PATH
     tasks_table = _read_parquet(tasks_path)
     names = tasks_table.column_names
     task_col = "task" if "task" in names else "__index_level_0__" if "__index_level_0__" in names else None
     if task_col is None or "task_index" not in names:
         raise LeRobotError(f"{tasks_path}: expected columns 'task' (or a pandas index) and 'task_index', got {names}")
-    tasks = {int(i): str(t) for i, t in zip(tasks_table.column("task_index").to_pylist(), tasks_table.column(task_col).to_pylist())}
+    return {int(i): str(t) for i, t in zip(tasks_table.column("task_index").to_pylist(), tasks_table.column(task_col).to_pylist())}
 
+
+def _read_episode_rows(root: pathlib.Path, info: Mapping, camera_map: Mapping[str, str],
+                       video_keys: Sequence[str]) -> list[dict]:
+    """The rows of meta/episodes with the columns an import reads, each with its "_file", sorted by
+    episode_index; checked for required columns, duplicates and the info's total_episodes."""
     ep_files = sorted(glob.glob(os.fspath(root / EPISODES_GLOB)))
     if not ep_files:
         raise LeRobotError(f"{root}: no episode metadata files ({EPISODES_GLOB})")
@@ -275,9 +274,45 @@ def read_lerobot_meta(
     episodes.sort(key=lambda r: int(r["episode_index"]))
     total = info.get("total_episodes")
     if total is not None and int(total) != len(episodes):
-        raise LeRobotError(f"{info_path}: total_episodes is {total} but {root / 'meta/episodes'} lists "
+        raise LeRobotError(f"{root / INFO_PATH}: total_episodes is {total} but {root / 'meta/episodes'} lists "
                            f"{len(episodes)} episodes")
+    return episodes
 
+
+def _read_temporal_proportions(root: pathlib.Path) -> dict[str, dict[str, float]]:
+    """meta/temporal_proportions_{protocol}.json where present: protocol -> subtask -> proportion."""
+    out = {}
+    for p in PROTOCOLS:
+        path = root / "meta" / f"temporal_proportions_{p}.json"
+        if path.exists():
+            props = _read_json(path, f"the {p} temporal proportions")
+            if not isinstance(props, dict) or not all(isinstance(v, (int, float)) for v in props.values()):
+                raise LeRobotError(f"{path}: expected an object mapping subtask name -> proportion")
+            out[p] = {str(k): float(v) for k, v in props.items()}
+    return out
+
+
+def read_lerobot_meta(
+    root,
+    *,
+    camera_map: Mapping[str, str] | None = None,
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    annotation_frames: str = "lerobot",
+) -> LeRobotMeta:
+    """Reads and checks everything but frames: files present, indices consistent, annotations in range."""
+    root = pathlib.Path(root).absolute()
+    if not root.is_dir():
+        raise LeRobotError(f"{root}: LeRobot dataset directory does not exist")
+    info, fps, features = _read_info(root)
+    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+    image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
+    camera_map = _checked_camera_map(root / INFO_PATH, camera_map, video_keys + image_keys)
+    for key, what in ((state_key, "state_key"), (action_key, "action_key")):
+        if key not in features:
+            raise LeRobotError(f"{root / INFO_PATH}: {what} {key!r} is not a feature (features: {sorted(features)})")
+    tasks = _read_tasks(root)
+    episodes = _read_episode_rows(root, info, camera_map, video_keys)
     meta = LeRobotMeta(root, info, fps, tasks, episodes, video_keys, image_keys, camera_map, state_key,
                        action_key, {})
     # Annotations: shape and range errors surface now, before any video is decoded.
@@ -289,13 +324,7 @@ def read_lerobot_meta(
                    if not p.is_file()]
         if missing:
             raise LeRobotError(f"{row['_file']}: episode {row['episode_index']} refers to missing file {missing[0]}")
-    for p in PROTOCOLS:
-        path = root / "meta" / f"temporal_proportions_{p}.json"
-        if path.exists():
-            props = _read_json(path, f"the {p} temporal proportions")
-            if not isinstance(props, dict) or not all(isinstance(v, (int, float)) for v in props.values()):
-                raise LeRobotError(f"{path}: expected an object mapping subtask name -> proportion")
-            meta.temporal_proportions[p] = {str(k): float(v) for k, v in props.items()}
+    meta.temporal_proportions.update(_read_temporal_proportions(root))
     return meta
 
 
@@ -680,6 +709,248 @@ def _next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
     return (chunk + 1, 0) if file >= chunks_size else (chunk, file)
 
 
+class _DataFiles:
+    """The data parquet files: episodes' frames are buffered and written out once the current
+    file reaches its size limit (LeRobot's rule), in chunks of `chunks_size` files."""
+
+    def __init__(self, tmp: pathlib.Path, chunks_size: int, size_in_mb: float):
+        self.tmp, self.chunks_size, self.limit = tmp, chunks_size, size_in_mb * 2**20
+        self.loc, self.buf, self.bytes = (0, 0), [], 0
+
+    def add(self, episode_index: int, ep: Episode, timestamp: np.ndarray, first: int, task_index: int) -> tuple[int, int]:
+        """Buffers an episode's frames, numbered from the global index `first`; returns the
+        (chunk, file) they go to."""
+        if self.bytes and self.bytes >= self.limit:
+            self.flush()
+            self.loc = _next_file(*self.loc, self.chunks_size)
+        n = ep.num_frames
+        self.buf.append({
+            "observation.state": ep.joint_state,
+            "action": ep.action,
+            "timestamp": timestamp.astype(np.float32),
+            "frame_index": np.arange(n),
+            "episode_index": np.full(n, episode_index),
+            "index": np.arange(first, first + n),
+            "task_index": np.full(n, task_index),
+        })
+        self.bytes += n * 4 * (ep.joint_state.shape[1] + ep.action.shape[1] + 10)
+        return self.loc
+
+    def flush(self) -> None:
+        import pyarrow as pa
+
+        if not self.buf:
+            return
+        cols = {k: np.concatenate([b[k] for b in self.buf]) for k in self.buf[0]}
+        s, a = cols.pop("observation.state"), cols.pop("action")
+        path = self.tmp / DEFAULT_DATA_PATH.format(chunk_index=self.loc[0], file_index=self.loc[1])
+        _write_parquet(path, {
+            "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(s.reshape(-1), pa.float32()), s.shape[1]),
+            "action": pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), pa.float32()), a.shape[1]),
+            "timestamp": pa.array(cols["timestamp"], pa.float32()),
+            "frame_index": pa.array(cols["frame_index"], pa.int64()),
+            "episode_index": pa.array(cols["episode_index"], pa.int64()),
+            "index": pa.array(cols["index"], pa.int64()),
+            "task_index": pa.array(cols["task_index"], pa.int64()),
+        })
+        self.buf, self.bytes = [], 0
+
+
+class _VideoFiles:
+    """Per camera, the mp4 files its episodes are appended to; a new file starts once the current
+    one reaches its size limit (LeRobot's rule), in chunks of `chunks_size` files."""
+
+    def __init__(self, tmp: pathlib.Path, keys: Mapping[str, str], image_shapes: Mapping[str, tuple[int, int]],
+                 fps: float, *, codec: str, pix_fmt: str, crf: int | None, chunks_size: int, size_in_mb: float):
+        self.tmp, self.keys, self.image_shapes, self.fps = tmp, keys, image_shapes, fps
+        self.codec, self.pix_fmt, self.crf = codec, pix_fmt, crf
+        self.chunks_size, self.limit = chunks_size, size_in_mb * 2**20
+        self.loc = {c: (0, 0) for c in keys}
+        self.frames = {c: 0 for c in keys}
+        self.writers: dict[str, video.VideoWriter] = {}
+
+    def add(self, cam: str, frames: np.ndarray) -> dict[str, Any]:
+        """Appends an episode's frames of `cam`; returns its `videos/<key>/*` episode columns."""
+        key = self.keys[cam]
+        w = self.writers.get(cam)
+        if w is not None and os.path.exists(w.path) and os.path.getsize(w.path) >= self.limit:
+            w.close()
+            del self.writers[cam]
+            self.loc[cam] = _next_file(*self.loc[cam], self.chunks_size)
+            self.frames[cam] = 0
+        if cam not in self.writers:
+            vpath = self.tmp / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=self.loc[cam][0],
+                                                         file_index=self.loc[cam][1])
+            vpath.parent.mkdir(parents=True, exist_ok=True)
+            h, w_ = self.image_shapes[cam]
+            self.writers[cam] = video.VideoWriter(vpath, self.fps, w_, h, codec=self.codec, pix_fmt=self.pix_fmt,
+                                                  crf=self.crf)
+        start, n = self.frames[cam], len(frames)
+        self.writers[cam].write(frames)
+        self.frames[cam] += n
+        return {f"videos/{key}/chunk_index": self.loc[cam][0], f"videos/{key}/file_index": self.loc[cam][1],
+                f"videos/{key}/from_timestamp": start / self.fps, f"videos/{key}/to_timestamp": (start + n) / self.fps}
+
+    def close(self) -> None:
+        for w in self.writers.values():
+            w.close()
+
+
+def _constant_fps_timestamps(ds: rlds.EpisodeDataset, ep: Episode, fps: float) -> np.ndarray:
+    """The episode's timestamps at exactly `fps`, which LeRobot v3 requires its own to be close to."""
+    expected = np.arange(ep.num_frames) / fps
+    if np.max(np.abs(ep.timestamp - ep.timestamp[0] - expected)) > 0.25 / fps:
+        raise LeRobotError(f"{ds.path}: episode {ep.episode_id!r}: timestamps are not at a constant "
+                           f"{fps} fps, which LeRobot v3 requires")
+    return expected
+
+
+def _episode_columns(ep: Episode, protocols: Mapping, annotation_frames: str, fps: float) -> dict[str, Any]:
+    """An episode's meta/episodes columns of its subtask annotations and of what we add (ids,
+    tags, mistakes)."""
+    row: dict[str, Any] = {}
+    for p in protocols:
+        subs = ep.annotations.get(p)
+        cols = _cols(p)
+        if subs is None:
+            row[cols[0]] = row[cols[1]] = row[cols[2]] = None
+            row[f"{p}_subtask_start_times"] = row[f"{p}_subtask_end_times"] = None
+            continue
+        names, starts, ends = annotations_to_lerobot(subs, annotation_frames)
+        row[cols[0]], row[cols[1]], row[cols[2]] = names, starts, ends
+        row[f"{p}_subtask_start_times"] = [s / fps for s in starts]
+        row[f"{p}_subtask_end_times"] = [e / fps for e in ends]
+    row["sarm_episode_id"] = ep.episode_id
+    row["sarm_tags"] = json.dumps(ep.tags, sort_keys=True)
+    row["sarm_mistake_start_frames"] = [int(a) for a, b in ep.mistakes]
+    row["sarm_mistake_end_frames"] = [int(b) for a, b in ep.mistakes]
+    row["meta/episodes/chunk_index"] = 0
+    row["meta/episodes/file_index"] = 0
+    return row
+
+
+def _write_episodes(ds: rlds.EpisodeDataset, tmp: pathlib.Path, keys: Mapping[str, str], fps: float, *,
+                    annotation_frames: str, chunks_size: int, data_files_size_in_mb: float,
+                    video_files_size_in_mb: float, progress: bool, **video_options):
+    """Writes every episode's frames to the data and video files under `tmp`; returns the
+    meta/episodes rows, the tasks (task -> index), the feature statistics and the frame count."""
+    schema = ds.schema
+    tasks: dict[str, int] = {}
+    ep_rows: list[dict] = []
+    stats = {"observation.state": _Stats(), "action": _Stats(), **{keys[c]: _Stats() for c in schema.cameras}}
+    data = _DataFiles(tmp, chunks_size, data_files_size_in_mb)
+    videos = _VideoFiles(tmp, keys, schema.image_shapes, fps, chunks_size=chunks_size,
+                         size_in_mb=video_files_size_in_mb, **video_options)
+    global_index = 0
+    it = range(len(ds))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"export {ds.path.name}", unit="episode")
+    for i in it:
+        ep = ds.episode(i)
+        n = ep.num_frames
+        expected = _constant_fps_timestamps(ds, ep, fps)
+        task_index = tasks.setdefault(ep.task, len(tasks))
+        chunk, file = data.add(i, ep, expected, global_index, task_index)
+        row: dict[str, Any] = {
+            "episode_index": i, "tasks": [ep.task], "length": n, "data/chunk_index": chunk, "data/file_index": file,
+            "dataset_from_index": global_index, "dataset_to_index": global_index + n,
+        }
+        global_index += n
+        for cam in schema.cameras:
+            row.update(videos.add(cam, ep.images[cam]))
+            # Per-channel image statistics in [0, 1], LeRobot's (3, 1, 1) layout.
+            stats[keys[cam]].update(_pixel_sample(ep.images[cam]) / 255.0)
+        stats["observation.state"].update(ep.joint_state)
+        stats["action"].update(ep.action)
+        row.update(_episode_columns(ep, ds.protocols, annotation_frames, fps))
+        ep_rows.append(row)
+    data.flush()
+    videos.close()
+    return ep_rows, tasks, stats, global_index
+
+
+def _episodes_schema(keys: Mapping[str, str], cameras: Sequence[str], protocols: Mapping):
+    """The pyarrow schema of meta/episodes."""
+    import pyarrow as pa
+
+    ep_schema = [
+        ("episode_index", pa.int64()), ("tasks", pa.list_(pa.string())), ("length", pa.int64()),
+        ("data/chunk_index", pa.int64()), ("data/file_index", pa.int64()),
+        ("dataset_from_index", pa.int64()), ("dataset_to_index", pa.int64()),
+    ]
+    for cam in cameras:
+        k = keys[cam]
+        ep_schema += [(f"videos/{k}/chunk_index", pa.int64()), (f"videos/{k}/file_index", pa.int64()),
+                      (f"videos/{k}/from_timestamp", pa.float64()), (f"videos/{k}/to_timestamp", pa.float64())]
+    for p in protocols:
+        names_c, start_c, end_c = _cols(p)
+        ep_schema += [(names_c, pa.list_(pa.string())), (start_c, pa.list_(pa.int64())), (end_c, pa.list_(pa.int64())),
+                      (f"{p}_subtask_start_times", pa.list_(pa.float64())),
+                      (f"{p}_subtask_end_times", pa.list_(pa.float64()))]
+    ep_schema += [("sarm_episode_id", pa.string()), ("sarm_tags", pa.string()),
+                  ("sarm_mistake_start_frames", pa.list_(pa.int64())), ("sarm_mistake_end_frames", pa.list_(pa.int64())),
+                  ("meta/episodes/chunk_index", pa.int64()), ("meta/episodes/file_index", pa.int64())]
+    return pa.schema(ep_schema)
+
+
+def _features(tmp: pathlib.Path, schema, keys: Mapping[str, str], fps: float, pix_fmt: str) -> dict[str, Any]:
+    """info.json's features; a video's codec is read from its first file under `tmp`."""
+    features: dict[str, Any] = {}
+    for cam in schema.cameras:
+        h, w_ = schema.image_shapes[cam]
+        features[keys[cam]] = {
+            "dtype": "video", "shape": [h, w_, 3], "names": ["height", "width", "channels"],
+            "info": {"video.height": h, "video.width": w_, "video.codec": video.probe(
+                tmp / DEFAULT_VIDEO_PATH.format(video_key=keys[cam], chunk_index=0, file_index=0))["codec"],
+                "video.pix_fmt": pix_fmt, "video.is_depth_map": False, "video.fps": fps, "video.channels": 3,
+                "has_audio": False},
+        }
+    features["observation.state"] = {"dtype": "float32", "shape": [schema.joint_state_dim], "names": None}
+    features["action"] = {"dtype": "float32", "shape": [schema.action_dim], "names": None}
+    for k, dt in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
+                  ("index", "int64"), ("task_index", "int64")):
+        features[k] = {"dtype": dt, "shape": [1], "names": None}
+    return features
+
+
+def _write_meta(tmp: pathlib.Path, ds: rlds.EpisodeDataset, keys: Mapping[str, str], fps: float, ep_rows: list[dict],
+                tasks: Mapping[str, int], stats: Mapping[str, _Stats], total_frames: int, *, robot_type: str | None,
+                chunks_size: int, data_files_size_in_mb: float, video_files_size_in_mb: float, pix_fmt: str) -> None:
+    """Writes meta/: episodes, tasks, info.json, stats.json and the temporal proportions."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ep_schema = _episodes_schema(keys, ds.schema.cameras, ds.protocols)
+    pq.write_table(pa.Table.from_pylist(ep_rows, schema=ep_schema), path, compression="snappy")
+    pq.write_table(_tasks_table(sorted(tasks, key=tasks.get)), tmp / TASKS_PATH)
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": len(ep_rows),
+        "total_frames": total_frames,
+        "total_tasks": len(tasks),
+        "chunks_size": chunks_size,
+        "data_files_size_in_mb": data_files_size_in_mb,
+        "video_files_size_in_mb": video_files_size_in_mb,
+        "fps": int(fps) if float(fps).is_integer() else fps,
+        "splits": {"train": f"0:{len(ep_rows)}"},
+        "data_path": DEFAULT_DATA_PATH,
+        "video_path": DEFAULT_VIDEO_PATH,
+        "features": _features(tmp, ds.schema, keys, fps, pix_fmt),
+    }
+    (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
+    stats_json = {k: s.to_json((3, 1, 1) if k in keys.values() else None) for k, s in stats.items()}
+    (tmp / "meta" / "stats.json").write_text(json.dumps(stats_json, indent=1))
+    for p in ds.protocols:
+        props = ds.summary["protocols"].get(p, {}).get("temporal_proportions")
+        if props:
+            (tmp / "meta" / f"temporal_proportions_{p}.json").write_text(json.dumps(props, indent=2))
+
+
 def export_lerobot(
     dataset,
     output,
@@ -702,197 +973,28 @@ def export_lerobot(
     Episodes keep their order; subtask annotations go to the `{protocol}_subtask_*` columns and
     `meta/temporal_proportions_{protocol}.json` (Eq. 1 over the kept episodes).
     """
-    import pyarrow as pa
-
     ds = dataset if isinstance(dataset, rlds.EpisodeDataset) else rlds.EpisodeDataset.open(dataset, quiet=True)
     if annotation_frames not in ANNOTATION_CONVENTIONS:
         raise LeRobotError(f"annotation_frames {annotation_frames!r}: expected one of {ANNOTATION_CONVENTIONS}")
     output = pathlib.Path(output).absolute()
     if output.exists() and not overwrite:
         raise LeRobotError(f"{output} already exists; pass overwrite=True to replace it")
-    schema = ds.schema
-    keys = {cam: (camera_map or {}).get(cam, f"observation.images.{cam}") for cam in schema.cameras}
+    keys = {cam: (camera_map or {}).get(cam, f"observation.images.{cam}") for cam in ds.schema.cameras}
     fps_values = {ds.metadata(i)["fps"] for i in range(len(ds))}
     if len(fps_values) != 1:
         raise LeRobotError(f"{ds.path}: LeRobot datasets have one fps, this one has {sorted(fps_values)}")
     fps = fps_values.pop()
+    sizes = dict(chunks_size=chunks_size, data_files_size_in_mb=data_files_size_in_mb,
+                 video_files_size_in_mb=video_files_size_in_mb)
     tmp = output.parent / f".{output.name}.incomplete"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        tasks: dict[str, int] = {}
-        ep_rows: list[dict] = []
-        stats = {"observation.state": _Stats(), "action": _Stats(), **{keys[c]: _Stats() for c in schema.cameras}}
-        data_loc, data_buf, data_bytes = (0, 0), [], 0
-        video_loc = {c: (0, 0) for c in schema.cameras}
-        writers: dict[str, video.VideoWriter] = {}
-        video_frames = {c: 0 for c in schema.cameras}
-        global_index = 0
-
-        def flush_data():
-            nonlocal data_buf, data_bytes
-            if not data_buf:
-                return
-            cols = {k: np.concatenate([b[k] for b in data_buf]) for k in data_buf[0]}
-            s, a = cols.pop("observation.state"), cols.pop("action")
-            path = tmp / DEFAULT_DATA_PATH.format(chunk_index=data_loc[0], file_index=data_loc[1])
-            _write_parquet(path, {
-                "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(s.reshape(-1), pa.float32()), s.shape[1]),
-                "action": pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), pa.float32()), a.shape[1]),
-                "timestamp": pa.array(cols["timestamp"], pa.float32()),
-                "frame_index": pa.array(cols["frame_index"], pa.int64()),
-                "episode_index": pa.array(cols["episode_index"], pa.int64()),
-                "index": pa.array(cols["index"], pa.int64()),
-                "task_index": pa.array(cols["task_index"], pa.int64()),
-            })
-            data_buf, data_bytes = [], 0
-
-        it = range(len(ds))
-        if progress:
-            from tqdm import tqdm
-
-            it = tqdm(it, desc=f"export {ds.path.name}", unit="episode")
-        for i in it:
-            ep = ds.episode(i)
-            n = ep.num_frames
-            expected = np.arange(n) / fps
-            if np.max(np.abs(ep.timestamp - ep.timestamp[0] - expected)) > 0.25 / fps:
-                raise LeRobotError(f"{ds.path}: episode {ep.episode_id!r}: timestamps are not at a constant "
-                                   f"{fps} fps, which LeRobot v3 requires")
-            task_index = tasks.setdefault(ep.task, len(tasks))
-            # New data / video files once the current ones reach their size limit (LeRobot's rule).
-            if data_bytes and data_bytes >= data_files_size_in_mb * 2**20:
-                flush_data()
-                data_loc = _next_file(*data_loc, chunks_size)
-            row: dict[str, Any] = {
-                "episode_index": i,
-                "tasks": [ep.task],
-                "length": n,
-                "data/chunk_index": data_loc[0],
-                "data/file_index": data_loc[1],
-                "dataset_from_index": global_index,
-                "dataset_to_index": global_index + n,
-            }
-            data_buf.append({
-                "observation.state": ep.joint_state,
-                "action": ep.action,
-                "timestamp": expected.astype(np.float32),
-                "frame_index": np.arange(n),
-                "episode_index": np.full(n, i),
-                "index": np.arange(global_index, global_index + n),
-                "task_index": np.full(n, task_index),
-            })
-            data_bytes += n * 4 * (ep.joint_state.shape[1] + ep.action.shape[1] + 10)
-            global_index += n
-            for cam in schema.cameras:
-                key = keys[cam]
-                w = writers.get(cam)
-                if w is not None and os.path.exists(w.path) and os.path.getsize(w.path) >= video_files_size_in_mb * 2**20:
-                    w.close()
-                    del writers[cam]
-                    video_loc[cam] = _next_file(*video_loc[cam], chunks_size)
-                    video_frames[cam] = 0
-                if cam not in writers:
-                    vpath = tmp / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=video_loc[cam][0],
-                                                            file_index=video_loc[cam][1])
-                    vpath.parent.mkdir(parents=True, exist_ok=True)
-                    h, w_ = schema.image_shapes[cam]
-                    writers[cam] = video.VideoWriter(vpath, fps, w_, h, codec=codec, pix_fmt=pix_fmt, crf=crf)
-                start = video_frames[cam]
-                writers[cam].write(ep.images[cam])
-                video_frames[cam] += n
-                row[f"videos/{key}/chunk_index"] = video_loc[cam][0]
-                row[f"videos/{key}/file_index"] = video_loc[cam][1]
-                row[f"videos/{key}/from_timestamp"] = start / fps
-                row[f"videos/{key}/to_timestamp"] = (start + n) / fps
-                # Per-channel image statistics in [0, 1], LeRobot's (3, 1, 1) layout.
-                stats[key].update(_pixel_sample(ep.images[cam]) / 255.0)
-            stats["observation.state"].update(ep.joint_state)
-            stats["action"].update(ep.action)
-            for p in ds.protocols:
-                subs = ep.annotations.get(p)
-                cols = _cols(p)
-                if subs is None:
-                    row[cols[0]] = row[cols[1]] = row[cols[2]] = None
-                    row[f"{p}_subtask_start_times"] = row[f"{p}_subtask_end_times"] = None
-                    continue
-                names, starts, ends = annotations_to_lerobot(subs, annotation_frames)
-                row[cols[0]], row[cols[1]], row[cols[2]] = names, starts, ends
-                row[f"{p}_subtask_start_times"] = [s / fps for s in starts]
-                row[f"{p}_subtask_end_times"] = [e / fps for e in ends]
-            row["sarm_episode_id"] = ep.episode_id
-            row["sarm_tags"] = json.dumps(ep.tags, sort_keys=True)
-            row["sarm_mistake_start_frames"] = [int(a) for a, b in ep.mistakes]
-            row["sarm_mistake_end_frames"] = [int(b) for a, b in ep.mistakes]
-            row["meta/episodes/chunk_index"] = 0
-            row["meta/episodes/file_index"] = 0
-            ep_rows.append(row)
-        flush_data()
-        for w in writers.values():
-            w.close()
-
-        ep_schema = [
-            ("episode_index", pa.int64()), ("tasks", pa.list_(pa.string())), ("length", pa.int64()),
-            ("data/chunk_index", pa.int64()), ("data/file_index", pa.int64()),
-            ("dataset_from_index", pa.int64()), ("dataset_to_index", pa.int64()),
-        ]
-        for cam in schema.cameras:
-            k = keys[cam]
-            ep_schema += [(f"videos/{k}/chunk_index", pa.int64()), (f"videos/{k}/file_index", pa.int64()),
-                          (f"videos/{k}/from_timestamp", pa.float64()), (f"videos/{k}/to_timestamp", pa.float64())]
-        for p in ds.protocols:
-            names_c, start_c, end_c = _cols(p)
-            ep_schema += [(names_c, pa.list_(pa.string())), (start_c, pa.list_(pa.int64())), (end_c, pa.list_(pa.int64())),
-                          (f"{p}_subtask_start_times", pa.list_(pa.float64())),
-                          (f"{p}_subtask_end_times", pa.list_(pa.float64()))]
-        ep_schema += [("sarm_episode_id", pa.string()), ("sarm_tags", pa.string()),
-                      ("sarm_mistake_start_frames", pa.list_(pa.int64())), ("sarm_mistake_end_frames", pa.list_(pa.int64())),
-                      ("meta/episodes/chunk_index", pa.int64()), ("meta/episodes/file_index", pa.int64())]
-        schema_pa = pa.schema(ep_schema)
-        path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        import pyarrow.parquet as pq
-
-        pq.write_table(pa.Table.from_pylist(ep_rows, schema=schema_pa), path, compression="snappy")
-        pq.write_table(_tasks_table(sorted(tasks, key=tasks.get)), tmp / TASKS_PATH)
-
-        features: dict[str, Any] = {}
-        for cam in schema.cameras:
-            h, w_ = schema.image_shapes[cam]
-            features[keys[cam]] = {
-                "dtype": "video", "shape": [h, w_, 3], "names": ["height", "width", "channels"],
-                "info": {"video.height": h, "video.width": w_, "video.codec": video.probe(
-                    tmp / DEFAULT_VIDEO_PATH.format(video_key=keys[cam], chunk_index=0, file_index=0))["codec"],
-                    "video.pix_fmt": pix_fmt, "video.is_depth_map": False, "video.fps": fps, "video.channels": 3,
-                    "has_audio": False},
-            }
-        features["observation.state"] = {"dtype": "float32", "shape": [schema.joint_state_dim], "names": None}
-        features["action"] = {"dtype": "float32", "shape": [schema.action_dim], "names": None}
-        for k, dt in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                      ("index", "int64"), ("task_index", "int64")):
-            features[k] = {"dtype": dt, "shape": [1], "names": None}
-        info = {
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": robot_type,
-            "total_episodes": len(ep_rows),
-            "total_frames": global_index,
-            "total_tasks": len(tasks),
-            "chunks_size": chunks_size,
-            "data_files_size_in_mb": data_files_size_in_mb,
-            "video_files_size_in_mb": video_files_size_in_mb,
-            "fps": int(fps) if float(fps).is_integer() else fps,
-            "splits": {"train": f"0:{len(ep_rows)}"},
-            "data_path": DEFAULT_DATA_PATH,
-            "video_path": DEFAULT_VIDEO_PATH,
-            "features": features,
-        }
-        (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
-        stats_json = {k: s.to_json((3, 1, 1) if k in keys.values() else None) for k, s in stats.items()}
-        (tmp / "meta" / "stats.json").write_text(json.dumps(stats_json, indent=1))
-        for p, names in ds.protocols.items():
-            props = ds.summary["protocols"].get(p, {}).get("temporal_proportions")
-            if props:
-                (tmp / "meta" / f"temporal_proportions_{p}.json").write_text(json.dumps(props, indent=2))
+        ep_rows, tasks, stats, total_frames = _write_episodes(
+            ds, tmp, keys, fps, annotation_frames=annotation_frames, progress=progress, codec=codec,
+            pix_fmt=pix_fmt, crf=crf, **sizes)
+        _write_meta(tmp, ds, keys, fps, ep_rows, tasks, stats, total_frames, robot_type=robot_type, pix_fmt=pix_fmt,
+                    **sizes)
         old = output.parent / f".{output.name}.old"
         if output.exists():
             shutil.rmtree(old, ignore_errors=True)
