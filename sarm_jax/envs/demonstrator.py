@@ -31,6 +31,7 @@ reports the next cube's reach (the release is done).
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -153,6 +154,20 @@ class DemoState:
     regrasping: jax.Array  # a carried cube slipped out and is not held again yet (mistake)
 
 
+class _Now(NamedTuple):
+    """What a step of the demonstrator reads off its state and the observation."""
+
+    phase: jax.Array
+    steps: jax.Array  # steps spent in the phase, this one included
+    ee: jax.Array  # [3] the grasp site
+    cube: jax.Array  # [3] the cube being handled
+    held: jax.Array
+    fail_hold: jax.Array  # the injected failure is hold_outside (unload: and a cube is placed)
+    fail_miss: jax.Array
+    fail_push: jax.Array
+    fail_stop: jax.Array
+
+
 class Demonstrator:
     """`init(rng, obs, knobs) -> DemoState`, `act(ds, obs) -> (ds, action, stage, mistake)`.
 
@@ -236,21 +251,62 @@ class Demonstrator:
     def act(self, ds: DemoState, obs) -> tuple[DemoState, jax.Array, jax.Array, jax.Array]:
         kn = ds.knobs
         rng, k_pause, k_plen, k_noise, k_mis, k_off, k_drop, k_dropt, k_via = jax.random.split(ds.rng, 9)
+        now = self._now(ds, obs)
+        goal, true_carry_goal = self._goal(ds, obs, now)
+        p_ref, paused, ref_at_goal, via_active, err = self._move_reference(ds, now, goal)
+        yaw_ref = self._yaw_ref(ds, obs, now.phase)
+        grip, carrying = self._jaw(ds, now.phase)
+        new_phase, new_steps, released, lost_steps, dropped = self._transitions(
+            ds, obs, now, ref_at_goal, err, carrying)
+        entering = new_steps == 0
+        kn, attempts, offset, mistake_active, drop_in, hold_at, regrasping = self._attempt_events(
+            ds, now, (k_mis, k_off, k_drop, k_dropt, k_via), new_phase, entering, yaw_ref, carrying, dropped,
+            true_carry_goal)
+        done_cubes, cube_next, handled, new_phase, new_steps, entering = self._after_release(
+            ds, obs, now, released, new_phase, new_steps, entering)
+        new_ds = ds.replace(cube=cube_next, done_cubes=done_cubes, handled=handled)
+        free = entering & ((new_phase == REACH) | (new_phase == CARRY))
+        planned = self._enter_free_motion(new_ds, k_via, obs, jnp.where(new_phase == CARRY, true_carry_goal, self._reach_goal(obs, new_ds)))
+        via = jnp.where(free, planned.via, ds.via)
+        via_active = jnp.where(free, planned.via_active, via_active)
+        pause_left, noise = _pause_and_tremor(ds, kn, paused, now.phase, k_pause, k_plen, k_noise)
+
+        # --- IK on the commanded joints
+        target = p_ref + noise
+        rot = ik.top_down_rotation(yaw_ref)
+        q = ik.dls_step(self.chain, ds.q_cmd, target, rot)
+        q = ik.dls_step(self.chain, q, target, rot)
+        action = jnp.concatenate([q, grip[None]]).astype(jnp.float32)
+
+        stage = self._stage(ds, new_phase, done_cubes, released)
+        failed = ds.failed | (new_phase == IDLE)
+        out = ds.replace(
+            rng=rng, knobs=kn, phase=new_phase, phase_steps=new_steps, done_cubes=done_cubes, handled=handled, cube=cube_next,
+            p_ref=p_ref, yaw_ref=yaw_ref, q_cmd=q, grip=grip, noise=noise, pause_left=pause_left,
+            via=via, via_active=via_active, offset=offset, align_attempts=attempts,
+            mistake_active=mistake_active, drop_in=drop_in, lost_steps=lost_steps, failed=failed, stage=stage,
+            hold_at=hold_at, regrasping=regrasping,
+        )
+        # The frame this action is taken at belongs to the phase the action serves.
+        return out, action, stage, mistake_active | regrasping
+
+    def _now(self, ds: DemoState, obs) -> _Now:
+        failure = ds.knobs.failure
         phase, steps = ds.phase, ds.phase_steps + 1
         ee = obs["grasp_pos"]
-        cube_i = ds.cube
-        cube = obs["cube_pos"][cube_i]
-        held = obs["grasped"][cube_i]
-        open_w = jnp.float32(scene.MAX_OPENING - 0.003)
-        failure = kn.failure
+        cube = obs["cube_pos"][ds.cube]
+        held = obs["grasped"][ds.cube]
         fail_hold = failure == FAILURES.index("hold_outside")
         if self.unload:  # after one cube is placed: a first cube held up is too little progress to see
             fail_hold = fail_hold & (ds.done_cubes >= 1)
         fail_miss = failure == FAILURES.index("miss_giveup")
         fail_push = failure == FAILURES.index("push_away")
         fail_stop = failure == FAILURES.index("stop_after_one")
+        return _Now(phase, steps, ee, cube, held, fail_hold, fail_miss, fail_push, fail_stop)
 
-        # --- goal of the reference point and the jaw for the current phase
+    def _goal(self, ds: DemoState, obs, now: _Now) -> tuple[jax.Array, jax.Array]:
+        """(where the reference point heads in this phase, the true carry goal)."""
+        cube, fail_hold = now.cube, now.fail_hold
         reach_goal = self._reach_goal(obs, ds)
         align_goal = jnp.array([cube[0] + ds.offset[0], cube[1] + ds.offset[1], cube[2]])
         # Serious mistake: drive the jaw fast into the table beside the cube.
@@ -277,11 +333,14 @@ class Demonstrator:
         goals[RETREAT] = jnp.array([cube[0], cube[1], RETREAT_Z])
         goal = ds.p_ref
         for ph, g in goals.items():
-            goal = jnp.where(phase == ph, g, goal)
-        goal = jnp.where(ds.via_active, ds.via, goal)
+            goal = jnp.where(now.phase == ph, g, goal)
+        return jnp.where(ds.via_active, ds.via, goal), true_carry_goal
 
-        # --- move the reference toward the goal at the operator's speed (paused: stay)
-        speed = kn.speed * jnp.where((phase == ALIGN) | (phase == LOWER if self.unload else False), 0.45, 1.0)
+    def _move_reference(self, ds: DemoState, now: _Now, goal):
+        """Moves the reference toward the goal at the operator's speed (paused: stays); returns
+        (p_ref, paused, ref_at_goal, via_active, err: the grasp site's distance to the goal)."""
+        phase = now.phase
+        speed = ds.knobs.speed * jnp.where((phase == ALIGN) | (phase == LOWER if self.unload else False), 0.45, 1.0)
         speed = jnp.where(ds.mistake_active, 0.6, speed)
         speed = jnp.where(phase == PUSH, 0.25, speed)
         step_len = speed / scene.CONTROL_HZ
@@ -292,76 +351,86 @@ class Demonstrator:
         p_ref = ds.p_ref + move * delta
         ref_at_goal = jnp.linalg.norm(goal - p_ref) < 1e-4
         via_active = ds.via_active & ~ref_at_goal
-        err = jnp.linalg.norm(goal - ee)
+        err = jnp.linalg.norm(goal - now.ee)
+        return p_ref, paused, ref_at_goal, via_active, err
 
-        # --- yaw: face the cube's sides while getting it; keep it while carrying
-        target_yaw = jnp.where(phase <= ALIGN, self._grasp_yaw(obs["cube_quat"][cube_i]), ds.yaw_ref)
+    def _yaw_ref(self, ds: DemoState, obs, phase):
+        """Faces the cube's sides while getting it; keeps the yaw while carrying."""
+        target_yaw = jnp.where(phase <= ALIGN, self._grasp_yaw(obs["cube_quat"][ds.cube]), ds.yaw_ref)
         target_yaw = jnp.where(phase == PUSH, np.pi / 2, target_yaw)
-        yaw_ref = ds.yaw_ref + jnp.clip(target_yaw - ds.yaw_ref, -0.06, 0.06)
+        return ds.yaw_ref + jnp.clip(target_yaw - ds.yaw_ref, -0.06, 0.06)
 
-        # --- the jaw: opened at once, closed at a gentle 0.12 m/s
+    def _jaw(self, ds: DemoState, phase):
+        """(commanded opening, whether a cube is being carried): opened at once, closed at a
+        gentle 0.12 m/s, opened when a planned slip is due."""
+        open_w = jnp.float32(scene.MAX_OPENING - 0.003)
         opening = (phase == REACH) | (phase == ALIGN) | (phase == RETREAT) | (phase == RELEASE if self.unload else False)
         grip = jnp.where(opening, open_w, ds.grip)
         closing = (phase == GRASP) | (phase == PUSH)
         grip = jnp.where(closing, jnp.maximum(ds.grip - 0.12 / scene.CONTROL_HZ, 0.0), grip)
         carrying = (phase == LIFT) | (phase == CARRY) | ((phase == LOWER) if self.unload else (phase == HOLD))
         slipping = (ds.drop_in == 0) & carrying
-        grip = jnp.where(slipping, open_w, grip)
+        return jnp.where(slipping, open_w, grip), carrying
 
-        # --- transitions
+    def _transitions(self, ds: DemoState, obs, now: _Now, ref_at_goal, err, carrying):
+        """The phase machine's step: (phase, steps in it, released, lost_steps, dropped)."""
+        phase, steps, ee, cube, held = now.phase, now.steps, now.ee, now.cube, now.held
         new_phase, new_steps = phase, steps
-        def go(cond, to, np_, ns_):
-            return jnp.where(cond, to, np_), jnp.where(cond, 0, ns_)
-
         reached = ref_at_goal & ~ds.via_active & (err < 0.012)
         # REACH -> ALIGN
-        new_phase, new_steps = go((phase == REACH) & reached & fail_push, PUSH, new_phase, new_steps)
-        new_phase, new_steps = go((phase == REACH) & reached & ~fail_push, ALIGN, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == REACH) & reached & now.fail_push, PUSH, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == REACH) & reached & ~now.fail_push, ALIGN, new_phase, new_steps)
         # ALIGN: a table hit recovers back to REACH; a push-away failure starts pushing.
         # the fingertips (2 cm below the grasp point) have struck the table, or time is up
         hit_done = ds.mistake_active & ((ee[2] < 0.021) | (steps > 25))
-        new_phase, new_steps = go((phase == ALIGN) & hit_done, REACH, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == ALIGN) & hit_done, REACH, new_phase, new_steps)
         aligned = (phase == ALIGN) & ~ds.mistake_active & ref_at_goal & (err < 0.006) & (obs["gripper_opening"][0] > 0.06)
-        new_phase, new_steps = go(aligned, GRASP, new_phase, new_steps)
+        new_phase, new_steps = _go(aligned, GRASP, new_phase, new_steps)
         # The cube moved away (knocked, or squeezed out), or alignment stalls: reach again.
         astray = (jnp.linalg.norm(cube[:2] + ds.offset - ee[:2]) > 0.04) & (ee[2] < cube[2] + 0.05)
         stalled = steps > 150
-        new_phase, new_steps = go((phase == ALIGN) & ~ds.mistake_active & (astray | stalled), REACH, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == ALIGN) & ~ds.mistake_active & (astray | stalled), REACH, new_phase, new_steps)
         # GRASP: held -> LIFT; closed on air -> retry (or give up)
         settled = steps >= 16
-        new_phase, new_steps = go((phase == GRASP) & settled & held, LIFT, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == GRASP) & settled & held, LIFT, new_phase, new_steps)
         missed = (phase == GRASP) & (steps >= 28) & ~held
-        new_phase, new_steps = go(missed & fail_miss, RETREAT, new_phase, new_steps)
-        new_phase, new_steps = go(missed & ~fail_miss, ALIGN, new_phase, new_steps)
+        new_phase, new_steps = _go(missed & now.fail_miss, RETREAT, new_phase, new_steps)
+        new_phase, new_steps = _go(missed & ~now.fail_miss, ALIGN, new_phase, new_steps)
         # LIFT -> CARRY
         lifted = (jnp.abs(ee[2] - self.lift_z) < 0.02) & ref_at_goal
         if not self.unload:
             lifted = lifted | obs["in_goal"]  # a regrasp next to the goal lifts straight into it
-        new_phase, new_steps = go((phase == LIFT) & lifted, CARRY, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == LIFT) & lifted, CARRY, new_phase, new_steps)
         if self.unload:
-            new_phase, new_steps = go((phase == CARRY) & reached, LOWER, new_phase, new_steps)
-            new_phase, new_steps = go((phase == LOWER) & ref_at_goal & (err < 0.008), RELEASE, new_phase, new_steps)
+            new_phase, new_steps = _go((phase == CARRY) & reached, LOWER, new_phase, new_steps)
+            new_phase, new_steps = _go((phase == LOWER) & ref_at_goal & (err < 0.008), RELEASE, new_phase, new_steps)
             released = (phase == RELEASE) & (ds.phase_steps > 12) & ref_at_goal & (err < 0.015)
         else:
             # Hold from the moment the cube is inside the goal region (when the task's success
             # counter starts), so the hold subtask is exactly the frames success waits for.
-            new_phase, new_steps = go((phase == CARRY) & obs["in_goal"] & ~fail_hold, HOLD, new_phase, new_steps)
+            new_phase, new_steps = _go((phase == CARRY) & obs["in_goal"] & ~now.fail_hold, HOLD, new_phase, new_steps)
             released = jnp.bool_(False)
         # hold_outside: at the hold point the operator stops, the cube still in the closed jaw.
         hold_phase = CARRY if self.unload else LIFT
-        new_phase, new_steps = go((phase == hold_phase) & fail_hold & reached, IDLE, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == hold_phase) & now.fail_hold & reached, IDLE, new_phase, new_steps)
         # Lost the cube while carrying it: regrasp (the failed attempt is a mistake segment, below).
         lost_steps = jnp.where(carrying & ~held, ds.lost_steps + 1, 0)
         dropped = carrying & (lost_steps >= 4)
-        new_phase, new_steps = go(dropped, REACH, new_phase, new_steps)
-        new_phase, new_steps = go((phase == PUSH) & (steps > 35) & ref_at_goal, RETREAT, new_phase, new_steps)
-        new_phase, new_steps = go((phase == RETREAT) & ((ref_at_goal & (err < 0.02)) | (steps > 90)), IDLE, new_phase, new_steps)
+        new_phase, new_steps = _go(dropped, REACH, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == PUSH) & (steps > 35) & ref_at_goal, RETREAT, new_phase, new_steps)
+        new_phase, new_steps = _go((phase == RETREAT) & ((ref_at_goal & (err < 0.02)) | (steps > 90)), IDLE, new_phase, new_steps)
+        return new_phase, new_steps, released, lost_steps, dropped
 
-        # --- per-attempt random events when entering a phase
-        entering = new_steps == 0
+    def _attempt_events(self, ds: DemoState, now: _Now, keys, new_phase, entering, yaw_ref, carrying, dropped,
+                        true_carry_goal):
+        """The per-attempt random events drawn on entering a phase (misgrasp offset, table hit,
+        planned slip, hold point): (knobs, align attempts, offset, mistake_active, drop_in,
+        hold_at, regrasping)."""
+        k_mis, k_off, k_drop, k_dropt, k_via = keys
+        kn, phase, ee = ds.knobs, now.phase, now.ee
         to_align = entering & (new_phase == ALIGN)
         attempts = ds.align_attempts + to_align.astype(jnp.int32)
-        misgrasp = to_align & ((jax.random.uniform(k_mis) < kn.misgrasp) | fail_miss) & (phase != GRASP)
+        misgrasp = to_align & ((jax.random.uniform(k_mis) < kn.misgrasp) | now.fail_miss) & (phase != GRASP)
         # Beside the cube, along the axis the fingers do not close on, so they meet air.
         side = jnp.where(jax.random.uniform(k_off) < 0.5, -1.0, 1.0)
         yaw_c = yaw_ref + np.pi / 2
@@ -381,63 +450,52 @@ class Demonstrator:
         y_edge = (scene.TARGET_CENTER[1] - scene.AREA_HALF[1]) if self.unload else (scene.GOAL_CENTER[1] - scene.GOAL_HALF[1])
         hold_pt = hold_pt.at[1].set(jnp.minimum(hold_pt[1], y_edge - 0.04)).at[2].set(true_carry_goal[2])
         if self.unload:
-            hold_at = jnp.where(to_carry & fail_hold, hold_pt, ds.hold_at)
+            hold_at = jnp.where(to_carry & now.fail_hold, hold_pt, ds.hold_at)
         else:
             h = jax.random.uniform(jax.random.fold_in(k_via, 2), (), minval=HOLD_HEIGHT[0], maxval=HOLD_HEIGHT[1])
             to_lift = entering & (new_phase == LIFT)
-            hold_at = jnp.where(to_lift & fail_hold, ds.p_ref.at[2].set(h), ds.hold_at)
+            hold_at = jnp.where(to_lift & now.fail_hold, ds.p_ref.at[2].set(h), ds.hold_at)
         # A slip is a failed attempt: a mistake segment from its detection until the cube is held again.
         regrasping = (ds.regrasping | dropped) & ~(entering & (new_phase == LIFT))
         drop_in = jnp.where(entering & (new_phase == REACH), -1, drop_in)
-        # unload: a released cube is placed; pick the next one
-        done_cubes = ds.done_cubes
-        cube_next = ds.cube
-        if self.unload:
-            done_cubes = done_cubes + released.astype(jnp.int32)
-            stop_now = released & fail_stop
-            all_done = done_cubes >= self.n_cubes
-            new_phase, new_steps = go(released & ~all_done & ~stop_now, REACH, new_phase, new_steps)
-            new_phase, new_steps = go(released & (all_done | stop_now), IDLE, new_phase, new_steps)
-            handled = ds.handled.at[ds.cube].set(ds.handled[ds.cube] | released)
-            nxt = self._next_cube(obs, ds.replace(handled=handled))
-            cube_next = jnp.where(released, nxt, ds.cube)
-            entering = new_steps == 0
-        else:
-            handled = ds.handled
-        new_ds = ds.replace(cube=cube_next, done_cubes=done_cubes, handled=handled)
-        free = entering & ((new_phase == REACH) | (new_phase == CARRY))
-        planned = self._enter_free_motion(new_ds, k_via, obs, jnp.where(new_phase == CARRY, true_carry_goal, self._reach_goal(obs, new_ds)))
-        via = jnp.where(free, planned.via, ds.via)
-        via_active = jnp.where(free, planned.via_active, via_active)
+        return kn, attempts, offset, mistake_active, drop_in, hold_at, regrasping
 
-        # --- hesitation pauses and tremor
-        start_pause = ~paused & (jax.random.uniform(k_pause) < kn.pause_prob) & (phase != GRASP)
-        pause_len = jax.random.randint(k_plen, (), kn.pause_lo, kn.pause_hi)
-        pause_left = jnp.where(start_pause, pause_len, jnp.maximum(ds.pause_left - 1, 0))
-        noise = 0.8 * ds.noise + 0.6 * kn.jitter * jax.random.normal(k_noise, (3,))
+    def _after_release(self, ds: DemoState, obs, now: _Now, released, new_phase, new_steps, entering):
+        """Unload: a released cube is placed; the operator picks the next one, or stops.  Returns
+        (done_cubes, cube, handled, phase, steps in it, entering a phase)."""
+        if not self.unload:
+            return ds.done_cubes, ds.cube, ds.handled, new_phase, new_steps, entering
+        done_cubes = ds.done_cubes + released.astype(jnp.int32)
+        stop_now = released & now.fail_stop
+        all_done = done_cubes >= self.n_cubes
+        new_phase, new_steps = _go(released & ~all_done & ~stop_now, REACH, new_phase, new_steps)
+        new_phase, new_steps = _go(released & (all_done | stop_now), IDLE, new_phase, new_steps)
+        handled = ds.handled.at[ds.cube].set(ds.handled[ds.cube] | released)
+        nxt = self._next_cube(obs, ds.replace(handled=handled))
+        cube_next = jnp.where(released, nxt, ds.cube)
+        return done_cubes, cube_next, handled, new_phase, new_steps, new_steps == 0
 
-        # --- IK on the commanded joints
-        target = p_ref + noise
-        rot = ik.top_down_rotation(yaw_ref)
-        q = ik.dls_step(self.chain, ds.q_cmd, target, rot)
-        q = ik.dls_step(self.chain, q, target, rot)
-        action = jnp.concatenate([q, grip[None]]).astype(jnp.float32)
-
+    def _stage(self, ds: DemoState, new_phase, done_cubes, released):
+        """The stage the state shows (failure phases keep the last one)."""
         stage = new_phase + (done_cubes * UNLOAD_PHASES if self.unload else 0)
         stage = jnp.where(new_phase >= PUSH, ds.stage, stage)
-        # Report the stage the state shows: a retreat undoes the approach (open jaw, high above),
-        # and a cube released for the last time has finished its release.
+        # A retreat undoes the approach (open jaw, high above), and a cube released for the last
+        # time has finished its release.
         stage = jnp.where(new_phase == RETREAT, done_cubes * (UNLOAD_PHASES if self.unload else 0) + REACH, stage)
         if self.unload:
             stage = jnp.where(released & (new_phase == IDLE), done_cubes * UNLOAD_PHASES + REACH, stage)
-        stage = jnp.minimum(stage, self.num_stages - 1)
-        failed = ds.failed | (new_phase == IDLE)
-        out = ds.replace(
-            rng=rng, knobs=kn, phase=new_phase, phase_steps=new_steps, done_cubes=done_cubes, handled=handled, cube=cube_next,
-            p_ref=p_ref, yaw_ref=yaw_ref, q_cmd=q, grip=grip, noise=noise, pause_left=pause_left,
-            via=via, via_active=via_active, offset=offset, align_attempts=attempts,
-            mistake_active=mistake_active, drop_in=drop_in, lost_steps=lost_steps, failed=failed, stage=stage,
-            hold_at=hold_at, regrasping=regrasping,
-        )
-        # The frame this action is taken at belongs to the phase the action serves.
-        return out, action, stage, mistake_active | regrasping
+        return jnp.minimum(stage, self.num_stages - 1)
+
+
+def _go(cond, to, phase, steps):
+    """A phase transition where `cond` holds: (phase `to`, 0 steps in it)."""
+    return jnp.where(cond, to, phase), jnp.where(cond, 0, steps)
+
+
+def _pause_and_tremor(ds: DemoState, kn: Knobs, paused, phase, k_pause, k_plen, k_noise):
+    """(hesitation steps left, the operator's tremor on the IK target: an OU process)."""
+    start_pause = ~paused & (jax.random.uniform(k_pause) < kn.pause_prob) & (phase != GRASP)
+    pause_len = jax.random.randint(k_plen, (), kn.pause_lo, kn.pause_hi)
+    pause_left = jnp.where(start_pause, pause_len, jnp.maximum(ds.pause_left - 1, 0))
+    noise = 0.8 * ds.noise + 0.6 * kn.jitter * jax.random.normal(k_noise, (3,))
+    return pause_left, noise
