@@ -55,6 +55,7 @@ from their "qpos" trace (`sarm_jax.envs.render`, MUJOCO_GL=egl).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable, Sequence
 
@@ -101,6 +102,124 @@ def _where(mask, new, old):
     return jax.tree.map(pick, new, old)
 
 
+def _executed_slice_checked(n_obs: int, n_act: int, max_steps: int, horizon: int | None,
+                            record: Sequence[str]) -> slice:
+    """The chunk's executed slice, once the rollout's sizes and recorded fields are checked."""
+    if n_obs < 1 or n_act < 1 or max_steps < 1:
+        raise PolicyRolloutError(
+            f"need n_obs, n_action_steps, max_steps >= 1, got {n_obs}, {n_act}, {max_steps}")
+    sl = executed_slice(n_obs, n_act)
+    if horizon is not None and sl.stop > horizon:
+        raise PolicyRolloutError(
+            f"a chunk of horizon {horizon} cannot hold {n_act} executed steps after {n_obs} observation steps "
+            f"(needs horizon >= {sl.stop})")
+    unknown = [r for r in record if r not in RECORDABLE]
+    if unknown:
+        raise PolicyRolloutError(f"cannot record {unknown}; recordable fields: {list(RECORDABLE)}")
+    return sl
+
+
+def _reset_where(env, nxt, mask):
+    """AutoReset's rule: a finished world draws its next episode from its own key chain and
+    keeps the terminal step's reward, done and success/truncation flags."""
+    fresh = jax.vmap(env.reset)(nxt.info["rng"])
+    info = _where(mask, fresh.info, nxt.info)
+    info["success"], info["truncation"] = nxt.info["success"], nxt.info["truncation"]
+    return nxt.replace(data=_where(mask, fresh.data, nxt.data), obs=_where(mask, fresh.obs, nxt.obs), info=info)
+
+
+def _check_policy(env, query: Callable, obs_fn: Callable, *, stateful: bool, n_obs: int, n_act: int, sl: slice,
+                  horizon: int | None, reset_keys, pstate0, params) -> None:
+    """Checks the chunks `query` returns, by shapes only (tracing, no computation), so a wrong
+    policy fails before any simulation."""
+    b, a_size = reset_keys.shape[0], env.action_size
+    if stateful and pstate0 is None:
+        raise PolicyRolloutError("a stateful act_fn needs pstate0 (leaves with a leading axis of B)")
+    obs = jax.eval_shape(lambda k: obs_fn(jax.vmap(env.reset)(k).obs), reset_keys)
+    hist = jax.ShapeDtypeStruct((b, n_obs) + obs.shape[1:], obs.dtype)
+    chunk = jax.eval_shape(lambda p, q, h, k: query(p, q, h, k)[1], params, pstate0, hist, reset_keys)
+    if chunk.shape[:1] != (b,) or len(chunk.shape) != 3 or chunk.shape[2] != a_size:
+        raise PolicyRolloutError(f"act_fn must return a chunk [B={b}, H, A={a_size}], got {chunk.shape}")
+    if chunk.shape[1] < sl.stop or (horizon is not None and chunk.shape[1] != horizon):
+        raise PolicyRolloutError(
+            f"act_fn returned chunks of horizon {chunk.shape[1]}; need "
+            f"{horizon if horizon is not None else f'>= {sl.stop}'} for n_obs={n_obs}, n_action_steps={n_act}")
+
+
+def _initial_carry(env, obs_fn: Callable, n_obs: int, n_act: int, reset_keys: jax.Array,
+                   pstate0: Any = None) -> dict:
+    """The rollout state before step 0: fresh episodes from `reset_keys`, empty queues."""
+    b = reset_keys.shape[0]
+    state = jax.vmap(env.reset)(reset_keys)
+    hist = jnp.repeat(obs_fn(state.obs)[:, None], n_obs, axis=1)
+    zf, zi, zb = jnp.zeros(b, jnp.float32), jnp.zeros(b, jnp.int32), jnp.zeros(b, bool)
+    return dict(
+        state=state, hist=hist, pstate=pstate0, pstate0=pstate0,
+        pkeys=jax.vmap(lambda k: jax.random.fold_in(k, POLICY_TAG))(reset_keys),
+        queue=jnp.zeros((b, n_act, env.action_size), jnp.float32), pos=jnp.full(b, n_act, jnp.int32),
+        n_query=zi, finished=zb, success=zb, truncated=zb, success_step=zi - 1, length=zi, ret=zf,
+        n_episodes=zi, n_successes=zi, n_queries=jnp.zeros((), jnp.int32), t=jnp.zeros((), jnp.int32),
+    )
+
+
+def _take_chunks(query: Callable, sl: slice, stateful: bool, params, c: dict, need) -> dict:
+    """Queries the policy for the whole batch; the worlds in `need` take the new chunk (and state)."""
+    rng = jax.vmap(jax.random.fold_in)(c["pkeys"], c["n_query"])
+    pstate, chunk = query(params, c["pstate"], c["hist"], rng)
+    exe = chunk[:, sl].astype(jnp.float32)
+    out = dict(c, queue=_where(need, exe, c["queue"]), pos=jnp.where(need, 0, c["pos"]),
+               n_query=c["n_query"] + need, n_queries=c["n_queries"] + 1)
+    if stateful:
+        out["pstate"] = _where(need, pstate, c["pstate"])
+    return out
+
+
+def _advance(c: dict, t, state, nxt, done, succ, resets, auto, *, gamma: float, obs_fn: Callable, n_obs: int,
+             n_act: int, stateful: bool) -> dict:
+    """The rollout state after step `t` from `state` to `nxt`: history, queue position, return and
+    first-episode statistics."""
+    first_end = done & ~c["finished"]
+    disc = jnp.float32(gamma) ** t.astype(jnp.float32)
+    new_state = _where(c["finished"] & ~auto, state, nxt)  # a stopped world holds its last state
+    fresh = obs_fn(new_state.obs)
+    hist = jnp.concatenate([c["hist"][:, 1:], fresh[:, None]], axis=1)
+    out = dict(
+        c, state=new_state, t=t + 1,
+        hist=jnp.where(resets[:, None, None], jnp.repeat(fresh[:, None], n_obs, axis=1), hist),
+        pos=jnp.where(resets, n_act, c["pos"] + 1),  # a reset flushes the queue
+        ret=c["ret"] + jnp.where(c["finished"], 0.0, disc * nxt.reward),
+        finished=c["finished"] | done,
+        success=c["success"] | (first_end & succ),
+        truncated=c["truncated"] | (first_end & ~succ),
+        success_step=jnp.where(first_end & succ, t + 1, c["success_step"]),
+        length=jnp.where(c["finished"], c["length"], t + 1),
+        n_episodes=c["n_episodes"] + done, n_successes=c["n_successes"] + (done & succ),
+    )
+    if stateful:
+        out["pstate"] = _where(resets, c["pstate0"], c["pstate"])
+    return out
+
+
+def _recorded(record: Sequence[str], kw: int, c: dict, state, nxt, action, done, succ, live) -> dict:
+    """The step's fields of `record`, of the first `kw` worlds."""
+    rec = {}
+    for name in record:
+        if name == "obs":
+            v = c["hist"][:, -1]
+        elif name == "action":
+            v = action
+        elif name == "qpos":
+            v = state.data.qpos
+        elif name == "new_chunk":
+            v = c["pos"] == 0
+        else:
+            v = {"reward": nxt.reward, "done": done, "success": succ,
+                 "truncation": nxt.info["truncation"]}[name]
+            v = jnp.where(live, v, jnp.zeros_like(v))
+        rec[name] = v[:kw]
+    return rec
+
+
 def make_policy_rollout(env, act_fn: Callable, *, n_obs: int, n_action_steps: int, max_steps: int,
                         horizon: int | None = None, stateful: bool = False, with_params: bool = False,
                         gamma: float = GAMMA, obs_fn: Callable = low_dim, record: Sequence[str] = (),
@@ -124,17 +243,7 @@ def make_policy_rollout(env, act_fn: Callable, *, n_obs: int, n_action_steps: in
     the simulator state before the action (for rendering).
     """
     n_obs, n_act, max_steps = int(n_obs), int(n_action_steps), int(max_steps)
-    if n_obs < 1 or n_act < 1 or max_steps < 1:
-        raise PolicyRolloutError(
-            f"need n_obs, n_action_steps, max_steps >= 1, got {n_obs}, {n_act}, {max_steps}")
-    sl = executed_slice(n_obs, n_act)
-    if horizon is not None and sl.stop > horizon:
-        raise PolicyRolloutError(
-            f"a chunk of horizon {horizon} cannot hold {n_act} executed steps after {n_obs} observation steps "
-            f"(needs horizon >= {sl.stop})")
-    unknown = [r for r in record if r not in RECORDABLE]
-    if unknown:
-        raise PolicyRolloutError(f"cannot record {unknown}; recordable fields: {list(RECORDABLE)}")
+    sl = _executed_slice_checked(n_obs, n_act, max_steps, horizon, record)
     record = tuple(record)
 
     def query(params, pstate, hist, rng):
@@ -142,60 +251,18 @@ def make_policy_rollout(env, act_fn: Callable, *, n_obs: int, n_action_steps: in
         out = act_fn(*args)
         return out if stateful else (pstate, out)
 
-    def reset_where(nxt, mask):
-        # AutoReset's rule: a finished world draws its next episode from its own key chain and
-        # keeps the terminal step's reward, done and success/truncation flags.
-        fresh = jax.vmap(env.reset)(nxt.info["rng"])
-        info = _where(mask, fresh.info, nxt.info)
-        info["success"], info["truncation"] = nxt.info["success"], nxt.info["truncation"]
-        return nxt.replace(data=_where(mask, fresh.data, nxt.data), obs=_where(mask, fresh.obs, nxt.obs), info=info)
-
-    def check_policy(reset_keys, pstate0, params):
-        # Shapes only (tracing, no computation), so a wrong policy fails before any simulation.
-        b, a_size = reset_keys.shape[0], env.action_size
-        if stateful and pstate0 is None:
-            raise PolicyRolloutError("a stateful act_fn needs pstate0 (leaves with a leading axis of B)")
-        obs = jax.eval_shape(lambda k: obs_fn(jax.vmap(env.reset)(k).obs), reset_keys)
-        hist = jax.ShapeDtypeStruct((b, n_obs) + obs.shape[1:], obs.dtype)
-        chunk = jax.eval_shape(lambda p, q, h, k: query(p, q, h, k)[1], params, pstate0, hist, reset_keys)
-        if chunk.shape[:1] != (b,) or len(chunk.shape) != 3 or chunk.shape[2] != a_size:
-            raise PolicyRolloutError(f"act_fn must return a chunk [B={b}, H, A={a_size}], got {chunk.shape}")
-        if chunk.shape[1] < sl.stop or (horizon is not None and chunk.shape[1] != horizon):
-            raise PolicyRolloutError(
-                f"act_fn returned chunks of horizon {chunk.shape[1]}; need "
-                f"{horizon if horizon is not None else f'>= {sl.stop}'} for n_obs={n_obs}, n_action_steps={n_act}")
-
-    def init(reset_keys: jax.Array, pstate0: Any = None) -> dict:
-        """The rollout state before step 0: fresh episodes from `reset_keys`, empty queues."""
-        b = reset_keys.shape[0]
-        state = jax.vmap(env.reset)(reset_keys)
-        hist = jnp.repeat(obs_fn(state.obs)[:, None], n_obs, axis=1)
-        zf, zi, zb = jnp.zeros(b, jnp.float32), jnp.zeros(b, jnp.int32), jnp.zeros(b, bool)
-        return dict(
-            state=state, hist=hist, pstate=pstate0, pstate0=pstate0,
-            pkeys=jax.vmap(lambda k: jax.random.fold_in(k, POLICY_TAG))(reset_keys),
-            queue=jnp.zeros((b, n_act, env.action_size), jnp.float32), pos=jnp.full(b, n_act, jnp.int32),
-            n_query=zi, finished=zb, success=zb, truncated=zb, success_step=zi - 1, length=zi, ret=zf,
-            n_episodes=zi, n_successes=zi, n_queries=jnp.zeros((), jnp.int32), t=jnp.zeros((), jnp.int32),
-        )
+    init = functools.partial(_initial_carry, env, obs_fn, n_obs, n_act)
 
     def run(reset_keys: jax.Array, pstate0: Any = None, auto_reset: Any = False, params: Any = None,
             carry: dict | None = None):
-        check_policy(reset_keys, pstate0 if carry is None else carry["pstate0"], params)
+        _check_policy(env, query, obs_fn, stateful=stateful, n_obs=n_obs, n_act=n_act, sl=sl, horizon=horizon,
+                      reset_keys=reset_keys, pstate0=pstate0 if carry is None else carry["pstate0"], params=params)
         c0 = init(reset_keys, pstate0) if carry is None else carry
         b = reset_keys.shape[0]
         kw = b if record_worlds is None else min(int(record_worlds), b)
         auto = jnp.asarray(auto_reset, bool)
-
-        def take_chunks(c, need):
-            rng = jax.vmap(jax.random.fold_in)(c["pkeys"], c["n_query"])
-            pstate, chunk = query(params, c["pstate"], c["hist"], rng)
-            exe = chunk[:, sl].astype(jnp.float32)
-            out = dict(c, queue=_where(need, exe, c["queue"]), pos=jnp.where(need, 0, c["pos"]),
-                       n_query=c["n_query"] + need, n_queries=c["n_queries"] + 1)
-            if stateful:
-                out["pstate"] = _where(need, pstate, c["pstate"])
-            return out
+        take_chunks = functools.partial(_take_chunks, query, sl, stateful, params)
+        reset_where = functools.partial(_reset_where, env)
 
         def body(c, _):
             t = c["t"]
@@ -209,41 +276,9 @@ def make_policy_rollout(env, act_fn: Callable, *, n_obs: int, n_action_steps: in
             done, succ = nxt.done & live, nxt.info["success"]
             resets = done & auto
             nxt = jax.lax.cond(jnp.any(resets), reset_where, lambda n, _: n, nxt, resets)
-            first_end = done & ~c["finished"]
-            disc = jnp.float32(gamma) ** t.astype(jnp.float32)
-            new_state = _where(c["finished"] & ~auto, state, nxt)  # a stopped world holds its last state
-            fresh = obs_fn(new_state.obs)
-            hist = jnp.concatenate([c["hist"][:, 1:], fresh[:, None]], axis=1)
-            out = dict(
-                c, state=new_state, t=t + 1,
-                hist=jnp.where(resets[:, None, None], jnp.repeat(fresh[:, None], n_obs, axis=1), hist),
-                pos=jnp.where(resets, n_act, c["pos"] + 1),  # a reset flushes the queue
-                ret=c["ret"] + jnp.where(c["finished"], 0.0, disc * nxt.reward),
-                finished=c["finished"] | done,
-                success=c["success"] | (first_end & succ),
-                truncated=c["truncated"] | (first_end & ~succ),
-                success_step=jnp.where(first_end & succ, t + 1, c["success_step"]),
-                length=jnp.where(c["finished"], c["length"], t + 1),
-                n_episodes=c["n_episodes"] + done, n_successes=c["n_successes"] + (done & succ),
-            )
-            if stateful:
-                out["pstate"] = _where(resets, c["pstate0"], c["pstate"])
-            rec = {}
-            for name in record:
-                if name == "obs":
-                    v = c["hist"][:, -1]
-                elif name == "action":
-                    v = action
-                elif name == "qpos":
-                    v = state.data.qpos
-                elif name == "new_chunk":
-                    v = c["pos"] == 0
-                else:
-                    v = {"reward": nxt.reward, "done": done, "success": succ,
-                         "truncation": nxt.info["truncation"]}[name]
-                    v = jnp.where(live, v, jnp.zeros_like(v))
-                rec[name] = v[:kw]
-            return out, rec
+            out = _advance(c, t, state, nxt, done, succ, resets, auto, gamma=gamma, obs_fn=obs_fn, n_obs=n_obs,
+                           n_act=n_act, stateful=stateful)
+            return out, _recorded(record, kw, c, state, nxt, action, done, succ, live)
 
         c, trace = jax.lax.scan(body, c0, None, length=max_steps)
         trace = {k: jnp.swapaxes(v, 0, 1) for k, v in trace.items()}
