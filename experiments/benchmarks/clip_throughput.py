@@ -101,7 +101,7 @@ def _bench_cache(spec, params, args, s: int) -> None:
               f" batch packing, host-to-device copies and float16 memmap writes included)", flush=True)
 
 
-def main(argv=None) -> int:
+def _parse_args(argv) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch-sizes", default="256,1024,2048")
     ap.add_argument("--dtypes", default="bfloat16,float32")
@@ -118,13 +118,12 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-frames", type=int, default=1000, help="frames per cache-benchmark episode")
     ap.add_argument("--cache-batch", type=int, default=1024)
     ap.add_argument("--cache-dtype", default="bfloat16")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    start = time.perf_counter()
-    dev = jax.devices()[0]
-    print(f"device: {dev.platform} {dev.device_kind} x{jax.device_count()} | jax {jax.__version__}"
-          f" | default matmul precision {jax.config.jax_default_matmul_precision}", flush=True)
-    if args.tiny:
+
+def _image_tower(tiny: bool):
+    """(spec, params on the device) of a random CLIP ViT-B/32, or of a tiny CLIP."""
+    if tiny:
         import transformers
 
         cfg = transformers.CLIPConfig(
@@ -136,16 +135,28 @@ def main(argv=None) -> int:
     else:
         cfg = C.vit_b32_config()
     spec = C.CLIPSpec.from_hf(cfg)
-    params = jax.device_put(C.init_params(spec, seed=0, towers="image"))
-    s = spec.vision.image_size
-    print(f"model: {'tiny CLIP' if args.tiny else 'CLIP ViT-B/32'} image tower, {s}x{s}, random weights", flush=True)
+    return spec, jax.device_put(C.init_params(spec, seed=0, towers="image"))
 
+
+def _encode_fn(enc, inp: str, b: int, s: int, large: tuple[int, int] | None, key):
+    """(the jitted encoder of one row, its input): the towers on pixels, or uint8 frames to embeddings."""
+    if inp == "pixels":
+        x = jax.random.normal(key, (b, s, s, 3), jnp.float32).astype(enc.dtype)
+        model = enc.model
+        return jax.jit(lambda p, x: model.apply({"params": p}, x, method=C.CLIPModel.encode_image)), x
+    h, w = (s, s) if inp == "uint8" else large
+    return enc.image_fn(), jax.random.bits(key, (b, h, w, 3), jnp.uint8)
+
+
+def _bench_rows(args, spec, params, start: float):
+    """Times every dtype x input x batch row within the budget: (rows (dtype, input, batch,
+    images/s), rows skipped, uint8 embeddings of 64 images per dtype)."""
+    s = spec.vision.image_size
     batches = [int(b) for b in args.batch_sizes.split(",") if b]
     fp32_batches = [int(b) for b in args.fp32_batch_sizes.split(",") if b]
     large_batches = [int(b) for b in args.large_batch_sizes.split(",") if b]
     inputs = [i for i in args.inputs.split(",") if i]
     large = _parse_size(args.large) if args.large else None
-
     rows: list[tuple[str, str, int, float]] = []
     skipped: list[str] = []
     embeds: dict[str, np.ndarray] = {}
@@ -166,14 +177,7 @@ def main(argv=None) -> int:
                 skipped.append(f"{label} batch {b}")
                 continue
             try:
-                if inp == "pixels":
-                    x = jax.random.normal(key, (b, s, s, 3), jnp.float32).astype(dtype)
-                    model = enc.model
-                    fn = jax.jit(lambda p, x: model.apply({"params": p}, x, method=C.CLIPModel.encode_image))
-                else:
-                    h, w = (s, s) if inp == "uint8" else large
-                    x = jax.random.bits(key, (b, h, w, 3), jnp.uint8)
-                    fn = enc.image_fn()
+                fn, x = _encode_fn(enc, inp, b, s, large, key)
                 first, per = _time(fn, (enc.params, x), args.iters, args.warmup)
             except Exception as e:  # report and go on: e.g. out of memory at a large batch
                 msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
@@ -185,6 +189,19 @@ def main(argv=None) -> int:
                   f" compile+first {first:5.1f} s)", flush=True)
             if inp == "uint8" and f"{dtype_name}" not in embeds:
                 embeds[dtype_name] = np.asarray(fn(enc.params, x[:64]))
+    return rows, skipped, embeds
+
+
+def main(argv=None) -> int:
+    args = _parse_args(argv)
+    start = time.perf_counter()
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} {dev.device_kind} x{jax.device_count()} | jax {jax.__version__}"
+          f" | default matmul precision {jax.config.jax_default_matmul_precision}", flush=True)
+    spec, params = _image_tower(args.tiny)
+    s = spec.vision.image_size
+    print(f"model: {'tiny CLIP' if args.tiny else 'CLIP ViT-B/32'} image tower, {s}x{s}, random weights", flush=True)
+    rows, skipped, embeds = _bench_rows(args, spec, params, start)
 
     if args.cache_episodes:
         _bench_cache(spec, params, args, s)

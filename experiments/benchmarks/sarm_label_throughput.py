@@ -466,9 +466,135 @@ def _walls(run: dict) -> str:
     return ", ".join(f"{t:.2f}" for t in run["all_wall_s"])
 
 
-def bench_dataset(args, budget: Budget) -> dict:
+def _bench_setup(args, work: Path, batch: int):
+    """The random CLIP directory and the SARM model to label with: (clip_dir, model, learner)."""
+    from sarm_jax.reward.sarm_learner import count_params
+
+    t0 = time.perf_counter()
+    clip_dir = write_clip_dir(work / "clip", args.clip, args.seed)
+    model, learner = make_reward_model(args, clip_dir)
+    n_params = count_params(learner.params)
+    print(f"setup: random {args.clip} CLIP at {clip_dir} + SARM {args.layers} layers x {args.d_model}"
+          f" ({n_params / 1e6:.1f}M params, stage + subtask), {model.spec.observation_steps + 1} frames at gap"
+          f" {model.spec.frame_gap}, heads {list(model.protocols)}, label batch {batch}, model dtype {args.dtype}"
+          f" ({time.perf_counter() - t0:.1f} s)", flush=True)
+    return clip_dir, model, learner
+
+
+def _bench_datasets(args, budget: Budget, work: Path):
+    """The warm-up dataset, and the main one where the budget leaves time to write it (else None)."""
+    t0 = time.perf_counter()
+    warm = write_bench_dataset(work / "warm", episodes=args.warmup_episodes, frames=args.frames,
+                               image_size=args.image_size, state_dim=args.state_dim, seed=args.seed + 1,
+                               prefix="warm")
+    write_rate = args.warmup_episodes * args.frames / (time.perf_counter() - t0)
+    n_warm = args.warmup_episodes * args.frames
+    n_main = args.episodes * args.frames
+    projected = n_main / write_rate
+    main = None
+    if budget.seconds <= 0 or budget.elapsed() + 1.5 * projected < budget.seconds:
+        t0 = time.perf_counter()
+        main = write_bench_dataset(work / "data", episodes=args.episodes, frames=args.frames,
+                                   image_size=args.image_size, state_dim=args.state_dim, seed=args.seed)
+        print(f"wrote (untimed) {args.episodes} x {args.frames} frames of {args.image_size}x{args.image_size}"
+              f" in {time.perf_counter() - t0:.1f} s, plus a warm-up dataset of {n_warm} frames", flush=True)
+    else:
+        budget.skipped.append(f"the main dataset (writing it would take ~{projected:.0f} s)")
+    return warm, main
+
+
+def _probes(args, clip_dir: Path, main) -> dict:
+    """The optional figures of the pipeline's parts: CLIP alone, host-to-device copies, decoding."""
+    res = {}
+    if args.clip_probe:
+        for b in (512, 1024):  # build_cache's default batch, and twice it
+            res.update(clip_only(clip_dir, b, args.image_size))
+    if args.h2d_probe:
+        res.update(h2d_probe(512, args.image_size))
+    if main is not None and (args.decode_threads or args.decode_processes):
+        res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x],
+                               [int(x) for x in args.decode_processes.split(",") if x]))
+    return res
+
+
+def _label_runs(args, budget: Budget, model, learner, warm, main, batch: int) -> dict:
+    """The fastest label_dataset run of each case the budget allows (cold, warm_encode,
+    warm_cached on the warm-up dataset; encode, cached on the main one), with every run's wall
+    clock in "all_wall_s"."""
     from sarm_jax.data.embeddings import default_cache_root
 
+    runs = {}
+    plan = [("cold", warm), ("warm_encode", warm), ("warm_cached", warm)]
+    if main is not None:
+        plan += [("encode", main), ("cached", main)]
+    for tag, ds in plan:
+        if not budget.allows(f"label_dataset {tag}"):
+            continue
+        # Every call is short next to its fixed costs: the fastest of a few runs keeps
+        # the two-point steady figure from being noise.  Encode runs start without a
+        # cache each time (the main dataset has none before its first).
+        if tag.endswith("cached"):
+            tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)
+                     for _ in range(args.cached_repeats)]
+        elif tag == "cold":
+            tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)]
+        else:
+            tries = []
+            for i in range(args.encode_repeats):
+                shutil.rmtree(default_cache_root(ds), ignore_errors=True)
+                profile = args.cprofile if tag == "encode" and i == 0 else ""
+                tries.append(timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, profile))
+        runs[tag] = min(tries, key=lambda r: r["wall_s"])
+        runs[tag]["all_wall_s"] = [r["wall_s"] for r in tries]
+    return runs
+
+
+def _report_case(res: dict, case: str, what: str, r: dict, w: dict | None, heads: int) -> None:
+    """Prints and records (in `res`) the figures of the `case` run `r` ("encode" or "cached")
+    and, against its warm-up run `w`, the two-point steady rate."""
+    n = r["frames"]
+    res.update({"frames": n, f"{case}_wall_s": r["wall_s"], f"{case}_frames_per_s": _rate(n, r["wall_s"]),
+                f"{case}_frames_per_s_per_head": _rate(n * heads, r["wall_s"]),
+                f"{case}_label_loop_s": r["label_loop_s"], f"{case}_encoded_frames": r["encoded_frames"],
+                f"{case}_labels": str(r["labels"])})
+    print(f"({'a' if case == 'encode' else 'b'}) {case:6s} end-to-end: {_rate(n, r['wall_s']):9,.0f} dataset frames/s"
+          f" ({_rate(n * heads, r['wall_s']):9,.0f} per head); label_dataset wall clock {r['wall_s']:.2f} s"
+          f" for {n:,} frames: {what}, with the call's fixed costs", flush=True)
+    if w is not None and r["wall_s"] > w["wall_s"]:
+        steady = (n - w["frames"]) / (r["wall_s"] - w["wall_s"])
+        overhead = w["wall_s"] - w["frames"] / steady
+        median = _steady_of_medians(r, w)
+        res.update({f"{case}_steady_frames_per_s": steady, f"{case}_steady_frames_per_s_per_head": steady * heads,
+                    f"{case}_fixed_s": overhead, f"{case}_steady_median_frames_per_s": median,
+                    f"{case}_all_wall_s": r["all_wall_s"], f"warm_{case}_all_wall_s": w["all_wall_s"]})
+        print(f"({'a' if case == 'encode' else 'b'}) {case:6s} steady:     {steady:9,.0f} dataset frames/s"
+              f" ({steady * heads:9,.0f} per head) = ({n:,} - {w['frames']:,}) frames / ({r['wall_s']:.2f} -"
+              f" {w['wall_s']:.2f}) s of wall clock, the fastest of {_walls(r)} and of {_walls(w)} s;"
+              f" fixed cost per call {overhead:.2f} s; from the medians {median:,.0f}", flush=True)
+    loop = r["label_loop_s"] + r["label_during_build_s"]
+    res[f"{case}_label_during_build_s"] = r["label_during_build_s"]
+    res[f"{case}_frames_during_build"] = r["frames_during_build"]
+    print(f"    label json 'seconds' (labelling loop alone, both heads, incl. tracing the predict function):"
+          f" {loop:.2f} s = {_rate(n, loop):,.0f} dataset frames/s ({_rate(n * heads, loop):,.0f} per head)",
+          flush=True)
+    if r["frames_during_build"]:
+        print(f"    of which during the cache build (a background thread, overlapped with it):"
+              f" {r['frames_during_build']:,} frames in {r['label_during_build_s']:.2f} s; after it"
+              f" {r['label_loop_s']:.2f} s", flush=True)
+    if case == "encode":
+        bs = r["build_stats"]
+        res.update(cache_build_s=bs["seconds"], cache_build_frames_per_s=bs["frames_per_s"])
+        print(f"    cache build_stats: {bs['encoded_frames']:,} frames encoded in {bs['seconds']:.2f} s ="
+              f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing);"
+              f" main thread waited {bs.get('decode_wait_s', float('nan')):.2f} s for decoded episodes"
+              f" ({bs.get('prefetch', '?')} decode {bs.get('decode', '?')}, {os.cpu_count()} CPUs) and"
+              f" spent {bs.get('encode_s', float('nan')):.2f} s in encoder calls", flush=True)
+    else:
+        print(f"    cache untouched by this call: {not r['cache_rebuilt']} (frames encoded: {r['encoded_frames']})",
+              flush=True)
+
+
+def bench_dataset(args, budget: Budget) -> dict:
     own_tmp = not args.workdir
     base = Path(tempfile.mkdtemp(prefix="sarm_label_bench_")) if own_tmp else Path(args.workdir).expanduser()
     work = base / "sarm_label_bench"
@@ -478,118 +604,23 @@ def bench_dataset(args, budget: Budget) -> dict:
     batch = _batches(args)[0]
     res: dict = {"frames": 0}
     try:
-        t0 = time.perf_counter()
-        clip_dir = write_clip_dir(work / "clip", args.clip, args.seed)
-        model, learner = make_reward_model(args, clip_dir)
-        from sarm_jax.reward.sarm_learner import count_params
-
-        n_params = count_params(learner.params)
-        print(f"setup: random {args.clip} CLIP at {clip_dir} + SARM {args.layers} layers x {args.d_model}"
-              f" ({n_params / 1e6:.1f}M params, stage + subtask), {model.spec.observation_steps + 1} frames at gap"
-              f" {model.spec.frame_gap}, heads {list(model.protocols)}, label batch {batch}, model dtype {args.dtype}"
-              f" ({time.perf_counter() - t0:.1f} s)", flush=True)
-        t0 = time.perf_counter()
-        warm = write_bench_dataset(work / "warm", episodes=args.warmup_episodes, frames=args.frames,
-                                   image_size=args.image_size, state_dim=args.state_dim, seed=args.seed + 1,
-                                   prefix="warm")
-        write_rate = args.warmup_episodes * args.frames / (time.perf_counter() - t0)
-        n_warm = args.warmup_episodes * args.frames
-        n_main = args.episodes * args.frames
-        projected = n_main / write_rate
-        main = None
-        if budget.seconds <= 0 or budget.elapsed() + 1.5 * projected < budget.seconds:
-            t0 = time.perf_counter()
-            main = write_bench_dataset(work / "data", episodes=args.episodes, frames=args.frames,
-                                       image_size=args.image_size, state_dim=args.state_dim, seed=args.seed)
-            print(f"wrote (untimed) {args.episodes} x {args.frames} frames of {args.image_size}x{args.image_size}"
-                  f" in {time.perf_counter() - t0:.1f} s, plus a warm-up dataset of {n_warm} frames", flush=True)
-        else:
-            budget.skipped.append(f"the main dataset (writing it would take ~{projected:.0f} s)")
-        if args.clip_probe:
-            for b in (512, 1024):  # build_cache's default batch, and twice it
-                res.update(clip_only(clip_dir, b, args.image_size))
-        if args.h2d_probe:
-            res.update(h2d_probe(512, args.image_size))
-        if main is not None and (args.decode_threads or args.decode_processes):
-            res.update(decode_only(main, [int(x) for x in args.decode_threads.split(",") if x],
-                                   [int(x) for x in args.decode_processes.split(",") if x]))
+        clip_dir, model, learner = _bench_setup(args, work, batch)
+        warm, main = _bench_datasets(args, budget, work)
+        res.update(_probes(args, clip_dir, main))
         cc_dir = work / "jax_cache" if args.compile_cache else None
         with persistent_compile_cache(cc_dir):
-            runs = {}
-            plan = [("cold", warm), ("warm_encode", warm), ("warm_cached", warm)]
-            if main is not None:
-                plan += [("encode", main), ("cached", main)]
-            for tag, ds in plan:
-                if not budget.allows(f"label_dataset {tag}"):
-                    continue
-                # Every call is short next to its fixed costs: the fastest of a few runs keeps
-                # the two-point steady figure from being noise.  Encode runs start without a
-                # cache each time (the main dataset has none before its first).
-                if tag.endswith("cached"):
-                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)
-                             for _ in range(args.cached_repeats)]
-                elif tag == "cold":
-                    tries = [timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose)]
-                else:
-                    tries = []
-                    for i in range(args.encode_repeats):
-                        shutil.rmtree(default_cache_root(ds), ignore_errors=True)
-                        profile = args.cprofile if tag == "encode" and i == 0 else ""
-                        tries.append(timed_label(model, learner, ds, f"bench_{tag}", batch, args.verbose, profile))
-                runs[tag] = min(tries, key=lambda r: r["wall_s"])
-                runs[tag]["all_wall_s"] = [r["wall_s"] for r in tries]
+            runs = _label_runs(args, budget, model, learner, warm, main, batch)
         heads = len(model.protocols)
         res["heads"] = heads
         if "cold" in runs:
             r = runs["cold"]
             res["first_call_s"] = r["wall_s"]
-            print(f"first call (warm-up dataset, {n_warm} frames, compiles CLIP + both models): {r['wall_s']:.2f} s",
-                  flush=True)
+            print(f"first call (warm-up dataset, {args.warmup_episodes * args.frames} frames, compiles CLIP + both"
+                  f" models): {r['wall_s']:.2f} s", flush=True)
         for case, what in (("encode", "decode + CLIP encoding of each frame once + cache write + labelling, both heads"),
                            ("cached", "labelling from the embedding cache, both heads")):
-            if case not in runs:
-                continue
-            r, w = runs[case], runs.get(f"warm_{case}")
-            n = r["frames"]
-            res.update({"frames": n, f"{case}_wall_s": r["wall_s"], f"{case}_frames_per_s": _rate(n, r["wall_s"]),
-                        f"{case}_frames_per_s_per_head": _rate(n * heads, r["wall_s"]),
-                        f"{case}_label_loop_s": r["label_loop_s"], f"{case}_encoded_frames": r["encoded_frames"],
-                        f"{case}_labels": str(r["labels"])})
-            print(f"({'a' if case == 'encode' else 'b'}) {case:6s} end-to-end: {_rate(n, r['wall_s']):9,.0f} dataset frames/s"
-                  f" ({_rate(n * heads, r['wall_s']):9,.0f} per head); label_dataset wall clock {r['wall_s']:.2f} s"
-                  f" for {n:,} frames: {what}, with the call's fixed costs", flush=True)
-            if w is not None and r["wall_s"] > w["wall_s"]:
-                steady = (n - w["frames"]) / (r["wall_s"] - w["wall_s"])
-                overhead = w["wall_s"] - w["frames"] / steady
-                median = _steady_of_medians(r, w)
-                res.update({f"{case}_steady_frames_per_s": steady, f"{case}_steady_frames_per_s_per_head": steady * heads,
-                            f"{case}_fixed_s": overhead, f"{case}_steady_median_frames_per_s": median,
-                            f"{case}_all_wall_s": r["all_wall_s"], f"warm_{case}_all_wall_s": w["all_wall_s"]})
-                print(f"({'a' if case == 'encode' else 'b'}) {case:6s} steady:     {steady:9,.0f} dataset frames/s"
-                      f" ({steady * heads:9,.0f} per head) = ({n:,} - {w['frames']:,}) frames / ({r['wall_s']:.2f} -"
-                      f" {w['wall_s']:.2f}) s of wall clock, the fastest of {_walls(r)} and of {_walls(w)} s;"
-                      f" fixed cost per call {overhead:.2f} s; from the medians {median:,.0f}", flush=True)
-            loop = r["label_loop_s"] + r["label_during_build_s"]
-            res[f"{case}_label_during_build_s"] = r["label_during_build_s"]
-            res[f"{case}_frames_during_build"] = r["frames_during_build"]
-            print(f"    label json 'seconds' (labelling loop alone, both heads, incl. tracing the predict function):"
-                  f" {loop:.2f} s = {_rate(n, loop):,.0f} dataset frames/s ({_rate(n * heads, loop):,.0f} per head)",
-                  flush=True)
-            if r["frames_during_build"]:
-                print(f"    of which during the cache build (a background thread, overlapped with it):"
-                      f" {r['frames_during_build']:,} frames in {r['label_during_build_s']:.2f} s; after it"
-                      f" {r['label_loop_s']:.2f} s", flush=True)
-            if case == "encode":
-                bs = r["build_stats"]
-                res.update(cache_build_s=bs["seconds"], cache_build_frames_per_s=bs["frames_per_s"])
-                print(f"    cache build_stats: {bs['encoded_frames']:,} frames encoded in {bs['seconds']:.2f} s ="
-                      f" {bs['frames_per_s']:,.0f} frames/s (decode + CLIP + float16 memmap writes, incl. tracing);"
-                      f" main thread waited {bs.get('decode_wait_s', float('nan')):.2f} s for decoded episodes"
-                      f" ({bs.get('prefetch', '?')} decode {bs.get('decode', '?')}, {os.cpu_count()} CPUs) and"
-                      f" spent {bs.get('encode_s', float('nan')):.2f} s in encoder calls", flush=True)
-            else:
-                print(f"    cache untouched by this call: {not r['cache_rebuilt']} (frames encoded: {r['encoded_frames']})",
-                      flush=True)
+            if case in runs:
+                _report_case(res, case, what, runs[case], runs.get(f"warm_{case}"), heads)
         for case, target in (("cached", TARGET_CACHED), ("encode", TARGET_ENCODED)):
             key = f"{case}_steady_frames_per_s" if f"{case}_steady_frames_per_s" in res else f"{case}_frames_per_s"
             if key in res:
