@@ -1,9 +1,12 @@
 """The import graph of sarm_jax/, read from the source (ast): each subpackage or top-level module
 (a "room") stands on a floor, imports only from its own floor or lower ones, and no rooms import
-each other in a circle.  Imports inside functions count: a lazy import is still a dependency."""
+each other in a circle.  Imports inside functions count: a lazy import is still a dependency.
+The same source walk keeps every function of sarm_jax/, configs/ and experiments/ within
+`MAX_FUNCTION_LINES`."""
 
 import ast
 from pathlib import Path
+from typing import Iterator
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "sarm_jax"
@@ -29,6 +32,8 @@ FLOOR = {room: level for level, rooms in enumerate(FLOORS) for room in rooms}
 # configs/ is not among them yet: reward/compat.py reads the common reward config's defaults
 # from it, and jobs/raql_pretrain.py a dataset entry of configs/policy_sim.py.
 OUTSIDE = ("experiments", "tests", "launch")
+# A longer function is split into named steps; lines run from `def` to the end, docstring included.
+MAX_FUNCTION_LINES = 80
 
 
 def module_name(path: Path) -> str:
@@ -60,12 +65,17 @@ def room(module: str) -> str | None:
     return parts[1] if len(parts) > 1 else None
 
 
+def parsed(top: Path) -> Iterator[tuple[Path, ast.AST]]:
+    """(path, syntax tree) of every module under `top`."""
+    for path in sorted(top.rglob("*.py")):
+        yield path, ast.parse(path.read_text(), str(path))
+
+
 def imports() -> list[tuple[str, int, str]]:
     """(importing module, line, imported module) for every import of every module of sarm_jax."""
     out = []
-    for path in sorted(PACKAGE.rglob("*.py")):
+    for path, tree in parsed(PACKAGE):
         module = module_name(path)
-        tree = ast.parse(path.read_text(), str(path))
         out += [(module, line, target) for target, line in imported(tree, module, path.name == "__init__.py")]
     return out
 
@@ -119,3 +129,11 @@ def test_the_package_imports_nothing_of_the_repository_around_it():
     outside = [f"{module}:{line} imports {target}" for module, line, target in imports()
                if target.split(".")[0] in OUTSIDE]
     assert outside == []
+
+
+def test_no_function_is_longer_than_the_limit():
+    long = [f"{path.relative_to(REPO)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)"
+            for top in ("sarm_jax", "configs", "experiments") for path, tree in parsed(REPO / top)
+            for node in ast.walk(tree) if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES]
+    assert long == [], f"functions over {MAX_FUNCTION_LINES} lines; split them into named steps: {long}"
