@@ -26,9 +26,7 @@ FLOORS = (
 )
 FLOOR = {room: level for level, rooms in enumerate(FLOORS) for room in rooms}
 # Top-level names of the repository outside the package: sarm_jax is installed without them.
-# configs/ is not among them yet: reward/compat.py reads the common reward config's defaults
-# from it, and jobs/raql_pretrain.py a dataset entry of configs/policy_sim.py.
-OUTSIDE = ("experiments", "tests", "launch")
+OUTSIDE = ("configs", "experiments", "tests", "launch")
 
 
 def module_name(path: Path) -> str:

@@ -50,7 +50,7 @@ def _shared_env(task: str, overrides: tuple):
 def _task_env(spec):
     """The set's env, one object per (task, overrides): the sets of a run share it, and with it
     the rollouts' compiled functions (compiling them costs more than simulating a small set)."""
-    overrides = tuple(sorted(dict(spec.get("env", {}) or {}).items()))
+    overrides = tuple(sorted(dict(spec.env).items()))
     try:
         return _shared_env(spec.task, overrides)
     except TypeError:  # an unhashable override value (a list): build the env unshared
@@ -64,7 +64,7 @@ def episode_plan(spec) -> list[tuple[str, str]]:
     counts per mode (`spec.failures`); the rest of the episodes carry no injected failure.
     """
     n = int(spec.episodes)
-    failures = dict(spec.get("failures", {}) or {})
+    failures = dict(spec.failures)
     for mode in failures:
         if mode not in rollouts.INTENDED:
             raise GeneratorError(f"set {spec.name!r}: unknown failure mode {mode!r}; expected one of {sorted(rollouts.INTENDED)}")
@@ -118,7 +118,8 @@ def _episode(env, spec, i: int, ep: dict, images: dict, profile: str, failure: s
 
 def generate_set(config, spec, root: pathlib.Path, progress=None) -> dict[str, float]:
     """Writes the set `spec` to root/<name> unless it is there; one process at a time (others
-    wait for it, then skip the finished set)."""
+    wait for it, then skip the finished set).  An optional `spec.horizon` cuts episodes short of
+    the env's episode limit."""
     from sarm_jax.data import store_lock
 
     with store_lock.exclusive(root / spec.name, "the dataset"):
@@ -181,7 +182,7 @@ def _generate_set(config, spec, root: pathlib.Path, progress) -> dict[str, float
             t0 = time.perf_counter()
             with jax.default_device(cpu):
                 r = rollouts.rollout_host(env, keys[np.array(idx)], [plan[i][0] for i in idx],
-                                          [plan[i][1] for i in idx], horizon=int(spec.get("horizon", env.config.max_steps)),
+                                          [plan[i][1] for i in idx], horizon=spec.get("horizon"),
                                           nthread=int(config.sim_threads) or cores)
             eps = [r.episode(j) for j in range(len(idx))]
             t_sim += time.perf_counter() - t0

@@ -88,7 +88,7 @@ def run(config, workdir: str) -> dict[str, float]:
     for name, summary in label_set.summaries.items():
         metrics[f"{name}_kept"] = summary.kept
         metrics[f"{name}_not_kept"] = summary.total - summary.kept
-        if name in label_set.proportions and config.get("reference_proportions") and name in config.reference_proportions:
+        if name in label_set.proportions and name in config.reference_proportions:
             ref = np.asarray(config.reference_proportions[name])
             metrics[f"{name}_prior_max_abs_dev_from_reference"] = float(np.abs(label_set.proportions[name] - ref).max())
     metrics["batch_rewind_fraction"] = float((batch["rewind_count"] > 0).mean())

@@ -45,7 +45,7 @@ def _check_settings(config, workdir) -> None:
         raise ConfigError(f"datasets {[str(d) for d in datasets]} share directory names, so their labels would "
                           f"collide under output={config.output!r}: leave output empty (labels go beside each "
                           "dataset)")
-    if config.get("lerobot_root") not in (None, "", "auto") and len(datasets) > 1:
+    if config.lerobot_root not in ("", "auto") and len(datasets) > 1:
         raise ConfigError("lerobot_root names one LeRobot dataset but several datasets are labelled; use"
                           " lerobot_root=auto (each dataset's recorded import source)")
 
@@ -77,7 +77,7 @@ def run(config, workdir: str) -> dict[str, float]:
         keys = [k for k in z if k.startswith("progress")]
         metrics |= {f"{prefix}mean_{k}": float(z[k].mean()) for k in keys}
         metrics[f"{prefix}frames"] = float(z["offsets"][-1])
-        if config.get("lerobot_root"):
+        if config.lerobot_root:
             # LeRobot's own RA-BC reads this file (sarm_jax.data.lerobot_progress).
             from sarm_jax.data.lerobot_progress import source_root, write_lerobot_scores, write_sarm_progress
 

@@ -82,7 +82,7 @@ def next_commands(config, root: Path, dataset: Path, rm: str, reward_dir: Path) 
     out = {"offline": ["python", "launch.py", f"--config={n.config}:offline",
                        f"--workdir={root / n.workdir}", *common]}
     rconf = json.loads((reward_dir / "config.json").read_text())
-    if rconf.get("encoder", {}).get("kind") == "env_state":
+    if rconf["encoder"]["kind"] == "env_state":
         out["online"] = ["python", "launch.py", f"--config={n.config}:online", f"--workdir={root / n.online_workdir}",
                          *common, f"--config.online.reward_model={reward_dir}"]
     return {k: " ".join(shlex.quote(a) for a in v) for k, v in out.items()}

@@ -178,7 +178,7 @@ class PolicyLearner(struct.PyTreeNode):
 
         p = config.policy
         d = config.diffusion
-        if d.get("prediction", "epsilon") != "epsilon":
+        if d.prediction != "epsilon":
             raise ValueError(f"diffusion.prediction must be 'epsilon', got {d.prediction!r}")
         schedule = diffusion.NoiseSchedule.create(d.beta_schedule, d.num_train_steps)
         diffusion.ddim_timesteps(d.num_train_steps, d.num_inference_steps)  # fails early on a bad count

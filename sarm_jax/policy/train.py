@@ -148,7 +148,7 @@ def make_evaluator(config, n_worlds: int):
     """A jitted `fn(learner, keys) -> per-world results` for `config.task`'s MJX env, shared by
     every run of this process with the same task and rollout shape (a sweep compiles it once)."""
     p = config.policy
-    env_overrides = tuple(sorted(dict(config.get("env", {}) or {}).items()))
+    env_overrides = tuple(sorted(dict(config.env).items()))
     return _evaluator(config.task, env_overrides, int(config.eval.max_steps), int(p.n_obs_steps),
                       int(p.n_action_steps), int(p.horizon), bool(config.eval.render), int(n_worlds))
 

@@ -21,14 +21,12 @@ tasks with the model's, naming the dataset and each field.
 from __future__ import annotations
 
 import fnmatch
-import functools
 import json
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from sarm_jax.checkpoints import stored_metadata
 from sarm_jax.configlib import ConfigError
 
 # Top-level config keys compared on resume, and dotted keys below them (fnmatch patterns; a
@@ -59,31 +57,9 @@ class _NotSet:
 _ABSENT = _NotSet()
 
 
-@functools.lru_cache(maxsize=1)
-def _common_config() -> dict | None:
-    """The common reward config as JSON, built once; None where the repository's configs/ is
-    not importable."""
-    try:
-        from configs import common
-    except ImportError:
-        return None
-    return _plain(common.reward_config().to_dict())
-
-
-def _default(key: str) -> Any:
-    """The value of `key` in the common reward config, or _ABSENT."""
-    node: Any = _common_config()
-    for part in key.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return _ABSENT
-        node = node[part]
-    return node
-
-
 def config_differences(stored: Mapping, run: Mapping, prefix: str = "") -> list[tuple[str, Any, Any]]:
     """(dotted key, checkpoint value, this run's value) for every `COMPARED` config field that
-    differs and is not `RESUMABLE`.  A field the checkpoint's config lacks (written before the
-    field existed) counts as its common default."""
+    differs and is not `RESUMABLE`; a field one side lacks shows as "(not set)"."""
     out = []
     for k in sorted(set(stored) | set(run)):
         key = f"{prefix}{k}"
@@ -93,8 +69,6 @@ def config_differences(stored: Mapping, run: Mapping, prefix: str = "") -> list[
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_differences(a, b, key + ".")
             continue
-        if a is _ABSENT:
-            a = _default(key)
         if a != b:
             out.append((key, a, b))
     return out
@@ -138,19 +112,19 @@ def check_workdir(config, workdir, metadata: Mapping | None = None) -> None:
     by the launcher before it writes config.json); with the metadata this run would save
     (`RewardModel.metadata`), its protocols, input shapes, priors and texts too.  Does nothing
     when the workdir holds no checkpoint or `train.resume` is False (the run starts over)."""
-    if not (config.get("train", None) or {}).get("resume", True):
+    if not config.train.resume:
         return
     directory = Path(workdir) / "checkpoints"
-    stored = stored_metadata(directory)
+    from sarm_jax.reward.model import check_format, stored_reward_metadata
+
+    stored = stored_reward_metadata(directory)
     if stored is None:
         return
-    from sarm_jax.reward.model import check_format
-
     try:
         check_format(stored, directory)
     except ConfigError as e:
         raise ConfigError(f"{e}. {_ways_out(workdir)}") from None
-    differences = config_differences(stored.get("config", {}), _plain(config.to_dict()))
+    differences = config_differences(stored["config"], _plain(config.to_dict()))
     if metadata is not None:
         differences += model_differences(stored, _plain(metadata))
     if differences:
@@ -175,7 +149,7 @@ def model_inputs(model, learner) -> dict:
         "joint_state_dim": dims.pop() if len(dims) == 1 else None,
         "protocols": {p: list(v) for p, v in model.protocol_names.items()},
         "tasks": list(model.texts),
-        "single_stage": bool(cfg.data.get("single_stage", False)),
+        "single_stage": bool(cfg.data.single_stage),
     }
 
 

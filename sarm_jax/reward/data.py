@@ -118,13 +118,12 @@ def load_frozen_encoder(config):
     from sarm_jax.models import clip
 
     path = Path(config.encoder.checkpoint).expanduser()
-    dtype = "bfloat16" if config.model.get("dtype", "auto") in ("auto", "bfloat16") else "float32"
+    dtype = "bfloat16" if config.model.dtype in ("auto", "bfloat16") else "float32"
     import jax
 
     if dtype == "bfloat16" and jax.default_backend() != "gpu":
         dtype = "float32"
-    return clip.load_encoder(path, name=config.encoder.get("name", None) or None, dtype=dtype,
-                             require_tokenizer=True)
+    return clip.load_encoder(path, dtype=dtype, require_tokenizer=True)
 
 
 def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=None):
@@ -137,7 +136,7 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
     missing = [c for c in cameras if c not in ds.schema.cameras] if reads_images(kind) else []
     if missing:
         raise ConfigError(f"dataset {name!r} ({ds.path}) lacks cameras {missing}; it has {list(ds.schema.cameras)}")
-    cache_dir = config.data.get("cache_dir", "") or ""
+    cache_dir = config.data.cache_dir
     if kind == ENV_STATE_ENCODER:
         check_env_state(ds, name)  # before any store is built
     if kind == "clip":
@@ -145,11 +144,11 @@ def open_store(config, ds, name: str, encoder=None, extra_texts=(), on_episode=N
 
         root = Path(cache_dir).expanduser() / f"embeddings_{name}" if cache_dir else None
         return EmbeddingStore(build_cache(ds, encoder, root=root, texts=tuple(extra_texts), on_episode=on_episode,
-                                          progress=bool(config.get("train", {}).get("progress", True))))
+                                          progress=bool(config.train.progress)))
     base = Path(cache_dir).expanduser() if cache_dir else Path(ds.path)
     conv = kind == "conv"
     store = FrameStore.build(ds, base / f"frame_store_{name}", keyed=True, cameras=cameras if conv else (),
-                             image_size=config.encoder.get("image_size", None) if conv else None)
+                             image_size=config.encoder.image_size if conv else None)
     return EnvStateStore.open(ds, store, name) if kind == ENV_STATE_ENCODER else store
 
 
@@ -221,23 +220,23 @@ def load_reward_data(config) -> RewardData:
     """
     entries = config.data.datasets
     names = list(entries.keys())
-    train_on = list(config.data.get("train_on", ()) or names)
-    holdout_from = list((config.get("eval") or {}).get("holdout_from", ()) or train_on)
+    train_on = list(config.data.train_on or names)
+    holdout_from = list(config.eval.holdout_from or train_on)
     for field, chosen in (("data.train_on", train_on), ("eval.holdout_from", holdout_from)):
         unknown = [n for n in chosen if n not in names]
         if unknown:
             raise ConfigError(f"{field} names datasets {unknown} that data.datasets lacks; it has {names}")
     cameras = tuple(config.data.cameras) if reads_images(config.encoder.kind) else ()
-    single_stage = bool(config.data.get("single_stage", False))
+    single_stage = bool(config.data.single_stage)
     train_records, holdout_records, stores, summaries, datasets = {}, [], {}, {}, {}
-    declared = {k: tuple(v) for k, v in (config.get("protocols") or {}).items()}
+    declared = {k: tuple(v) for k, v in config.protocols.items()}
     for name in names:
         entry = entries[name]
         if "/" in name:
             raise ConfigError(f"dataset name {name!r} must not contain '/'")
         ds = EpisodeDataset.open(Path(entry.path).expanduser(), quiet=True)
         summaries[name] = format_summary(ds.summary)
-        wanted = entry.get("protocol", "") or ""
+        wanted = entry.protocol
         for p, pnames in ds.protocols.items():
             if wanted and p != wanted:
                 continue
@@ -278,7 +277,7 @@ def load_reward_data(config) -> RewardData:
             raise ConfigError(f"the datasets trained on ({train_on}) have no usable annotation")
         train = [e for e in priors_set.episodes if e.episode_id.partition("/")[0] in train_on and e.protocol in protocols]
         holdout = label_annotated(holdout_records, all_protocols, priors_set.proportions)
-        if config.model.get("kind", "sarm") == "rewind":
+        if config.model.kind == "rewind":
             train = [time_labels(e) for e in train]  # evaluation keeps the annotation-based truth
         summaries["labels"] = priors_set.report()
         proportions = {p: priors_set.proportions[p] for p in protocols}
@@ -326,7 +325,7 @@ def hold_out_targets(config, data: RewardData) -> list[EpisodeLabels]:
     """The hold-out episodes whose targets the periodic evaluation loss compares with: those of
     the trained protocols, or under `data.single_stage` every hold-out episode once with the
     single-stage targets it trains on (its annotation truth has other stages)."""
-    if not config.data.get("single_stage", False):
+    if not config.data.single_stage:
         return [e for e in data.holdout if e.protocol in data.protocols]
     seen, out = set(), []
     for e in data.holdout:

@@ -120,8 +120,8 @@ def _store_name(cfg, path: Path) -> str:
     """The frame store's (embedding cache's) name for the dataset at `path`: its name in the
     model's training config when the model was trained on it, so that store is reused, else one
     of its own (stores of different datasets under one `data.cache_dir` must not share a name)."""
-    for name, d in cfg.data.get("datasets", {}).items():
-        if d.get("path") and Path(d["path"]).expanduser().resolve() == path.resolve():
+    for name, d in cfg.data.datasets.items():
+        if d.path and Path(d.path).expanduser().resolve() == path.resolve():
             return name
     return f"label_{path.name}_{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:8]}"
 

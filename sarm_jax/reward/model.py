@@ -31,6 +31,32 @@ from sarm_jax.reward.sarm_learner import SARMLearner, make_optimizer, pad_priors
 # 3: slot-causal attention (`sarm_jax.models.transformer.slot_causal_mask`).
 CHECKPOINT_FORMAT = 3
 
+# Fields added to the reward config after checkpoints of the current format were written, each
+# with what a stored config without it meant: the behaviour of the code before the field.  Only
+# the sections a stored config is read back for (model, data, train) need them.
+ADDED_FIELDS = {
+    "data.device_memory_fraction": 0.0,  # the stores stayed on the host
+    "data.single_stage": False,
+    "model.ema_decay": 0.0,  # no EMA: the raw parameters were served
+    "train.random_shift": 0,
+    "train.resume": True,
+}
+
+
+def stored_reward_metadata(directory) -> dict | None:
+    """`checkpoints.stored_metadata` of a reward model's checkpoint directory, its config given
+    each `ADDED_FIELDS` field it lacks, so readers of a stored config read every field directly."""
+    meta = stored_metadata(directory)
+    if meta is None or "config" not in meta:
+        return meta
+    for key, value in ADDED_FIELDS.items():
+        *sections, field = key.split(".")
+        node = meta["config"]
+        for section in sections:
+            node = node.setdefault(section, {})
+        node.setdefault(field, value)
+    return meta
+
 
 def on_gpu() -> bool:
     """Whether training takes the GPU path (fused backbones, packed storage): a small-batch
@@ -40,15 +66,15 @@ def on_gpu() -> bool:
 
 def backbone_config(config, text_vocab: int) -> dict:
     """The backbone's fields (`reward.sarm.backbone_module`); the env_state encoder adds
-    `env_hidden`, its embedding MLP's width (`encoder.hidden_dim`, default d_model)."""
+    `env_hidden`, its embedding MLP's width (`encoder.hidden_dim`)."""
     m = config.model
     out = dict(
         d_model=m.d_model, num_layers=m.num_layers, num_heads=m.num_heads, mlp_dim=m.mlp_dim,
         dropout=m.dropout, encoder=config.encoder.kind, use_joint_state=bool(config.data.use_joint_state),
-        text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.get("dtype", "auto")),
+        text_vocab=text_vocab if config.encoder.kind != "clip" else 0, dtype=compute_dtype(m.dtype),
     )
     if config.encoder.kind == ENV_STATE_ENCODER:
-        out["env_hidden"] = int(config.encoder.get("hidden_dim", m.d_model))
+        out["env_hidden"] = int(config.encoder.hidden_dim)
     return out
 
 
@@ -67,7 +93,7 @@ class RewardModel:
         self.proportions = {p: np.asarray(proportions[p], np.float32) for p in self.protocols}
         self.num_stages = [len(self.protocol_names[p]) for p in self.protocols]
         self.priors = pad_priors([self.proportions[p] for p in self.protocols])
-        self.kind = config.model.get("kind", "sarm")
+        self.kind = config.model.kind
 
     def texts_for(self, tasks) -> tuple[str, ...]:
         """The model's text table, extended by tasks it never saw (a frozen text encoder embeds any)."""
@@ -82,9 +108,7 @@ class RewardModel:
                             mu_dtype=jnp.bfloat16 if bf16 else None)
         key = jax.random.PRNGKey(self.config.seed)
         m = self.config.model
-        # Checkpoints written before these fields kept no EMA and shifted no frames.
-        extra = {"ema_decay": float(m.get("ema_decay", 0.0)),
-                 "random_shift": int(t.get("random_shift", 0))}
+        extra = {"ema_decay": float(m.ema_decay), "random_shift": int(t.random_shift)}
         if self.kind == "rewind":
             from sarm_jax.reward.rewind import ReWiNDLearner
             return ReWiNDLearner.create(key, example, backbone, tx, m.head_dim, m.head_layers, packed=on_gpu(),
@@ -106,9 +130,9 @@ class RewardModel:
     def from_checkpoint(cls, directory, step: int | None = None):
         """(model, learner) restored from a training workdir's `checkpoints/` (or that directory)."""
         directory = checkpoint_directory(directory)
-        ckpt = Checkpointer(directory)
-        meta = ckpt.load_metadata()
+        meta = stored_reward_metadata(directory)
         check_format(meta, directory)
+        ckpt = Checkpointer(directory)
         config = ml_collections.ConfigDict(meta["config"])
         model = cls(config, meta["protocols"], meta["proportions"], meta["texts"], WindowSpec.from_config(config.window))
         example = {k: np.zeros([1] + shape, dtype) for k, (shape, dtype) in meta["example_shapes"].items()}

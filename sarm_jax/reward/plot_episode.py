@@ -60,7 +60,7 @@ def episode_label(model, meta: dict, head: str):
     from sarm_jax.data.labels import EpisodeLabels
     from sarm_jax.reward.data import single_stage_labels
 
-    if model.config.data.get("single_stage", False) or model.kind == "rewind":  # trained on t / (T - 1)
+    if model.config.data.single_stage or model.kind == "rewind":  # trained on t / (T - 1)
         e = single_stage_labels(meta["episode_id"], meta["task"], int(meta["num_frames"]))
         return e.progress, e.stage
     subs = meta["annotations"].get(head)
@@ -132,7 +132,7 @@ def plot_episode(checkpoint, dataset, episode: str, head: str = "", output=None,
     if label is not None:
         arrays["label_progress"], arrays["label_stage"] = label
     png = Path(output).expanduser() if output else Path(f"{meta['episode_id']}_{head}.png")
-    kind = f"{model.kind}, single stage" if cfg.data.get("single_stage", False) else model.kind
+    kind = f"{model.kind}, single stage" if cfg.data.single_stage else model.kind
     title = f"{Path(ds.path).name}/{meta['episode_id']}: \"{meta['task']}\" ({kind}, {head} head)"
     plotting.plot_stage_probabilities(png, arrays["progress"], arrays["stage_probs"], list(names), title,
                                       label=arrays.get("label_progress"), label_stage=arrays.get("label_stage"),

@@ -137,7 +137,7 @@ class SubtaskModel(nn.Module):
 
     def setup(self):
         k_max = max(self.num_stages)
-        d = self.backbone.get("d_model", 768)
+        d = self.backbone["d_model"]
         self.stage_table = nn.Embed(len(self.num_stages) * k_max, d, name="stage_embed")
         self.encoder = backbone_module(self.backbone)
         self.heads = TwinHeads([1] * len(self.num_stages), self.head_dim, self.head_layers, name="heads")

@@ -178,14 +178,49 @@ def test_dataset_differences_name_every_field():
                                        "protocols": {}}, dataset) == []
 
 
-def test_config_differences_skip_resumable_fields_and_default_new_ones():
+def test_config_differences_skip_resumable_fields_and_name_missing_ones():
     stored = {"seed": 0, "train": {"max_steps": 2, "learning_rate": 1e-3}, "data": {"datasets": {"a": {"path": "/x"}}},
-              "model": {"d_model": 32}, "window": {"frame_gap": 30}}
+              "model": {"d_model": 32, "dropout": 0.1}, "window": {"frame_gap": 30}}
     run = {"seed": 0, "train": {"max_steps": 9, "learning_rate": 1e-4, "resume": True}, "evals": [],
            "data": {"datasets": {"a": {"path": "/y"}}}, "model": {"d_model": 32, "dropout": 0.1},
            "window": {"frame_gap": 30}}
-    assert compat.config_differences(stored, run) == []  # model.dropout absent: 0.1 is the common default
+    assert compat.config_differences(stored, run) == []
     run["model"]["dropout"], run["window"]["frame_gap"] = 0.0, 5
     assert compat.config_differences(stored, run) == [("model.dropout", 0.1, 0.0), ("window.frame_gap", 30, 5)]
+    del stored["model"]["dropout"]
+    assert [(k, repr(a)) for k, a, _ in compat.config_differences(stored, run)][0] == ("model.dropout", "(not set)")
     del run["data"]["datasets"]["a"]
     assert [k for k, _, _ in compat.config_differences(stored, run)][0] == "data.datasets.a"
+
+
+def test_a_checkpoint_without_the_added_fields_loads_and_resumes_as_before_them(data_dir, trained, tmp_path):  # noqa: F811
+    """A checkpoint written before `ADDED_FIELDS` existed means their old behaviour (no EMA, no
+    shift, ...): it resumes under a config that sets them so, and is refused under one that
+    does not, naming the field."""
+    from sarm_jax.reward.model import ADDED_FIELDS, RewardModel
+
+    wd = _copy(trained, tmp_path)
+    path = wd / FILES[0]
+    meta = json.loads(path.read_text())
+    for key in ADDED_FIELDS:
+        section, field = key.split(".")
+        del meta["config"][section][field]
+    path.write_text(json.dumps(meta))
+    c = _config(data_dir, max_steps=2, checkpoint_every_steps=2)
+    compat.check_workdir(c, wd)
+    c.model.ema_decay = 0.9
+    with pytest.raises(ConfigError, match=r"model\.ema_decay: checkpoint 0\.0, this run 0\.9"):
+        compat.check_workdir(c, wd)
+    model, learner = RewardModel.from_checkpoint(wd)
+    assert {k: model.config[k.split(".")[0]][k.split(".")[1]] for k in ADDED_FIELDS} == ADDED_FIELDS
+    assert int(learner.step) == 2
+
+
+def test_a_live_config_without_a_field_fails_naming_it(data_dir):  # noqa: F811
+    """A config the run builds is read as it is: a missing field is an error, not a default."""
+    from sarm_jax.reward.data import load_reward_data
+
+    c = _config(data_dir)
+    del c.data["single_stage"]
+    with pytest.raises(AttributeError, match="single_stage"):
+        load_reward_data(c)
