@@ -64,7 +64,7 @@ def reward_stage(task: str, kind: str, smoke: bool) -> ml_collections.ConfigDict
         entry.path = f"../data/reward_{name}"
         if task.startswith("unload"):
             entry.generate.env = {"n_cubes": int(task[-1])}
-    if smoke:  # the pipeline's check; the rollout and paced evaluators are checked by Table 1's
+    if smoke:  # the pipeline's check: test_table1 and test_sim_pipeline run the rollout and paced evaluators
         c.evals = ("demo_mse",)
     return c
 
