@@ -34,7 +34,8 @@ Sweeps:
                      15 / 30 / 60 frames; a base gap of 1, the simulated cube-lift's: 1 / 2 / 4).
   recipe             the base recipe beside a learning rate of 1e-4, 4 epochs, an EMA of the
                      parameters (decay 0.999), frame shifts of up to 4 pixels; ReWiND at 1e-4
-                     and at 4 epochs (pixel bases: configs/sim_sarm.py).
+                     and at 4 epochs; then shifts of 8 pixels, 4-pixel shifts for 4 epochs,
+                     and ReWiND with the shifts (pixel bases: configs/sim_sarm.py).
   layers             2 / 4 / 8 (paper default) / 12 transformer layers.
   observation_steps  4 / 8 / 12 steps over the base's window span (steps x gap; the recipe's
                      8 x 30 = 8 s at 30 fps: gap 60 / 30 / 20), gaps rounded, at least 1.
@@ -73,6 +74,12 @@ SWEEPS = {
         ("ReWiND_lr1e-4", {"model.kind": "rewind", "train.learning_rate": 1e-4}),
         ("epochs4", {"train.epochs": 4}),
         ("ReWiND_epochs4", {"model.kind": "rewind", "train.epochs": 4}),
+        # The shift won alone (rho 0.73 against 0.23, 5 seeds): ReWiND with it, a wider one,
+        # and the shift with the other arm that won, 4 epochs.
+        ("ReWiND_shift4", {"model.kind": "rewind", "train.random_shift": 4}),
+        ("shift8", {"train.random_shift": 8}),
+        ("shift4_epochs4", {"train.random_shift": 4, "train.epochs": 4}),
+        ("ReWiND_shift4_epochs4", {"model.kind": "rewind", "train.random_shift": 4, "train.epochs": 4}),
     ],
     "layers": [(f"layers{n}", {"model.num_layers": n}) for n in (2, 4, 8, 12)],
     "joint_state": [("joint_state", {"data.use_joint_state": True}),

@@ -153,7 +153,7 @@ def test_sweep_variant_with_unknown_field_is_rejected():
 @pytest.mark.parametrize("name,key,values", [
     ("frame_gap", "window.frame_gap", [15, 30, 60]),
     ("layers", "model.num_layers", [2, 4, 8, 12]),
-    ("recipe", "train.learning_rate", [5e-5, 5e-5, 5e-5, 1e-4, 1e-4, 5e-5, 5e-5]),
+    ("recipe", "train.learning_rate", [5e-5, 5e-5, 5e-5, 1e-4, 1e-4, 5e-5, 5e-5] + [5e-5] * 4),
     ("joint_state", "data.use_joint_state", [True, False]),
     ("wrist_cameras", "data.cameras", [("top",), ("top", "left_wrist", "right_wrist")]),
     ("observation_steps", "window.observation_steps", [4, 8, 12]),
@@ -189,7 +189,7 @@ def test_sweeps_module_needs_exactly_one_sweep_name(arg):
         configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:{arg}" if arg else str(REPO / "experiments/sweeps.py"))
 
 
-def test_recipe_sweep_changes_one_setting_per_arm_over_the_pixel_base():
+def test_recipe_sweep_arms_change_only_their_named_settings_over_the_pixel_base():
     c = configlib.load_config(f"{REPO / 'experiments/sweeps.py'}:recipe,base=configs/sim_sarm.py,base_arg=smoke")
     v = dict(launcher.sweep_variants(c))
     base = v["SARM"]
@@ -197,6 +197,11 @@ def test_recipe_sweep_changes_one_setting_per_arm_over_the_pixel_base():
     assert v["ema"].model.ema_decay == 0.999 and v["shift4"].train.random_shift == 4
     assert v["epochs4"].train.epochs == 4 and v["lr1e-4"].train.learning_rate == 1e-4
     assert v["ReWiND_lr1e-4"].model.kind == v["ReWiND_epochs4"].model.kind == "rewind"
+    assert v["shift8"].train.random_shift == 8 and v["ReWiND_shift4"].train.random_shift == 4
+    both = v["ReWiND_shift4_epochs4"]
+    assert both.model.kind == "rewind" and both.train.random_shift == 4 and both.train.epochs == 4
+    assert v["shift4_epochs4"].to_dict() == {**base.to_dict(), "train": {**base.train.to_dict(), "random_shift": 4,
+                                                                         "epochs": 4}}
     assert {x.data.datasets.sparse.path for x in v.values()} == {"../data/sparse"}
 
 

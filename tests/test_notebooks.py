@@ -60,8 +60,13 @@ def test_table1_and_ablation_notebooks_build_from_experiments_results(capsys):
         "frame_gap": "gap1", "layers": "layers2", "observation_steps": "steps8", "frame_gap_unload": "gap2"}
     rows = {r["variant"]: r for r in ns["tables"]["frame_gap"][1]}
     assert rows["gap2"]["rho_gap1_minus"] == pytest.approx(-0.00888888888888891) and rows["gap1"]["seeds"] == 3
+    out = capsys.readouterr().out
     pixel = sorted(p.name for p in (REPO / "experiments/results").glob("*_pixels*.csv") if not p.name.startswith("table1_"))
-    assert f"pixel tables in experiments/results besides Table 1: {', '.join(pixel) or 'none'}\n" in capsys.readouterr().out
+    assert f"pixel tables in experiments/results besides Table 1: {', '.join(pixel) or 'none'}\n" in out
+    for name in pixel:  # every row, with the time prior beside the model
+        for r in ns["read_table"](REPO / "experiments/results" / name):
+            assert (f"\n{r['variant']} | {r['seeds']} | {r['demo_mse']:.4f} [{r['demo_mse_lo']:.4f}, "
+                    f"{r['demo_mse_hi']:.4f}] | {r['linear_demo_mse']:.4f} | ") in out
 
 
 def test_executing_writes_a_copy_unless_in_place(tmp_path, monkeypatch):
