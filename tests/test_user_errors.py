@@ -124,7 +124,10 @@ def test_every_user_error_names_a_class():
 
 def test_ctrl_c_names_the_step_to_resume_from(tmp_path, toy):
     wd = tmp_path / "wd"
-    env = {**os.environ, "PYTHONPATH": f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    # The fault handler dumps every thread's stack on SIGABRT: sent if the run outlives its Ctrl-C
+    # (once seen in a full suite run, not reproduced alone or under load), so a hang names its place.
+    env = {**os.environ, "PYTHONPATH": f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+           "PYTHONFAULTHANDLER": "1"}
     env.pop("SARM_TRACEBACK", None)
     p = subprocess.Popen([sys.executable, str(REPO / "launch.py"), f"--config={toy}:interruptible", f"--workdir={wd}"],
                          cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -132,7 +135,12 @@ def test_ctrl_c_names_the_step_to_resume_from(tmp_path, toy):
     while not (wd / "ready.txt").exists() and time.time() < deadline and p.poll() is None:
         time.sleep(0.1)
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
+    try:
+        _, err = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGABRT)
+        _, err = p.communicate(timeout=60)
+        pytest.fail(f"the run did not end within 60 s of its Ctrl-C; its stacks:\n{err[-6000:]}")
     assert p.returncode == 130
     assert err.strip().splitlines() == [
         f"interrupted at step 5; rerun the same command to resume (latest checkpoint: {wd / 'checkpoints/5'})"]
