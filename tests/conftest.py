@@ -5,6 +5,8 @@ import tempfile
 import uuid
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 # launch.py and configs import from the repo root; tests import helper modules from here.
 for p in (str(REPO), str(Path(__file__).parent)):
@@ -27,3 +29,22 @@ if "jax" in sys.modules:  # imported before this file (a plugin): the environmen
 def pytest_sessionfinish(session):
     if not hasattr(session.config, "workerinput"):  # the controller (or a run without xdist)
         shutil.rmtree(JIT_CACHE, ignore_errors=True)
+
+
+# A `compile_bound` file compiles many small networks and runs each a few steps: there XLA's CPU
+# backend spends more time optimising code than running it, and compiling it unoptimised
+# (`jax_disable_most_optimizations`) took test_sarm_model.py from 149 to 101 s alone on 2 cores,
+# and five reward and policy training files from 494 to 400 s.  Files that step the MJX
+# physics stay optimised: unoptimised, test_policy_rollouts.py ran past 600 s against 134 s.
+# The environment carries the choice to the launch.py runs a test starts.  The flag is not part
+# of jit's in-memory cache key (it is of the persistent cache's), so a change of it clears the
+# in-memory caches: an MJX step compiled unoptimised is never reused by an optimised test.
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    import jax
+
+    fast = item.get_closest_marker("compile_bound") is not None
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if fast else "0"
+    if jax.config._read("jax_disable_most_optimizations") != fast:
+        jax.clear_caches()
+        jax.config.update("jax_disable_most_optimizations", fast)

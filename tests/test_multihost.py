@@ -10,6 +10,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
+
+pytestmark = pytest.mark.compile_bound
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = textwrap.dedent('''

@@ -23,6 +23,8 @@ transformers = pytest.importorskip("transformers")
 
 from tiny_clip import IMAGE, MERGES, TEXT_LEN, _processor_class, _tiny_config, _vocab, _write_tokenizer, write_tiny_clip  # noqa: E402,F401
 
+pytestmark = pytest.mark.compile_bound
+
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):

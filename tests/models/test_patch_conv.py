@@ -8,6 +8,8 @@ import pytest
 
 from sarm_jax.models.transformer import PatchConv
 
+pytestmark = pytest.mark.compile_bound
+
 
 @pytest.mark.parametrize("size,channels,features", [(64, 3, 32), (16, 32, 64), (7, 3, 5), (2, 8, 4)])
 def test_patch_conv_is_nn_conv(size, channels, features):

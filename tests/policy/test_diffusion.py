@@ -8,6 +8,8 @@ import pytest
 from sarm_jax.policy import diffusion, ema, schedules
 from sarm_jax.policy.normalize import MinMaxNormalizer
 
+pytestmark = pytest.mark.compile_bound
+
 SCHED = diffusion.NoiseSchedule.create("squaredcos_cap_v2", 100)
 
 

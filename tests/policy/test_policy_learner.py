@@ -14,6 +14,8 @@ from sarm_jax.policy.learner import PolicyLearner
 from sarm_jax.policy.transformer import TransformerDenoiser
 from sarm_jax.policy.unet import ConditionalUnet1D, Conv1d
 
+pytestmark = pytest.mark.compile_bound
+
 # Known values worked out by hand: deltas, kappa 0.01 -> these weights (mu 0.010875, sigma 0.0224336).
 DELTAS = [0.05, 0.02, 0, -0.01, 0.03, 0.005, 0.012, -0.02]
 WEIGHTS = np.array([1, 1, 0.378805, 0, 1, 0.434524, 1, 0])

@@ -2,9 +2,12 @@
 
 import jax
 import numpy as np
+import pytest
 from policy_helpers import tiny_config
 
 from sarm_jax.policy.learner import PolicyLearner
+
+pytestmark = pytest.mark.compile_bound
 
 H = 8
 

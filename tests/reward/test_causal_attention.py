@@ -13,6 +13,8 @@ import pytest
 import sarm_jax.models.transformer as transformer
 from sarm_jax.models.transformer import Backbone, slot_causal_mask
 
+pytestmark = pytest.mark.compile_bound
+
 N, R = 4, 2
 W = 1 + N + R
 B, C, E, S = 3, 2, 16, 5

@@ -22,6 +22,8 @@ from sarm_jax.reward.train import train_and_evaluate
 
 from test_train import data_dir, params_of, tiny_config  # noqa: F401  (module-scoped data fixture)
 
+pytestmark = pytest.mark.compile_bound
+
 FILES = ("checkpoints/model_metadata.json", "config.json")
 SPARSE = ("approach", "grasp", "deliver")
 DENSE = ("approach", "align", "grasp", "lift", "deliver")

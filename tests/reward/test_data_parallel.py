@@ -6,6 +6,10 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.compile_bound
+
 SCRIPT = textwrap.dedent('''
     import jax, numpy as np
     assert jax.device_count() == 2, jax.devices()

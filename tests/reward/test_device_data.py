@@ -14,6 +14,8 @@ from sarm_jax.reward.data import WindowInputs, hold_on_device, load_reward_data
 from sarm_jax.reward.train import TrainingError, train_and_evaluate, train_and_evaluate_seeds
 from test_train import params_of, tiny_config
 
+pytestmark = pytest.mark.compile_bound
+
 
 def pixel_config(data_dir: Path, **train):
     """The synthetic smoke config with its conv encoder (pixels), rollouts beside the datasets."""

@@ -10,6 +10,8 @@ from sarm_jax.reward.augment import random_shift
 from sarm_jax.reward.rewind import ReWiNDLearner
 from sarm_jax.reward.sarm_learner import SARMLearner, inference_params, make_optimizer, pad_priors
 
+pytestmark = pytest.mark.compile_bound
+
 B, W, C, S, HW = 3, 5, 2, 4, 8
 BACKBONE = dict(d_model=16, num_layers=1, num_heads=2, mlp_dim=32, dropout=0.0, encoder="conv")
 NUM_STAGES = (2,)

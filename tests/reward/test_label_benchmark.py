@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from scripts import load_script
 
+pytestmark = pytest.mark.compile_bound
+
 pytest.importorskip("torch")
 
 EPISODES, FRAMES = 3, 20

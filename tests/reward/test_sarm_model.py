@@ -11,6 +11,8 @@ import pytest
 from sarm_jax.reward.sarm import StageModel, SubtaskModel
 from sarm_jax.reward.sarm_learner import SARMLearner, count_params, make_optimizer, pad_priors
 
+pytestmark = pytest.mark.compile_bound
+
 B, W, C, E, S = 4, 7, 1, 16, 5
 BACKBONE = dict(d_model=32, num_layers=2, num_heads=4, mlp_dim=64, dropout=0.0)
 NUM_STAGES = (3, 5)

@@ -13,6 +13,8 @@ from sarm_jax import configlib
 from sarm_jax.checkpoints import Checkpointer
 from sarm_jax.reward.train import TrainingError, prepare_datasets, train_and_evaluate
 
+pytestmark = pytest.mark.compile_bound
+
 REPO = Path(__file__).resolve().parents[2]
 
 

@@ -5,6 +5,8 @@ import math
 import pytest
 from scripts import load_script
 
+pytestmark = pytest.mark.compile_bound
+
 
 def test_train_benchmark_times_both_paths_from_the_same_first_step(capsys, tmp_path):
     module = load_script("experiments/benchmarks/sarm_train_throughput.py")

@@ -15,6 +15,8 @@ from sarm_jax.reward.model import RewardModel  # noqa: E402
 from sarm_jax.reward.train import train_and_evaluate  # noqa: E402
 from tiny_clip import write_tiny_clip  # noqa: E402
 
+pytestmark = pytest.mark.compile_bound
+
 REPO = Path(__file__).resolve().parents[2]
 
 

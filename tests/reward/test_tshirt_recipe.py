@@ -13,6 +13,8 @@ from sarm_jax.data.synthetic import synthetic_episodes, synthetic_records  # noq
 from sarm_jax.reward.train import train_and_evaluate  # noqa: E402
 from tiny_clip import write_tiny_clip  # noqa: E402
 
+pytestmark = pytest.mark.compile_bound
+
 REPO = Path(__file__).resolve().parents[2]
 
 

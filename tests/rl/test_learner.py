@@ -12,6 +12,8 @@ from sarm_jax.policy.learner import PolicyLearner
 from sarm_jax.rl.learner import DiffQLLearner, train_step, with_optimizer
 from sarm_jax.rl.transitions import chunk_transitions
 
+pytestmark = pytest.mark.compile_bound
+
 
 def leaves_equal(a, b):
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
