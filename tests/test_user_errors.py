@@ -124,8 +124,8 @@ def test_every_user_error_names_a_class():
 
 def test_ctrl_c_names_the_step_to_resume_from(tmp_path, toy):
     wd = tmp_path / "wd"
-    # The fault handler dumps every thread's stack on SIGABRT: sent if the run outlives its Ctrl-C
-    # (once seen in a full suite run, not reproduced alone or under load), so a hang names its place.
+    # The fault handler dumps every thread's stack on SIGABRT, sent if the run outlives its Ctrl-C,
+    # so that a run which missed its signal names the line it was in.
     env = {**os.environ, "PYTHONPATH": f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "PYTHONFAULTHANDLER": "1"}
     env.pop("SARM_TRACEBACK", None)
