@@ -122,6 +122,11 @@ def test_every_user_error_names_a_class():
         assert isinstance(cls, type) and issubclass(cls, Exception), spec
 
 
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+
+
 def test_ctrl_c_names_the_step_to_resume_from(tmp_path, toy):
     wd = tmp_path / "wd"
     # The fault handler dumps every thread's stack on SIGABRT, sent if the run outlives its Ctrl-C,
@@ -129,8 +134,11 @@ def test_ctrl_c_names_the_step_to_resume_from(tmp_path, toy):
     env = {**os.environ, "PYTHONPATH": f"{TESTS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "PYTHONFAULTHANDLER": "1"}
     env.pop("SARM_TRACEBACK", None)
+    # Started as a shell starts a command: SIGINT handled by default and not blocked, whatever an
+    # earlier test in this worker left in this process (an ignored or blocked SIGINT is inherited).
     p = subprocess.Popen([sys.executable, str(REPO / "launch.py"), f"--config={toy}:interruptible", f"--workdir={wd}"],
-                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_default_sigint)
     deadline = time.time() + 60
     while not (wd / "ready.txt").exists() and time.time() < deadline and p.poll() is None:
         time.sleep(0.1)
@@ -140,7 +148,9 @@ def test_ctrl_c_names_the_step_to_resume_from(tmp_path, toy):
     except subprocess.TimeoutExpired:
         p.send_signal(signal.SIGABRT)
         _, err = p.communicate(timeout=60)
-        pytest.fail(f"the run did not end within 60 s of its Ctrl-C; its stacks:\n{err[-6000:]}")
+        here = (signal.getsignal(signal.SIGINT), signal.pthread_sigmask(signal.SIG_BLOCK, []))
+        pytest.fail(f"the run did not end within 60 s of its Ctrl-C (this process's SIGINT handler and "
+                    f"blocked signals: {here}); its stacks:\n{err[-6000:]}")
     assert p.returncode == 130
     assert err.strip().splitlines() == [
         f"interrupted at step 5; rerun the same command to resume (latest checkpoint: {wd / 'checkpoints/5'})"]
