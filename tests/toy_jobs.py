@@ -28,8 +28,7 @@ def interruptible(config, workdir):
         Path(workdir, "checkpoints", name).mkdir(parents=True)
     Path(workdir, "ready.txt").write_text("ready\n")
     # Short sleeps: a process-directed SIGINT may land on the process's other thread, and then
-    # Python raises KeyboardInterrupt only when the main thread next runs, not inside one long
-    # sleep (two full-suite runs timed out so, the fault handler showing this line).
+    # Python raises KeyboardInterrupt only when the main thread next runs, not inside one long sleep.
     end = time.monotonic() + 120
     while time.monotonic() < end:
         time.sleep(0.05)
