@@ -31,13 +31,13 @@ def pytest_sessionfinish(session):
         shutil.rmtree(JIT_CACHE, ignore_errors=True)
 
 
-# A `compile_bound` file compiles many small networks and runs each a few steps: there XLA's CPU
-# backend spends more time optimising code than running it, and compiling it unoptimised
-# (`jax_disable_most_optimizations`) took test_sarm_model.py from 149 to 101 s alone on 2 cores,
-# and five reward and policy training files from 494 to 400 s.  Files that step the MJX
-# physics stay optimised: unoptimised, test_policy_rollouts.py ran past 600 s against 134 s.
-# The environment carries the choice to the launch.py runs a test starts.  The flag is not part
-# of jit's in-memory cache key (it is of the persistent cache's), so a change of it clears the
+# A `compile_bound` file compiles many small programs and runs each briefly: there XLA's CPU
+# backend spends more time optimising code than running it, so the file is compiled unoptimised
+# (`jax_disable_most_optimizations`).  Files whose time goes into running MJX physics, or whose
+# packed-equals-alone checks are tight, stay optimised; which way each file is faster was
+# measured side by side (experiments/benchmarks/RESULTS.md, "Test suite time").  The
+# environment carries the choice to the launch.py runs a test starts.  The flag is not part of
+# jit's in-memory cache key (it is of the persistent cache's), so a change of it clears the
 # in-memory caches: an MJX step compiled unoptimised is never reused by an optimised test.
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):

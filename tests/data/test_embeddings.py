@@ -21,6 +21,8 @@ from sarm_jax.data import store_lock
 from sarm_jax.data.episode import Episode
 from sarm_jax.models import clip as C
 
+pytestmark = pytest.mark.compile_bound
+
 S = 32  # image side (the tiny tower's input size: no resize)
 
 

@@ -18,6 +18,8 @@ from sarm_jax.data import embeddings as E
 from sarm_jax.data.frame_store import FrameStore, FrameStoreError
 from test_embeddings import _Dataset, _episode, _eps, _Failing, encoder  # noqa: F401  (module fixture)
 
+pytestmark = pytest.mark.compile_bound
+
 
 def _lines(err: str, needle: str) -> list[str]:
     return [line for line in err.splitlines() if needle in line]

@@ -10,6 +10,8 @@ from sarm_jax.data.annotations import check_trajectory
 from sarm_jax.envs import generate, make_env, render
 from sarm_jax.jobs import make_sim_dataset as sim_job
 
+pytestmark = pytest.mark.compile_bound
+
 rlds = pytest.importorskip("sarm_jax.data.rlds", reason="the dataset writer sarm_jax/data/rlds.py is not in this tree")
 
 

@@ -26,6 +26,8 @@ from sarm_jax.envs import demonstrator as dl
 from sarm_jax.envs import make_env, rollouts, scene
 from sarm_jax.reward.evaluators.rollouts import class_success, classify_rollouts, rollout_score
 
+pytestmark = pytest.mark.compile_bound
+
 PER_CLASS = 6
 # An operator whose every carry slips: the failed attempts of a demonstration.
 SLIPPY = dataclasses.replace(dl.PROFILES["expert"], drop=1.0)

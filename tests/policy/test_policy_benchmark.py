@@ -5,6 +5,8 @@ import math
 import pytest
 from scripts import load_script
 
+pytestmark = pytest.mark.compile_bound
+
 
 def test_policy_benchmark_prints_every_figure(capsys):
     module = load_script("experiments/benchmarks/policy_train_throughput.py")

@@ -12,6 +12,8 @@ from sarm_jax.reward.plot_episode import main, plot_episode
 
 from test_train import data_dir, tiny_config  # noqa: F401  (module-scoped data fixture)
 
+pytestmark = pytest.mark.compile_bound
+
 SPARSE = ("approach", "grasp", "deliver")
 DENSE = ("approach", "align", "grasp", "lift", "deliver")
 

@@ -29,6 +29,8 @@ from sarm_jax.reward.labelling import label_dataset
 from sarm_jax.reward.model import RewardModel
 from sarm_jax.rl.inloop_reward import load_inloop_reward, make_inloop_reward
 
+pytestmark = pytest.mark.compile_bound
+
 REPO = Path(__file__).resolve().parents[2]
 JOINT_DIM = 14  # cube-lift's joint-state size
 STEPS, BATCH = 4, 8

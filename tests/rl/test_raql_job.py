@@ -21,6 +21,8 @@ from sarm_jax.configlib import ConfigError
 from sarm_jax.rl import train as rl_train
 from sarm_jax.policy.learner import PolicyLearner
 
+pytestmark = pytest.mark.compile_bound
+
 
 @pytest.fixture(scope="module")
 def actor():

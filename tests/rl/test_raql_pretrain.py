@@ -17,6 +17,8 @@ from sarm_jax.fileio import under
 from sarm_jax.jobs import raql_pretrain
 from sarm_jax.launcher import run_job
 
+pytestmark = pytest.mark.compile_bound
+
 REPO = Path(__file__).resolve().parents[2]
 SET = "lift_rl_demos_smoke"
 
