@@ -4,11 +4,14 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from sarm_jax import configlib
 from sarm_jax.reward.labelling import label_dataset
 from sarm_jax.reward.train import train_and_evaluate
 from sarm_jax.reward.model import RewardModel
+
+pytestmark = pytest.mark.compile_bound
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -7,10 +7,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scripts import run_notebook
 
 from sarm_jax.data.perturb import brightness_deltas, perturb_brightness
 from sarm_jax.data.rlds import EpisodeDataset
+
+pytestmark = pytest.mark.compile_bound
 
 REPO = Path(__file__).resolve().parents[2]
 
